@@ -1,0 +1,135 @@
+"""The paper's per-drone observation (eq. 20–24) as one TensorDict module.
+
+Layout for drone i of N drones, M obstacles, dimension d (L = world size, D = world diagonal).
+Other drones and targets are listed in the rolled order i, i+1, …, i+N−1 (mod N), so the own
+target always comes first and the same network weights can serve every drone:
+
+====  =====================================  ==============  =========================
+part  content                                size            paper
+====  =====================================  ==============  =========================
+own   p_i / L, v_i / v_max                   2d              eq. 20
+team  (p_i − p_j) / L for each teammate j    d(N−1)          eq. 21
+dist  ‖t_k − p_i‖ / D for every target k     N               eq. 22 (distance)
+bear  bearing to every target k, / π         N (2-D), 2N     eq. 22 (atan2; 3-D: azimuth,
+                                             (3-D)           elevation / (π/2))
+obs   ‖o_k − p_i‖ / D for every obstacle k   M               eq. 23
+====  =====================================  ==============  =========================
+
+``extended=True`` appends what the paper's observation lacks for avoidance: obstacle offsets
+(o_k − p_i) / L (dM) and teammates' velocities v_j / v_max (d(N−1)).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict, Optional, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from safe_torchrl.envs.dynamics import geometry, rolled
+
+__all__ = ["observation_size", "encode_observation", "DroneObservationEncoder"]
+
+
+def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool = False) -> int:
+    """Length of one drone's observation vector (see the module docstring for the layout)."""
+    size = 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
+    if extended:
+        size += dim * n_obstacles + dim * (n_drones - 1)
+    return size
+
+
+def encode_observation(
+    position: torch.Tensor,
+    velocity: torch.Tensor,
+    target: torch.Tensor,
+    obstacle_position: torch.Tensor,
+    world_size: float,
+    v_max: float,
+    extended: bool = False,
+    geo: Optional[Dict[str, torch.Tensor]] = None,
+) -> torch.Tensor:
+    """Observation of every drone: [..., N, observation_size]. Inputs as in DESIGN.md §6.
+
+    ``geo`` is :func:`safe_torchrl.envs.dynamics.geometry` of the same state, when the caller
+    already has it (the simulator does), to avoid computing the offsets twice.
+    """
+    if geo is None:
+        geo = geometry(position, target, obstacle_position)
+    n, d = position.shape[-2], position.shape[-1]
+    batch = position.shape[:-2]
+    diag = world_size * math.sqrt(d)
+    to_target = geo["target_offset"]  # coordinate-major [d, ..., N, N]
+    interleave = lambda x: x.movedim(0, -1).reshape(*batch, n, -1)  # noqa: E731  [d, ..., N, K] -> [..., N, K*d]
+    parts = [
+        position / world_size,
+        velocity / v_max,
+        interleave(geo["team_offset"] / world_size),
+        geo["target_distance"] / diag,
+        torch.atan2(to_target[1], to_target[0]) / math.pi,
+    ]
+    if d == 3:
+        horizontal = to_target[:2].square().sum(0).sqrt()
+        parts.append(torch.atan2(to_target[2], horizontal) / (math.pi / 2))
+    parts.append(geo["obstacle_distance"] / diag)
+    if extended:
+        parts.append(interleave(geo["obstacle_offset"] / world_size))
+        parts.append((rolled(velocity)[..., 1:, :] / v_max).reshape(*batch, n, d * (n - 1)))
+    return torch.cat(parts, dim=-1)
+
+
+class DroneObservationEncoder(TensorDictModuleBase):
+    """Writes each drone's observation (eq. 20–24) from the physical state keys.
+
+    Shared by :class:`~safe_torchrl.envs.MultiDroneEnv`, the PettingZoo twin, and usable inside a
+    policy that wants to re-encode the state (e.g. after a model-based rollout).
+
+    Args:
+        world_size, v_max: normalisation constants (see :class:`DroneScenario`).
+        extended: append obstacle offsets and teammate velocities.
+        in_keys: position, velocity, target, obstacle position keys.
+        out_key: where the observation goes.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from safe_torchrl.envs import DroneScenario, DroneObservationEncoder
+        >>> sc = DroneScenario()
+        >>> enc = DroneObservationEncoder.from_scenario(sc)
+        >>> td = TensorDict({("agents", "position"): torch.rand(5, 3, 2),
+        ...                  ("agents", "velocity"): torch.zeros(5, 3, 2),
+        ...                  ("agents", "target"): torch.rand(5, 3, 2),
+        ...                  ("obstacles", "position"): torch.rand(5, 2, 2)}, batch_size=[5])
+        >>> enc(td)["agents", "observation"].shape
+        torch.Size([5, 3, 16])
+    """
+
+    def __init__(
+        self,
+        world_size: float,
+        v_max: float,
+        extended: bool = False,
+        in_keys: Sequence[NestedKey] = (
+            ("agents", "position"),
+            ("agents", "velocity"),
+            ("agents", "target"),
+            ("obstacles", "position"),
+        ),
+        out_key: NestedKey = ("agents", "observation"),
+    ) -> None:
+        super().__init__()
+        self.world_size, self.v_max, self.extended = float(world_size), float(v_max), bool(extended)
+        self.in_keys = list(in_keys)
+        self.out_keys = [out_key]
+
+    @classmethod
+    def from_scenario(cls, scenario, **kwargs) -> "DroneObservationEncoder":
+        return cls(scenario.world_size, scenario.v_max, scenario.observation == "extended", **kwargs)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        p, v, t, o = (tensordict.get(k) for k in self.in_keys)
+        tensordict.set(self.out_keys[0], encode_observation(p, v, t, o, self.world_size, self.v_max, self.extended))
+        return tensordict

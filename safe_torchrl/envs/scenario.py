@@ -1,0 +1,168 @@
+"""The scene of the paper as one validated dataclass.
+
+Every physical and reward parameter of the multi-drone task lives here, so the TorchRL env, the
+PettingZoo twin, the safety layer and the recipes read the same numbers. Distances are in km,
+times in s (the paper's units). Defaults are ours (the paper's Table 1 is unavailable); see
+DESIGN.md §7 and the README for why each was chosen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Tuple
+
+__all__ = ["DroneScenario"]
+
+_INITS = ("safe", "unsafe")
+_OBSERVATIONS = ("paper", "extended")
+
+
+@dataclass(frozen=True)
+class DroneScenario:
+    """Parameters of an N-drone, M-obstacle navigation scene (paper §3.1, §4.2, §5.1).
+
+    Args:
+        n_drones: number of drones N (≥ 1).
+        n_obstacles: number of static circular (2-D) or spherical (3-D) obstacles M (≥ 0).
+        dim: 2 (the paper) or 3 (its future work).
+        world_size: side of the square/cubic world [0, world_size]^dim, km.
+        drone_radius: physical radius of a drone, km.
+        obstacle_radius: physical radius of every obstacle, km.
+        barrier_margin: extra distance the safety layer keeps beyond physical contact, km; it
+            absorbs the gap between the continuous-time barrier condition and the discrete step.
+        dt: control period, s (zero-order hold).
+        v_max: speed limit, km/s (the env clamps ‖v‖; the shield keeps a speed row).
+        u_max: acceleration bound per axis, km/s² (box |u_c| ≤ u_max).
+        max_steps: episode length; episodes only truncate, never terminate (paper §5.1).
+        target_tolerance: ζ, a drone has reached its target within this distance, km.
+        init: "safe" (SI: every initial distance beyond its safety distance) or "unsafe"
+            (UI: drone–drone distances are not checked, drones may start inside each other).
+        reward_weights: β1..β5 of eq. 31 (distance, reach, team collision, team bonus,
+            obstacle collision); all 1 in the paper.
+        team_bonus: value of r_team (eq. 29) when every target is covered.
+        observation: "paper" (eq. 20–24) or "extended" (adds obstacle offsets and teammate
+            velocities, which the paper's observation lacks).
+        max_sampling_rounds: bound on rejection-sampling rounds before an impossible scene
+            raises instead of hanging.
+
+    Examples:
+        >>> sc = DroneScenario(n_drones=4, dim=3)
+        >>> round(sc.obstacle_safety_distance, 3)
+        0.35
+        >>> DroneScenario(dt=-1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: DroneScenario.dt must be > 0, got -1.0
+    """
+
+    n_drones: int = 3
+    n_obstacles: int = 2
+    dim: int = 2
+    world_size: float = 2.0
+    drone_radius: float = 0.1
+    obstacle_radius: float = 0.2
+    barrier_margin: float = 0.05
+    dt: float = 0.5
+    v_max: float = 0.1
+    u_max: float = 0.02
+    max_steps: int = 100
+    target_tolerance: float = 0.01
+    init: str = "safe"
+    reward_weights: Tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
+    team_bonus: float = 5.0
+    observation: str = "paper"
+    max_sampling_rounds: int = 200
+
+    def __post_init__(self) -> None:
+        # Frozen dataclasses still accept lists from hydra/omegaconf: normalise to a tuple.
+        object.__setattr__(self, "reward_weights", tuple(float(w) for w in self.reward_weights))
+        self._validate()
+
+    # ------------------------------------------------------------------ validation
+    def _validate(self) -> None:
+        def need(ok: bool, name: str, rule: str) -> None:
+            if not ok:
+                raise ValueError(f"DroneScenario.{name} must be {rule}, got {getattr(self, name)!r}")
+
+        for name in ("n_drones", "n_obstacles", "dim", "max_steps", "max_sampling_rounds"):
+            value = getattr(self, name)
+            need(isinstance(value, int) and not isinstance(value, bool), name, "an int")
+        need(self.n_drones >= 1, "n_drones", ">= 1")
+        need(self.n_obstacles >= 0, "n_obstacles", ">= 0")
+        need(self.dim in (2, 3), "dim", "2 or 3")
+        need(self.max_steps >= 1, "max_steps", ">= 1")
+        need(self.max_sampling_rounds >= 1, "max_sampling_rounds", ">= 1")
+        for name in ("world_size", "drone_radius", "obstacle_radius", "dt", "v_max", "u_max",
+                     "target_tolerance"):
+            value = getattr(self, name)
+            need(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, name, "> 0")
+        need(math.isfinite(self.barrier_margin) and self.barrier_margin >= 0, "barrier_margin", ">= 0")
+        need(self.init in _INITS, "init", f"one of {_INITS}")
+        need(self.observation in _OBSERVATIONS, "observation", f"one of {_OBSERVATIONS}")
+        need(len(self.reward_weights) == 5 and all(math.isfinite(w) and w >= 0 for w in self.reward_weights),
+             "reward_weights", "five finite weights >= 0 (β1..β5)")
+        need(math.isfinite(self.team_bonus), "team_bonus", "finite")
+        need(self.obstacle_safety_distance < self.world_size / 2, "obstacle_radius",
+             f"small enough that an obstacle's safety disc fits in the world (< {self.world_size / 2})")
+        self._check_packable()
+
+    def _check_packable(self) -> None:
+        """Reject scenes whose safety discs cannot fit: a necessary area condition.
+
+        Drones and targets each need a disc of radius δ_t/2 that overlaps no other of its kind,
+        and must stay outside every obstacle's safety disc. If those discs alone cover more than
+        the world's volume, no sampling can succeed, so we fail now with the numbers.
+        """
+        ball = math.pi if self.dim == 2 else 4.0 / 3.0 * math.pi
+        vol = lambda r: ball * r**self.dim  # noqa: E731
+        need = self.n_obstacles * vol(self.obstacle_safety_distance) + self.n_drones * vol(
+            self.team_safety_distance / 2
+        )
+        have = self.world_size**self.dim
+        if need >= have:
+            raise ValueError(
+                f"DroneScenario cannot be sampled: {self.n_drones} drones and {self.n_obstacles} obstacles "
+                f"need {need:.3g} km^{self.dim} of safety volume but the world has {have:.3g}; "
+                "lower n_drones/n_obstacles/radii or raise world_size"
+            )
+
+    # ------------------------------------------------------------------ derived distances
+    @property
+    def team_contact_distance(self) -> float:
+        """Centre distance below which two drones touch."""
+        return 2.0 * self.drone_radius
+
+    @property
+    def obstacle_contact_distance(self) -> float:
+        """Centre distance below which a drone touches an obstacle."""
+        return self.drone_radius + self.obstacle_radius
+
+    @property
+    def team_safety_distance(self) -> float:
+        """δ_t used by the barrier: contact plus margin."""
+        return self.team_contact_distance + self.barrier_margin
+
+    @property
+    def obstacle_safety_distance(self) -> float:
+        """δ_o used by the barrier: contact plus margin."""
+        return self.obstacle_contact_distance + self.barrier_margin
+
+    @property
+    def world_diagonal(self) -> float:
+        return self.world_size * math.sqrt(self.dim)
+
+    @property
+    def observation_size(self) -> int:
+        """Length of one drone's observation; see :mod:`safe_torchrl.envs.observation`."""
+        from safe_torchrl.envs.observation import observation_size
+
+        return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation == "extended")
+
+    def replace(self, **changes) -> "DroneScenario":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
