@@ -43,7 +43,7 @@ def _draw(
     n_envs: int,
     count: int,
     edge: float,
-    valid: Callable[[torch.Tensor], torch.Tensor],
+    valid: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     what: str,
     generator: torch.Generator,
     candidates: int,
@@ -52,26 +52,28 @@ def _draw(
 ) -> torch.Tensor:
     """Draw ``count`` points per env, uniform in [edge, L - edge]^d, until ``valid`` accepts.
 
-    ``valid`` maps proposals [n_envs, candidates, count, d] to a bool mask [n_envs, candidates].
+    ``valid(proposals, envs)`` maps proposals [len(envs), K, count, d] for the environments
+    ``envs`` to a bool mask [len(envs), K]. Only environments still without a valid draw are
+    sampled again, and K doubles every 10 fruitless rounds (up to 4096), so crowded scenes are
+    found quickly and memory stays bounded.
     """
     d, span = scenario.dim, scenario.world_size - 2 * edge
     out = torch.empty(n_envs, count, d, device=device, dtype=dtype)
     todo = torch.arange(n_envs, device=device)
-    for _ in range(scenario.max_sampling_rounds):
-        props = torch.rand(n_envs, candidates, count, d, generator=generator, device=device, dtype=dtype)
-        props = edge + span * props
-        ok = valid(props)  # [n_envs, candidates], rows of finished envs are ignored
+    for round_ in range(scenario.max_sampling_rounds):
+        k = min(candidates * 2 ** (round_ // 10), max(candidates, 4096 // max(1, todo.numel() // 64)))
+        props = edge + span * torch.rand(todo.numel(), k, count, d, generator=generator, device=device, dtype=dtype)
+        ok = valid(props, todo)
         found = ok.any(dim=1)
         first = ok.to(torch.int8).argmax(dim=1)
-        pick = props[torch.arange(n_envs, device=device), first]  # [n_envs, count, d]
-        take = todo[found[todo]]
-        out[take] = pick[take]
-        todo = todo[~found[todo]]
+        pick = props[torch.arange(todo.numel(), device=device), first]
+        out[todo[found]] = pick[found]
+        todo = todo[~found]
         if todo.numel() == 0:
             return out
     raise SceneSamplingError(
         f"could not place {what} for {todo.numel()} of {n_envs} environments in "
-        f"{scenario.max_sampling_rounds} rounds of {candidates} proposals: the scene is too crowded "
+        f"{scenario.max_sampling_rounds} sampling rounds: the scene is too crowded "
         f"(n_drones={scenario.n_drones}, n_obstacles={scenario.n_obstacles}, world_size={scenario.world_size}, "
         f"init={scenario.init!r}); lower the counts or radii, or raise world_size"
     )
@@ -103,22 +105,21 @@ def sample_scene(
 
     obstacles = _draw(
         sc, n_envs, sc.n_obstacles, sc.obstacle_radius,
-        lambda o: _min_pairwise_distance(o) > 2 * sc.obstacle_radius,
+        lambda o, envs: _min_pairwise_distance(o) > 2 * sc.obstacle_radius,
         "obstacles", **kw,
     )
 
-    def clear_of_obstacles(x: torch.Tensor) -> torch.Tensor:
-        return _min_cross_distance(x, obstacles[:, None]) > sc.obstacle_safety_distance
+    def clear_of_obstacles(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
+        return _min_cross_distance(x, obstacles[envs, None]) > sc.obstacle_safety_distance
 
-    if sc.init == "safe":
-        drone_ok = lambda x: clear_of_obstacles(x) & (_min_pairwise_distance(x) > sc.team_safety_distance)  # noqa: E731
-    else:
-        drone_ok = clear_of_obstacles
+    def apart_and_clear(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
+        return clear_of_obstacles(x, envs) & (_min_pairwise_distance(x) > sc.team_safety_distance)
+
+    drone_ok = apart_and_clear if sc.init == "safe" else clear_of_obstacles
     position = _draw(sc, n_envs, sc.n_drones, sc.drone_radius, drone_ok, "drones", **kw)
     target = _draw(
         sc, n_envs, sc.n_drones, sc.drone_radius,
-        lambda x: clear_of_obstacles(x) & (_min_pairwise_distance(x) > sc.team_safety_distance),
-        "targets", **kw,
+        apart_and_clear, "targets", **kw,
     )
     return {
         "position": position,

@@ -1,0 +1,87 @@
+"""Env-steps per second (steps × envs) of MultiDroneEnv vs the PettingZoo twin, in one run.
+
+    python benchmarks/bench_env.py            # full table, writes benchmarks/results/bench_env.json
+    python benchmarks/bench_env.py --quick    # a few seconds
+
+Both paths are driven the way a TorchRL collector drives them (``step_and_maybe_reset``), with a
+fixed random action so the policy costs nothing. Medians over repeats; this machine is shared
+and noisy, so read the ratios, measured side by side, rather than the absolute numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from safe_torchrl.envs import DroneScenario, MultiDroneEnv, MultiDroneParallelEnv
+
+
+def steps_per_second(env, steps: int, repeats: int) -> float:
+    td = env.reset()
+    action = env.full_action_spec.rand()
+    td.update(action)
+    for _ in range(10):  # warm-up
+        _, td = env.step_and_maybe_reset(td)
+        td.update(action)
+    rates = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            _, td = env.step_and_maybe_reset(td)
+            td.update(action)
+        rates.append(steps * env.batch_size.numel() / (time.perf_counter() - start))
+    return statistics.median(rates)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--out", default="benchmarks/results/bench_env.json")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    sc = DroneScenario()  # 3 drones, 2 obstacles, 2-D
+    batches = [1, 64, 1024] if args.quick else [1, 64, 1024, 8192]
+    repeats = 3 if args.quick else 5
+    rows = []
+    for b in batches:
+        steps = max(20, min(2000, 200_000 // b)) // (4 if args.quick else 1)
+        rate = steps_per_second(MultiDroneEnv(sc, num_envs=b, seed=0), steps, repeats)
+        rows.append({"path": "MultiDroneEnv", "batch": b, "env_steps_per_s": rate})
+        print(f"MultiDroneEnv B={b:<5d} {rate:>12,.0f} env-steps/s", flush=True)
+
+    from torchrl.envs import PettingZooWrapper
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pz = PettingZooWrapper(MultiDroneParallelEnv(sc, seed=0), use_mask=False)
+        pz_rate = steps_per_second(pz, 100 if args.quick else 400, repeats)
+    rows.append({"path": "PettingZooWrapper(MultiDroneParallelEnv)", "batch": 1, "env_steps_per_s": pz_rate})
+    print(f"PettingZoo twin B=1     {pz_rate:>12,.0f} env-steps/s", flush=True)
+
+    print("\n| path | batch | env-steps/s | × PettingZoo path |\n|---|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['path']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['env_steps_per_s'] / pz_rate:,.0f}× |")
+    result = {
+        "benchmark": "bench_env",
+        "scenario": sc.to_dict(),
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "cpu": platform.processor() or platform.machine(),
+        "quick": args.quick,
+        "rows": rows,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
