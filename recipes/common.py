@@ -1,0 +1,94 @@
+"""What the recipes share: reading the config into a scenario, validating it, logging."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Optional
+
+from omegaconf import DictConfig, OmegaConf
+
+from safe_torchrl.envs import DroneScenario
+
+ALGORITHMS = ("maddpg", "iddpg")
+SAFETY = ("hocbf", "filter", "none")
+
+
+def base_env(env):
+    """The MultiDroneEnv under any transforms."""
+    return getattr(env, "base_env", env)
+
+
+def make_scenario(cfg: DictConfig) -> DroneScenario:
+    """DroneScenario from ``cfg.env`` (every field but ``num_envs``); bad values name the key."""
+    fields = {f.name for f in dataclasses.fields(DroneScenario)}
+    given = OmegaConf.to_container(cfg.env, resolve=True)
+    unknown = sorted(set(given) - fields - {"num_envs"})
+    if unknown:
+        raise ValueError(f"unknown env.* keys {unknown}; DroneScenario fields are {sorted(fields)}")
+    try:
+        return DroneScenario(**{k: v for k, v in given.items() if k in fields})
+    except ValueError as err:
+        raise ValueError(f"bad env.* value: {err}") from None
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Fail at start, with the config key, on values that would fail (or mislead) later."""
+
+    def need(ok: bool, key: str, rule: str) -> None:
+        if not ok:
+            raise ValueError(f"config {key}={OmegaConf.select(cfg, key)!r} is invalid: must be {rule}")
+
+    need(cfg.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}")
+    need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
+    need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
+    need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
+    for key in ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
+                "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
+                "checkpoint.interval", "threads"):
+        value = OmegaConf.select(cfg, key)
+        need(isinstance(value, int) and not isinstance(value, bool) and value > 0, key, "a positive int")
+    need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",
+         f"a multiple of env.num_envs={cfg.env.num_envs}")
+    need(cfg.collector.total_frames >= cfg.collector.frames_per_batch, "collector.total_frames",
+         f">= collector.frames_per_batch={cfg.collector.frames_per_batch}")
+    need(cfg.buffer.batch_size <= cfg.buffer.size, "buffer.batch_size", f"<= buffer.size={cfg.buffer.size}")
+    for key in ("optim.lr_actor", "optim.lr_critic", "optim.max_grad_norm", "optim.tau"):
+        need(float(OmegaConf.select(cfg, key)) > 0, key, "> 0")
+    need(0 < float(cfg.optim.gamma) < 1, "optim.gamma", "in (0, 1)")
+    need(0 < float(cfg.optim.tau) <= 1, "optim.tau", "in (0, 1]")
+    need(0 < float(cfg.exploration.anneal_fraction) <= 1, "exploration.anneal_fraction", "in (0, 1]")
+    make_scenario(cfg)
+
+
+class RunLogger:
+    """Scalars to a CSV log (always) and to wandb offline (``logger.backend=wandb``)."""
+
+    def __init__(self, cfg: DictConfig, run_dir: Path, wandb_id: Optional[str] = None) -> None:
+        from torchrl.record.loggers.csv import CSVLogger
+
+        name = f"{cfg.algorithm}_{cfg.safety}_{cfg.env.init}_s{cfg.seed}"
+        self.loggers = [CSVLogger(exp_name="csv", log_dir=str(run_dir))]
+        self.wandb_id = wandb_id
+        if cfg.logger.backend == "wandb":
+            from torchrl.record.loggers.wandb import WandbLogger
+
+            os.environ.setdefault("WANDB_SILENT", "true")
+            wandb = WandbLogger(
+                exp_name=name, offline=True, save_dir=str(run_dir), id=wandb_id, project=cfg.logger.project,
+                group=cfg.logger.group, config=OmegaConf.to_container(cfg, resolve=True), resume="allow",
+            )
+            self.wandb_id = wandb.experiment.id
+            self.loggers.append(wandb)
+
+    def log(self, metrics: dict, step: int) -> None:
+        for logger in self.loggers:
+            for key, value in metrics.items():
+                logger.log_scalar(key, value, step=step)
+
+    def finish(self) -> None:
+        for logger in self.loggers:
+            experiment = getattr(logger, "experiment", None)
+            if hasattr(experiment, "finish"):
+                experiment.finish()

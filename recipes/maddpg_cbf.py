@@ -1,0 +1,245 @@
+"""MADDPG-CBF: multi-agent DDPG whose actors end in a differentiable HOCBF safety layer.
+
+    python recipes/maddpg_cbf.py                                   # the paper's MADDPG-CBF (SI)
+    python recipes/maddpg_cbf.py algorithm=iddpg safety=none       # a baseline
+    python recipes/maddpg_cbf.py collector.total_frames=64000 logger.backend=csv
+    python recipes/maddpg_cbf.py resume=true hydra.run.dir=outputs/my_run
+
+The loop reads top to bottom: collect → extend the buffer → update → soft-update → log →
+evaluate → checkpoint. The run directory gets ``checkpoints/``, the wandb offline run, a CSV
+log and ``eval.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from tqdm import tqdm
+
+from safe_torchrl.checkpoint import atomic_save, load, rng_state, set_rng_state
+from safe_torchrl.envs import MultiDroneEnv
+from safe_torchrl.evaluation import evaluate
+from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
+from safe_torchrl.safety import HOCBFSafetyTransform
+
+from common import RunLogger, base_env, make_scenario, validate_config
+
+
+def shield_kwargs(cfg: DictConfig) -> dict:
+    kw = OmegaConf.to_container(cfg.shield, resolve=True)
+    kw["poles"] = tuple(kw["poles"])
+    return kw
+
+
+def make_env(cfg: DictConfig, scenario, num_envs: int, seed: int):
+    env = MultiDroneEnv(scenario, num_envs=num_envs, seed=seed, device=cfg.device)
+    if cfg.safety == "filter":  # the shield is part of the environment: the losses never see it
+        env = env.append_transform(HOCBFSafetyTransform.from_scenario(scenario, **shield_kwargs(cfg)))
+    return env
+
+
+def shield_stats(data: TensorDictBase) -> dict:
+    """Slack share and intervention of the executed actions (root for hocbf, next for filter)."""
+    for prefix in ((), ("next",)):
+        key = (*prefix, "agents", "shield", "slack")
+        if key in data.keys(True):
+            slack = data.get(key)
+            inter = data.get((*prefix, "agents", "shield", "intervention"))
+            return {"shield/slack_share": float((slack > 0).float().mean()),
+                    "shield/intervention_mean": float(inter.mean()),
+                    "shield/intervened_share": float((inter > 1e-6).float().mean())}
+    return {}
+
+
+@hydra.main(config_path=".", config_name="maddpg_cbf", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    validate_config(cfg)
+    run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    scenario = make_scenario(cfg)
+
+    # ---------------------------------------------------------------- components
+    env = make_env(cfg, scenario, cfg.env.num_envs, cfg.seed)
+    actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
+                          layer_kwargs=shield_kwargs(cfg))
+    iterations = cfg.collector.total_frames // cfg.collector.frames_per_batch
+    policy, noise = make_exploration_policy(
+        actor, scenario, cfg.exploration.sigma_init, cfg.exploration.sigma_end,
+        max(1, int(cfg.exploration.anneal_fraction * iterations)), cfg.device,
+    )
+    critic = make_critic(scenario, centralized=cfg.algorithm == "maddpg", hidden=cfg.model.hidden,
+                         share_params=cfg.model.share_params, device=cfg.device)
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"),
+                  done=("agents", "done"), terminated=("agents", "terminated"))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
+    target_updater = SoftUpdate(loss, tau=cfg.optim.tau)
+    opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.lr_actor)
+    opt_critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=cfg.optim.lr_critic)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer.size, device=cfg.device),
+                                    batch_size=cfg.buffer.batch_size)
+    shields = [m for m in (*actor.modules(), *env.modules()) if hasattr(m, "solve_seconds")]
+
+    # ---------------------------------------------------------------- resume
+    state = {"frames": 0, "iteration": 0, "collisions_team": 0.0, "collisions_obstacle": 0.0,
+             "wandb_id": None, "wall": 0.0, "train_episodes": 0}
+    checkpoint = None
+    if cfg.resume:
+        checkpoint = load(ckpt_path)
+        loss.load_state_dict(checkpoint["loss"])
+        opt_actor.load_state_dict(checkpoint["opt_actor"])
+        opt_critic.load_state_dict(checkpoint["opt_critic"])
+        noise.load_state_dict(checkpoint["noise"])
+        buffer.load_state_dict(checkpoint["buffer"])
+        state.update(checkpoint["state"])
+    logger = RunLogger(cfg, run_dir, wandb_id=state["wandb_id"])
+    state["wandb_id"] = logger.wandb_id
+
+    remaining = cfg.collector.total_frames - state["frames"]
+    if remaining < cfg.collector.frames_per_batch:
+        print(f"nothing to do: {state['frames']} of {cfg.collector.total_frames} frames already trained")
+        return
+    collector = Collector(env, policy, frames_per_batch=cfg.collector.frames_per_batch,
+                          total_frames=remaining, reset_at_each_iter=True,
+                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+    if checkpoint is not None:  # after the collector's own initial reset, so the next batch matches
+        set_rng_state(checkpoint["rng"])
+        base_env(env).sim.generator.set_state(checkpoint["env_generator"])
+
+    def save_checkpoint() -> None:
+        atomic_save({"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
+                     "opt_critic": opt_critic.state_dict(), "noise": noise.state_dict(),
+                     "buffer": buffer.state_dict(), "state": dict(state), "rng": rng_state(),
+                     "env_generator": base_env(env).sim.generator.get_state(),
+                     "actor": actor.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True)}, ckpt_path)
+
+    stop = {"signal": None}
+
+    def request_stop(signum, _frame):
+        stop["signal"] = signum  # finish the current iteration, checkpoint, exit cleanly
+
+    previous_handlers = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    # ---------------------------------------------------------------- train
+    bar = tqdm(total=cfg.collector.total_frames, initial=state["frames"], unit="frame", dynamic_ncols=True,
+               desc=f"{cfg.algorithm}-{cfg.safety}")
+    start = time.perf_counter() - state["wall"]
+    last_eval = None
+    for data in collector:
+        t_iter = time.perf_counter()
+        qp_before = sum(m.solve_seconds for m in shields)
+        frames = data.numel()
+        state["frames"] += frames
+        state["iteration"] += 1
+        state["train_episodes"] += data.shape[0]
+
+        # extend the buffer: every transition, with the safe and the nominal action and the state
+        buffer.extend(data.reshape(-1))
+
+        # update
+        actor_losses, critic_losses = [], []
+        for _ in range(cfg.optim.updates_per_batch):
+            batch = buffer.sample()
+            out = loss(batch)
+            opt_critic.zero_grad()
+            opt_actor.zero_grad()
+            # one backward: the actor loss sees detached critic weights, the critic loss the targets
+            (out["loss_value"] + out["loss_actor"]).backward()
+            torch.nn.utils.clip_grad_norm_(loss.value_network_params.flatten_keys().values(), cfg.optim.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(loss.actor_network_params.flatten_keys().values(), cfg.optim.max_grad_norm)
+            opt_critic.step()
+            opt_actor.step()
+            # soft-update the targets
+            target_updater.step()
+            actor_losses.append(float(out["loss_actor"]))
+            critic_losses.append(float(out["loss_value"]))
+        collector.update_policy_weights_()
+        noise.step()
+
+        # log
+        info = data["next", "agents", "info"]
+        n = scenario.n_drones
+        state["collisions_team"] += float(info["collision_team"].sum()) / n
+        state["collisions_obstacle"] += float(info["collision_obstacle"].sum()) / n
+        wall = time.perf_counter() - start
+        state["wall"] = wall
+        qp_share = (sum(m.solve_seconds for m in shields) - qp_before) / max(time.perf_counter() - t_iter, 1e-9)
+        metrics = {
+            "train/episode_reward_per_drone": float(data["next", "agents", "reward"].sum(dim=1).mean()),
+            "train/collisions_team_per_drone_cum": state["collisions_team"],
+            "train/collisions_obstacle_per_drone_cum": state["collisions_obstacle"],
+            "train/collisions_per_drone_cum": state["collisions_team"] + state["collisions_obstacle"],
+            "train/reached_end": float(info["reached"][:, -1].all(dim=-2).float().mean()),
+            "train/episodes": state["train_episodes"],
+            "loss/actor": sum(actor_losses) / len(actor_losses),
+            "loss/critic": sum(critic_losses) / len(critic_losses),
+            "perf/frames_per_s": state["frames"] / max(wall, 1e-9),
+            "perf/qp_time_share_update": qp_share,
+            "exploration/sigma": float(noise.sigma),
+            **shield_stats(data),
+        }
+
+        # evaluate
+        final = state["frames"] + cfg.collector.frames_per_batch > cfg.collector.total_frames
+        if state["iteration"] % cfg.eval.interval == 0 or final or stop["signal"] is not None:
+            last_eval = evaluate(actor, scenario, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
+                                 env=make_env(cfg, scenario, cfg.eval.episodes, cfg.eval.seed))
+            metrics.update({f"eval/{k}": v for k, v in last_eval.items() if isinstance(v, (int, float))})
+        logger.log(metrics, step=state["frames"])
+        bar.update(frames)
+        bar.set_postfix(R=f"{metrics['train/episode_reward_per_drone']:.1f}",
+                        coll=f"{metrics['train/collisions_per_drone_cum']:.1f}",
+                        slack=f"{metrics.get('shield/slack_share', 0):.3f}",
+                        succ="-" if last_eval is None else f"{last_eval['success_rate']:.2f}")
+
+        # checkpoint
+        if state["iteration"] % cfg.checkpoint.interval == 0 or final or stop["signal"] is not None:
+            save_checkpoint()
+        if stop["signal"] is not None:
+            print(f"\nstopped by signal {stop['signal']} after {state['frames']} frames; checkpoint at {ckpt_path}")
+            break
+    bar.close()
+    collector.shutdown()
+    for s, h in previous_handlers.items():
+        signal.signal(s, h)
+    if stop["signal"] is None:
+        save_checkpoint()
+
+    # ---------------------------------------------------------------- final evaluation
+    if last_eval is None:
+        last_eval = evaluate(actor, scenario, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
+                             env=make_env(cfg, scenario, cfg.eval.episodes, cfg.eval.seed))
+    summary = {
+        **{k: v for k, v in last_eval.items() if isinstance(v, (int, float, str))},
+        "frames": state["frames"],
+        "train_collisions_per_drone": state["collisions_team"] + state["collisions_obstacle"],
+        "train_collisions_team_per_drone": state["collisions_team"],
+        "train_collisions_obstacle_per_drone": state["collisions_obstacle"],
+        "test_collisions_per_drone": last_eval["collisions_per_drone"],
+        "wall_time_s": state["wall"],
+        "algorithm": cfg.algorithm, "safety": cfg.safety, "init": cfg.env.init, "seed": cfg.seed,
+        "completed": stop["signal"] is None,
+    }
+    (run_dir / "eval.json").write_text(json.dumps(summary, indent=2))
+    logger.finish()
+    print(json.dumps({k: summary[k] for k in ("success_rate", "success_ci_low", "success_ci_high", "frames",
+                                              "train_collisions_per_drone", "test_collisions_per_drone",
+                                              "wall_time_s")}, indent=2))
+    print(f"run directory: {run_dir}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+# MADDPG-CBF (paper: Drones 2024, 8(9), 481) on MultiDroneEnv. Every value can be overridden
+# on the command line, e.g. `python recipes/maddpg_cbf.py algorithm=iddpg safety=none seed=3`.
+seed: 0
+algorithm: maddpg        # maddpg (centralised critic) | iddpg (decentralised critic)
+safety: hocbf            # hocbf (differentiable layer in the actor) | filter (shield in the env, gradient stops) | none
+device: cpu
+resume: false            # continue the run in hydra.run.dir from checkpoints/last.pt
+threads: 2               # torch intra-op threads
+
+env:                     # any DroneScenario field; see safe_torchrl/envs/scenario.py
+  n_drones: 3
+  n_obstacles: 2
+  dim: 2
+  world_size: 2.0
+  drone_radius: 0.1
+  obstacle_radius: 0.2
+  barrier_margin: 0.05
+  dt: 0.5
+  v_max: 0.1
+  u_max: 0.02
+  max_steps: 100
+  target_tolerance: 0.01
+  init: safe             # safe (SI) | unsafe (UI)
+  reward_weights: [1.0, 1.0, 1.0, 1.0, 1.0]
+  team_bonus: 5.0
+  observation: extended  # paper | extended (adds obstacle offsets and teammate velocities)
+  num_envs: 32           # parallel scenes in the batched env
+
+shield:                  # HOCBFSafetyLayer arguments
+  poles: [0.2, 0.2]
+  slack_weight: 1.0e6
+  team_mode: velocity    # velocity (ours) | reciprocal (the paper's split)
+  backend: exact         # exact | qpth
+
+model:
+  hidden: [128, 64]      # paper: 128 x 64 for actor and critic
+  share_params: false
+
+collector:
+  frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
+  total_frames: 480000
+
+buffer:
+  size: 300000
+  batch_size: 1024
+
+optim:
+  updates_per_batch: 48
+  lr_actor: 3.0e-4
+  lr_critic: 1.0e-3
+  max_grad_norm: 1.0
+  gamma: 0.95            # paper
+  tau: 0.01              # paper
+
+exploration:
+  sigma_init: 1.0        # noise std in units of u_max, on the nominal action
+  sigma_end: 0.05
+  anneal_fraction: 0.7   # of the run
+
+eval:
+  episodes: 100
+  interval: 25           # iterations between evaluations (and at the end)
+  seed: 1000
+
+logger:
+  backend: wandb         # wandb (offline) | csv ; a CSV log is always written too
+  project: safe_torchrl
+  group: null
+
+checkpoint:
+  interval: 10           # iterations
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algorithm}_${safety}_${env.init}_s${seed}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${algorithm}_${safety}_${env.init}_s${seed}
+  job:
+    chdir: false

@@ -1,0 +1,130 @@
+"""Actor and critic builders for (MA/I)DDPG with or without the HOCBF safety layer.
+
+The actor is a chain of TensorDict modules talking through named keys (group ``"agents"``):
+
+    ("agents", "observation") ─ MultiAgentMLP ─ tanh to ±u_max ─▶ ("agents", "nominal_action")
+        ─ [exploration noise, collection only] ─ HOCBFSafetyLayer | identity ─▶ ("agents", "action")
+
+so the nominal and the executed actions are both in the data, exploration noise acts on the
+nominal action *before* the shield (every executed action is shielded), and in ``safety="hocbf"``
+MADDPG's losses see — and backpropagate through — the safe action (paper eq. 36–38).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence, Tuple
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
+
+from safe_torchrl.envs.scenario import DroneScenario
+from safe_torchrl.safety.layer import HOCBFSafetyLayer
+
+__all__ = ["SAFETY_MODES", "make_actor", "make_exploration_policy", "make_critic", "KEYS"]
+
+SAFETY_MODES = ("hocbf", "filter", "none")
+
+KEYS = {
+    "observation": ("agents", "observation"),
+    "nominal_action": ("agents", "nominal_action"),
+    "action": ("agents", "action"),
+    "value": ("agents", "state_action_value"),
+}
+
+
+def _identity(x: torch.Tensor) -> torch.Tensor:
+    return x
+
+
+def _concat(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    return torch.cat([observation, action], dim=-1)
+
+
+def make_actor(
+    scenario: DroneScenario,
+    safety: str = "hocbf",
+    hidden: Sequence[int] = (128, 64),
+    share_params: bool = False,
+    device: torch.device | str = "cpu",
+    layer_kwargs: Optional[dict] = None,
+) -> Tuple[TensorDictSequential, TensorDictModule]:
+    """The deterministic actor, and its last module (the safety layer or the identity).
+
+    ``safety``: "hocbf" ends the actor in a differentiable :class:`HOCBFSafetyLayer`; "filter" and
+    "none" end it in the identity (for "filter" the shield sits in the env as a
+    :class:`HOCBFSafetyTransform`, the naive combination the paper argues against: the losses
+    see the unsafe nominal action).
+    """
+    if safety not in SAFETY_MODES:
+        raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
+    sc = scenario
+    net = TensorDictModule(
+        MultiAgentMLP(
+            n_agent_inputs=sc.observation_size, n_agent_outputs=sc.dim, n_agents=sc.n_drones,
+            centralized=False, share_params=share_params, device=device,
+            depth=len(hidden), num_cells=list(hidden), activation_class=nn.ReLU,
+        ),
+        in_keys=[KEYS["observation"]],
+        out_keys=[("agents", "action_param")],
+    )
+    squash = TanhModule(
+        in_keys=[("agents", "action_param")], out_keys=[KEYS["nominal_action"]], low=-sc.u_max, high=sc.u_max
+    )
+    if safety == "hocbf":
+        last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
+    else:
+        last = TensorDictModule(_identity, in_keys=[KEYS["nominal_action"]], out_keys=[KEYS["action"]])
+    return TensorDictSequential(net, squash, last), last
+
+
+def make_exploration_policy(
+    actor: TensorDictSequential,
+    scenario: DroneScenario,
+    sigma_init: float = 1.0,
+    sigma_end: float = 0.1,
+    annealing_num_steps: int = 100,
+    device: torch.device | str = "cpu",
+) -> Tuple[TensorDictSequential, AdditiveGaussianModule]:
+    """Actor with Gaussian noise (std σ·u_max, σ annealed linearly) on the nominal action, before the shield.
+
+    Call ``noise.step()`` once per collection batch; σ reaches ``sigma_end`` after
+    ``annealing_num_steps`` calls.
+    """
+    sc = scenario
+    spec = Bounded(-sc.u_max, sc.u_max, shape=(sc.n_drones, sc.dim), device=device)
+    noise = AdditiveGaussianModule(
+        spec=spec, sigma_init=sigma_init, sigma_end=sigma_end, annealing_num_steps=annealing_num_steps,
+        std=sc.u_max, action_key=KEYS["nominal_action"], safe=False, device=device,
+    )
+    net, squash, last = actor.module
+    return TensorDictSequential(net, squash, noise, last), noise
+
+
+def make_critic(
+    scenario: DroneScenario,
+    centralized: bool = True,
+    hidden: Sequence[int] = (128, 64),
+    share_params: bool = False,
+    device: torch.device | str = "cpu",
+) -> TensorDictSequential:
+    """Q(o, a) per drone. ``centralized=True`` (MADDPG): every drone's critic sees all drones'
+    observations and actions; ``False`` (IDDPG): only its own."""
+    sc = scenario
+    cat = TensorDictModule(
+        _concat,
+        in_keys=[KEYS["observation"], KEYS["action"]],
+        out_keys=[("agents", "observation_action")],
+    )
+    q = TensorDictModule(
+        MultiAgentMLP(
+            n_agent_inputs=sc.observation_size + sc.dim, n_agent_outputs=1, n_agents=sc.n_drones,
+            centralized=centralized, share_params=share_params, device=device,
+            depth=len(hidden), num_cells=list(hidden), activation_class=nn.ReLU,
+        ),
+        in_keys=[("agents", "observation_action")],
+        out_keys=[KEYS["value"]],
+    )
+    return TensorDictSequential(cat, q)

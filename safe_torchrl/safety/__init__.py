@@ -1,0 +1,20 @@
+"""The HOCBF safety layer: exact differentiable QP, barrier rows, TensorDict module, transform."""
+
+from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
+from safe_torchrl.safety.barriers import gains_from_poles, hocbf_rows, row_count
+from safe_torchrl.safety.layer import DEFAULT_POLES, DEFAULT_SLACK_WEIGHT, HOCBFSafetyLayer
+from safe_torchrl.safety.transform import HOCBFSafetyTransform
+
+__all__ = [
+    "QPSolution",
+    "kkt_residual",
+    "solve_qp",
+    "solve_qp_full",
+    "gains_from_poles",
+    "hocbf_rows",
+    "row_count",
+    "DEFAULT_POLES",
+    "DEFAULT_SLACK_WEIGHT",
+    "HOCBFSafetyLayer",
+    "HOCBFSafetyTransform",
+]

@@ -1,0 +1,170 @@
+"""High-order CBF rows of the safety QP (paper §3.3 eq. 13, §4.3 eq. 32–35; DESIGN.md §4).
+
+For drone i with state (p_i, v_i), decision z = (u_i, ε) and linear class-K functions with
+gains K = [k1, k2] (poles p1, p2 of s² + k2 s + k1: k2 = p1 + p2, k1 = p1·p2), every barrier
+h ≥ 0 of relative degree 2 gives the row ḧ + k2·ḣ + k1·h ≥ −ε, written as G z ≤ h:
+
+* obstacle k, r = p_i − o_k, h = ‖r‖² − δ_k²:
+  −2rᵀu − ε ≤ 2‖v_i‖² + 2k2·rᵀv_i + k1·h
+* teammate j, r = p_i − p_j, w = v_i − v_j, h = ‖r‖² − δ_t². The pair's condition must be
+  shared between two drones that each only choose their own action. Two splits:
+
+  - ``team_mode="reciprocal"`` (the paper): drone i takes half of the second-order condition,
+    −2rᵀu_i − ε ≤ ½(2‖w‖² + 2k2·rᵀw + k1·h); the halves add up to ḧ + k2ḣ + k1h ≥ 0.
+    It needs both drones to be able to brake their half at every instant; a drone squeezed
+    between teammates and an obstacle cannot, the QP turns infeasible and crowds collide
+    (measured: 8 drones pushed at their centre, tests/test_forward_invariance.py).
+  - ``team_mode="velocity"`` (default, ours): drone i keeps its *own* closing speed inside the
+    envelope ψ_i = 2rᵀv_i + ½p_s·h ≥ 0 (p_s the slow pole, p_f the fast one), enforced by a
+    first-order CBF row in u_i alone: ψ̇_i + p_f·ψ_i ≥ −ε, i.e.
+    −2rᵀu_i − ε ≤ 2wᵀv_i + p_s·rᵀw + p_f·ψ_i. Since ψ_i + ψ_j = ḣ + p_s·h, both envelopes
+    holding keeps ḣ ≥ −p_s·h, hence h ≥ 0. The neighbour's velocity enters, its acceleration
+    does not, and braking (u ∝ −v_i) helps every row a drone is closing in on at once, so the
+    rows stay feasible in crowds. For a static obstacle both forms are the same HOCBF.
+* speed (relative degree 1, h = v_max² − ‖v‖²): 2vᵀu ≤ k_v·max(v_max² − ‖v‖², 0); no slack:
+  u = 0 always satisfies it, so it never makes the QP infeasible;
+* box: ±u_c ≤ u_max per axis, no slack.
+
+Rows are padded to a fixed count with inert rows (0·z ≤ 1). The slack ε is the last variable;
+the QP is feasible for every state (ε absorbs the barrier rows, u = 0 meets the others).
+Safety in the sense of the HOCBF holds only where the optimal ε is 0.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+
+__all__ = ["hocbf_rows", "row_count", "gains_from_poles"]
+
+
+def gains_from_poles(p1: float, p2: float) -> Tuple[float, float]:
+    """(k1, k2) for the characteristic polynomial (s + p1)(s + p2); real poles p > 0 (1/s)."""
+    if not (p1 > 0 and p2 > 0):
+        raise ValueError(f"poles must be positive, got {p1}, {p2}")
+    return p1 * p2, p1 + p2
+
+
+def row_count(n_obstacle_rows: int, n_team_rows: int, dim: int) -> int:
+    """Rows per drone: obstacles + teammates + speed + 2·dim box rows."""
+    return n_obstacle_rows + n_team_rows + 1 + 2 * dim
+
+
+def _nearest(dist: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the k smallest entries of the last dim (all when k ≥ size)."""
+    return dist.topk(min(k, dist.shape[-1]), dim=-1, largest=False).indices
+
+
+def hocbf_rows(
+    position: torch.Tensor,
+    velocity: torch.Tensor,
+    obstacle_position: torch.Tensor,
+    obstacle_radius: torch.Tensor,
+    *,
+    drone_radius: float,
+    margin: float,
+    u_max: float,
+    v_max: float,
+    k1: float,
+    k2: float,
+    k_v: float = 1.0,
+    max_neighbours: Optional[int] = None,
+    max_obstacles: Optional[int] = None,
+    sensing_radius: Optional[float] = None,
+    team_mode: str = "reciprocal",
+    team_poles: Optional[Tuple[float, float]] = None,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Build (G, h) of every drone's safety QP.
+
+    Args:
+        position, velocity: [*B, N, d]; obstacle_position: [*B, M, d]; obstacle_radius: [*B, M].
+        drone_radius, margin: δ_t = 2·r_d + margin, δ_k = r_d + R_k + margin.
+        u_max, v_max: box bound per axis and speed limit.
+        k1, k2: HOCBF gains; k_v: gain of the speed row.
+        max_neighbours / max_obstacles: keep only the nearest ones (bounds the row count as
+            N and M grow); sensing_radius: neighbours and obstacles whose surface is farther
+            than this get inert rows.
+
+    Returns:
+        G [*B, N, m, d+1], h [*B, N, m] with m = :func:`row_count`; the last column is −1 on
+        barrier rows (the slack) and 0 elsewhere.
+    """
+    if team_mode not in ("reciprocal", "velocity"):
+        raise ValueError(f"team_mode must be 'reciprocal' or 'velocity', got {team_mode!r}")
+    if team_mode == "velocity":
+        if team_poles is None:
+            raise ValueError("team_mode='velocity' needs team_poles=(p_slow, p_fast)")
+        team_poles = (min(team_poles), max(team_poles))
+    *batch, n, d = position.shape
+    dtype, device = position.dtype, position.device
+    rows_G, rows_h = [], []
+
+    # obstacle rows
+    if obstacle_position.shape[-2] > 0:
+        r = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)  # [*B, N, M, d]
+        delta = drone_radius + obstacle_radius.unsqueeze(-2) + margin  # [*B, 1, M]
+        dist2 = r.square().sum(-1)
+        if max_obstacles is not None and max_obstacles < r.shape[-2]:
+            idx = _nearest(dist2, max_obstacles)
+            r = r.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
+            dist2 = dist2.gather(-1, idx)
+            delta = delta.expand(*batch, n, delta.shape[-1]).gather(-1, idx)
+        v = velocity.unsqueeze(-2)
+        bound = 2 * v.square().sum(-1) + 2 * k2 * (r * v).sum(-1) + k1 * (dist2 - delta.square())
+        G = torch.cat([-2 * r, -torch.ones_like(dist2).unsqueeze(-1)], dim=-1)
+        if sensing_radius is not None:
+            far = dist2.sqrt() - delta > sensing_radius
+            G, bound = _inert_where(far, G, bound)
+        rows_G.append(G)
+        rows_h.append(bound)
+
+    # teammate rows (reciprocal half)
+    if n > 1:
+        r = position.unsqueeze(-2) - position.unsqueeze(-3)  # [*B, N, N, d], r[i, j] = p_i − p_j
+        w = velocity.unsqueeze(-2) - velocity.unsqueeze(-3)
+        dist2 = r.square().sum(-1)
+        eye = torch.eye(n, dtype=torch.bool, device=device)
+        if max_neighbours is None or max_neighbours >= n - 1:
+            # every teammate, in index order
+            others = torch.arange(n, device=device).expand(n, n)[~eye].reshape(n, n - 1)
+            idx = others.expand(*batch, n, n - 1)
+        else:
+            # the nearest ones (self excluded by an infinite distance)
+            idx = _nearest(dist2.masked_fill(eye, float("inf")), max_neighbours)  # [*B, N, k]
+        r = r.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
+        w = w.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
+        dist2 = dist2.gather(-1, idx)
+        delta_t = 2 * drone_radius + margin
+        h_team = dist2 - delta_t**2
+        if team_mode == "reciprocal":
+            bound = 0.5 * (2 * w.square().sum(-1) + 2 * k2 * (r * w).sum(-1) + k1 * h_team)
+        else:  # "velocity": drone i keeps ψ = 2rᵀv_i + ½·p_slow·h ≥ 0 with a first-order row in u_i
+            p_slow, p_fast = team_poles
+            v_i = velocity.unsqueeze(-2)
+            psi = 2 * (r * v_i).sum(-1) + 0.5 * p_slow * h_team
+            bound = 2 * (w * v_i).sum(-1) + p_slow * (r * w).sum(-1) + p_fast * psi
+        G = torch.cat([-2 * r, -torch.ones_like(dist2).unsqueeze(-1)], dim=-1)
+        if sensing_radius is not None:
+            far = dist2.sqrt() - delta_t > sensing_radius
+            G, bound = _inert_where(far, G, bound)
+        rows_G.append(G)
+        rows_h.append(bound)
+
+    # speed row, no slack
+    zeros = position.new_zeros(*batch, n, 1)
+    rows_G.append(torch.cat([2 * velocity, zeros], dim=-1).unsqueeze(-2))
+    rows_h.append((k_v * (v_max**2 - velocity.square().sum(-1)).clamp_min(0)).unsqueeze(-1))
+
+    # box rows, no slack
+    eye_d = torch.eye(d, dtype=dtype, device=device)
+    box = torch.cat([torch.cat([eye_d, -eye_d]), torch.zeros(2 * d, 1, dtype=dtype, device=device)], dim=-1)
+    rows_G.append(box.expand(*batch, n, 2 * d, d + 1))
+    rows_h.append(position.new_full((*batch, n, 2 * d), u_max))
+
+    return torch.cat(rows_G, dim=-2), torch.cat(rows_h, dim=-1)
+
+
+def _inert_where(mask: torch.Tensor, G: torch.Tensor, h: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Replace rows where mask is True by the inert row 0·z ≤ 1."""
+    return G.masked_fill(mask.unsqueeze(-1), 0.0), h.masked_fill(mask, 1.0)

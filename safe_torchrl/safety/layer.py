@@ -1,0 +1,234 @@
+"""HOCBFSafetyLayer: the differentiable safety projection as a TensorDict module."""
+
+from __future__ import annotations
+
+import time
+from typing import Optional
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from safe_torchrl.safety.barriers import gains_from_poles, hocbf_rows
+from safe_torchrl.safety.qp import solve_qp_full
+
+__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT"]
+
+#: Real poles (1/s) of s² + k2 s + k1: 0.2/s ≈ 5 s, so the braking the barrier asks for near an
+#: obstacle (≈ pole × v_max = 0.02 km/s²) stays within the default |u| ≤ 0.02 km/s².
+DEFAULT_POLES = (0.2, 0.2)
+#: K_ε of the slack penalty ½K_ε ε² (used only where no safe action exists): large against the
+#: action scale (|u| ≤ 0.02), so the soft QP first minimises the violation, then the deviation.
+DEFAULT_SLACK_WEIGHT = 1e6
+
+
+class HOCBFSafetyLayer(TensorDictModuleBase):
+    """Projects a nominal action onto the HOCBF-safe set (paper eq. 32–35), differentiably.
+
+    For every drone it projects the nominal action onto the rows of
+    :func:`~safe_torchrl.safety.barriers.hocbf_rows` and writes the safe action and the
+    shield's diagnostics. ``slack_mode="exact"`` (default) first solves the hard QP
+    min ½‖u − u_nom‖² s.t. every row with ε = 0, and only where that is infeasible (no action in
+    the box meets every barrier) the paper's soft QP min ½‖u − u_nom‖² + ½K_ε ε². The soft QP
+    alone (``slack_mode="soft"``, the paper's eq. 32) uses a little slack ε = λ/K_ε whenever a
+    barrier row is active — the quadratic penalty has zero marginal cost at ε = 0 — so the
+    barrier condition would hold only approximately at every active step; the two-stage form
+    keeps ε = 0 exactly whenever a safe action exists, so ``slack > 0`` marks exactly the steps
+    where the HOCBF guarantee is given up. Gradients flow from the safe action to the nominal action (and to the
+    state) by implicit differentiation of the QP's KKT conditions, so a loss on the safe action
+    trains the actor that produced the nominal one (paper eq. 36–38). With
+    ``differentiable=False`` the safe action is returned without gradient (a plain filter).
+
+    Keys (all configurable):
+        in: ``action_key`` [*B, N, d], ``position_key``, ``velocity_key`` [*B, N, d],
+        ``obstacle_position_key`` [*B, M, d], ``obstacle_radius_key`` [*B, M].
+        out: ``out_action_key`` [*B, N, d] and, under ``diagnostics_key``, ``slack`` (ε),
+        ``intervention`` (‖u_safe − u_nom‖), ``active_rows`` (barrier rows with a positive
+        multiplier), all [*B, N, 1], and ``qp_ok`` (KKT certified) [*B, N, 1].
+
+    Args:
+        drone_radius, margin, u_max, v_max: the scene (see :class:`DroneScenario`).
+        poles: real poles (p1, p2) of the HOCBF; or give ``k1``/``k2`` directly.
+        k_v: gain of the speed row. slack_weight: K_ε.
+        max_neighbours, max_obstacles, sensing_radius: bound the rows per drone.
+        backend: "exact" (default) or "qpth". solver_dtype: dtype of the QP (float64 default).
+        slack_mode: "exact" (two-stage, default) or "soft" (the paper's single soft QP).
+        team_mode: how a teammate pair shares the work (see :mod:`safe_torchrl.safety.barriers`):
+            "velocity" (default; each drone bounds its own closing speed, first-order row in its own
+            action) or "reciprocal" (the paper's split of the second-order condition).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule, TensorDictSequential
+        >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+        >>> from safe_torchrl.safety import HOCBFSafetyLayer
+        >>> sc = DroneScenario()
+        >>> env = MultiDroneEnv(sc, num_envs=8, seed=0)
+        >>> actor = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 2), 0.02),
+        ...                          in_keys=[("agents", "observation")], out_keys=[("agents", "nominal_action")])
+        >>> policy = TensorDictSequential(actor, HOCBFSafetyLayer.from_scenario(sc))
+        >>> td = policy(env.reset())
+        >>> td["agents", "action"].shape, td["agents", "shield", "slack"].shape
+        (torch.Size([8, 3, 2]), torch.Size([8, 3, 1]))
+    """
+
+    def __init__(
+        self,
+        *,
+        drone_radius: float,
+        margin: float,
+        u_max: float,
+        v_max: float,
+        poles: tuple = DEFAULT_POLES,
+        k1: Optional[float] = None,
+        k2: Optional[float] = None,
+        k_v: float = 1.0,
+        slack_weight: float = DEFAULT_SLACK_WEIGHT,
+        max_neighbours: Optional[int] = None,
+        max_obstacles: Optional[int] = None,
+        sensing_radius: Optional[float] = None,
+        backend: str = "exact",
+        slack_mode: str = "exact",
+        team_mode: str = "velocity",
+        differentiable: bool = True,
+        solver_dtype: torch.dtype = torch.float64,
+        action_key: NestedKey = ("agents", "nominal_action"),
+        out_action_key: NestedKey = ("agents", "action"),
+        position_key: NestedKey = ("agents", "position"),
+        velocity_key: NestedKey = ("agents", "velocity"),
+        obstacle_position_key: NestedKey = ("obstacles", "position"),
+        obstacle_radius_key: NestedKey = ("obstacles", "radius"),
+        diagnostics_key: NestedKey = ("agents", "shield"),
+    ) -> None:
+        super().__init__()
+        if (k1 is None) != (k2 is None):
+            raise ValueError("give both k1 and k2, or neither (then poles are used)")
+        if k1 is None:
+            k1, k2 = gains_from_poles(*poles)
+        elif team_mode == "velocity":
+            raise ValueError("team_mode='velocity' is parameterised by poles, not k1/k2")
+        for name, value in dict(k1=k1, k2=k2, k_v=k_v, slack_weight=slack_weight, u_max=u_max, v_max=v_max).items():
+            if not (value > 0):
+                raise ValueError(f"{name} must be > 0, got {value}")
+        if margin < 0 or drone_radius < 0:
+            raise ValueError(f"margin and drone_radius must be >= 0, got {margin}, {drone_radius}")
+        if backend not in ("exact", "qpth"):
+            raise ValueError(f"backend must be 'exact' or 'qpth', got {backend!r}")
+        if slack_mode not in ("exact", "soft"):
+            raise ValueError(f"slack_mode must be 'exact' or 'soft', got {slack_mode!r}")
+        self.slack_mode = slack_mode
+        self.row_kwargs = dict(
+            drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
+            k1=float(k1), k2=float(k2), k_v=float(k_v), max_neighbours=max_neighbours,
+            max_obstacles=max_obstacles, sensing_radius=sensing_radius,
+            team_mode=team_mode, team_poles=tuple(poles) if team_mode == "velocity" else None,
+        )
+        self.slack_weight = float(slack_weight)
+        #: wall time spent in :meth:`project` so far (the recipe reports the shield's time share)
+        self.solve_seconds = 0.0
+        self.backend, self.differentiable, self.solver_dtype = backend, bool(differentiable), solver_dtype
+        self.action_key, self.out_action_key = action_key, out_action_key
+        self.state_keys = [position_key, velocity_key, obstacle_position_key, obstacle_radius_key]
+        self.diagnostics_key = (diagnostics_key,) if isinstance(diagnostics_key, str) else tuple(diagnostics_key)
+        self.in_keys = [action_key, *self.state_keys]
+        self.out_keys = [out_action_key] + [
+            (*self.diagnostics_key, name) for name in ("slack", "intervention", "active_rows", "qp_ok")
+        ]
+
+    @classmethod
+    def from_scenario(cls, scenario, **kwargs) -> "HOCBFSafetyLayer":
+        """A layer with the scene's radii, margin and bounds; any other argument by keyword."""
+        base = dict(
+            drone_radius=scenario.drone_radius, margin=scenario.barrier_margin,
+            u_max=scenario.u_max, v_max=scenario.v_max,
+        )
+        base.update(kwargs)
+        return cls(**base)
+
+    # ------------------------------------------------------------------ math
+    def project(
+        self,
+        nominal: torch.Tensor,
+        position: torch.Tensor,
+        velocity: torch.Tensor,
+        obstacle_position: torch.Tensor,
+        obstacle_radius: torch.Tensor,
+    ) -> dict:
+        """Safe action and diagnostics for plain tensors (shapes as the keys above)."""
+        start = time.perf_counter()
+        try:
+            return self._project(nominal, position, velocity, obstacle_position, obstacle_radius)
+        finally:
+            self.solve_seconds += time.perf_counter() - start
+
+    def _project(self, nominal, position, velocity, obstacle_position, obstacle_radius) -> dict:
+        _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius)
+        dtype = nominal.dtype
+        sd = self.solver_dtype
+        if not self.differentiable:
+            nominal, position, velocity = nominal.detach(), position.detach(), velocity.detach()
+        d = nominal.shape[-1]
+        G, h = hocbf_rows(
+            position.to(sd), velocity.to(sd), obstacle_position.to(sd), obstacle_radius.to(sd), **self.row_kwargs
+        )
+        u_nom = nominal.to(sd)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.differentiable):
+            # Stage 1, the hard HOCBF QP in u alone: min ½‖u − u_nom‖² s.t. every row with ε = 0.
+            eye = torch.eye(d, dtype=sd, device=nominal.device)
+            hard = solve_qp_full(eye, -u_nom, G[..., :d], h, backend=self.backend)
+            u = hard.z
+            slack = torch.zeros_like(u[..., :1])
+            active, ok = hard.active, hard.ok
+            infeasible = ~hard.ok
+            if self.slack_mode == "soft" or bool(infeasible.any()):
+                # Stage 2, the paper's soft QP in (u, ε) where no safe action exists (or everywhere in
+                # "soft" mode): min ½‖u − u_nom‖² + ½K_ε ε² s.t. G (u, ε) ≤ h.
+                where = torch.ones_like(infeasible) if self.slack_mode == "soft" else infeasible
+                idx = where.nonzero(as_tuple=True)
+                Q = torch.diag(torch.cat([torch.ones(d, dtype=sd, device=nominal.device),
+                                          torch.full((1,), self.slack_weight, dtype=sd, device=nominal.device)]))
+                q = torch.cat([-u_nom[idx], torch.zeros_like(u_nom[idx][..., :1])], dim=-1)
+                soft = solve_qp_full(Q, q, G[idx], h[idx], backend=self.backend)
+                u = u.index_put(idx, soft.z[..., :d])
+                slack = slack.index_put(idx, soft.z[..., d:].clamp_min(0))
+                active = active.index_put(idx, soft.active)
+                ok = ok.index_put(idx, soft.ok)
+        safe = u.to(dtype)
+        barrier = G[..., -1] != 0  # rows that carry the slack column
+        return {
+            "action": safe,
+            "slack": slack.detach().to(dtype),
+            "intervention": (safe - nominal).detach().norm(dim=-1, keepdim=True),
+            "active_rows": (active & barrier).sum(-1, keepdim=True),
+            "qp_ok": ok.unsqueeze(-1),
+        }
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"HOCBFSafetyLayer needs the keys {missing}, missing from the tensordict")
+        out = self.project(*(tensordict.get(k) for k in self.in_keys))
+        tensordict.set(self.out_action_key, out.pop("action"))
+        for name, value in out.items():
+            tensordict.set((*self.diagnostics_key, name), value)
+        return tensordict
+
+
+def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius) -> None:
+    if position.shape != nominal.shape or velocity.shape != nominal.shape:
+        raise ValueError(
+            f"nominal action, position and velocity must share the shape [*B, N, d]; got "
+            f"{tuple(nominal.shape)}, {tuple(position.shape)}, {tuple(velocity.shape)}"
+        )
+    batch, d = nominal.shape[:-2], nominal.shape[-1]
+    if obstacle_position.shape[:-2] != batch or obstacle_position.shape[-1] != d:
+        raise ValueError(f"obstacle positions must be [*B, M, {d}] with *B={tuple(batch)}, got {tuple(obstacle_position.shape)}")
+    if obstacle_radius.shape != obstacle_position.shape[:-1]:
+        raise ValueError(f"obstacle radii must be {tuple(obstacle_position.shape[:-1])}, got {tuple(obstacle_radius.shape)}")
+    if not bool(torch.isfinite(nominal).all()):
+        raise ValueError("the nominal action contains NaN or inf: the policy diverged (check its loss/learning rate)")
+    for name, x in (("position", position), ("velocity", velocity), ("obstacle position", obstacle_position), ("obstacle radius", obstacle_radius)):
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"the {name} given to the safety layer contains NaN or inf")

@@ -1,0 +1,134 @@
+"""HOCBFSafetyTransform: shield any policy's actions on their way into a TorchRL env."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from safe_torchrl.safety.layer import HOCBFSafetyLayer
+
+__all__ = ["HOCBFSafetyTransform"]
+
+_DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
+
+
+class HOCBFSafetyTransform(Transform):
+    """Replaces the policy's action by its HOCBF-safe projection before the env steps.
+
+    The policy's own action stays under ``action_key`` in the collected data (so on-policy
+    losses such as PPO's see the log-probability of what the policy actually sampled); the
+    executed action is written to ``("next", *safe_action_key)`` together with the shield's
+    diagnostics (``slack``, ``intervention``, ``active_rows``, ``qp_ok`` under
+    ``("next", *diagnostics_key)``), and declared in the observation spec. The safety math is a
+    :class:`HOCBFSafetyLayer`; every key is configurable, so any env that exposes positions,
+    velocities and obstacles (under whatever names) can be shielded.
+
+    Args:
+        layer: the projection (build one with :meth:`HOCBFSafetyLayer.from_scenario` or by hand);
+            its ``action_key`` is replaced by this transform's ``action_key``.
+        action_key: the action the policy writes and the env reads.
+        safe_action_key: where the executed (safe) action is reported.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+        >>> from safe_torchrl.safety import HOCBFSafetyTransform
+        >>> sc = DroneScenario()
+        >>> env = MultiDroneEnv(sc, num_envs=16, seed=0)
+        >>> env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc))
+        >>> rollout = env.rollout(50)  # random actions, shielded
+        >>> bool(rollout["next", "agents", "info", "collision_obstacle"].any())
+        False
+        >>> rollout["next", "agents", "shield", "slack"].shape
+        torch.Size([16, 50, 3, 1])
+    """
+
+    def __init__(
+        self,
+        layer: HOCBFSafetyLayer,
+        action_key: NestedKey = ("agents", "action"),
+        safe_action_key: NestedKey = ("agents", "safe_action"),
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key, *layer.state_keys], out_keys_inv=[action_key])
+        self.layer = layer
+        self.action_key = action_key
+        self.safe_action_key = safe_action_key
+        self.diagnostics_key = layer.diagnostics_key
+        self._diag_keys = [(*self.diagnostics_key, name) for name in _DIAGNOSTICS]
+
+    @classmethod
+    def from_scenario(cls, scenario, action_key: NestedKey = ("agents", "action"),
+                      safe_action_key: NestedKey = ("agents", "safe_action"), **layer_kwargs) -> "HOCBFSafetyTransform":
+        """Shield for a :class:`DroneScenario`; ``layer_kwargs`` go to :class:`HOCBFSafetyLayer`."""
+        layer_kwargs.setdefault("differentiable", False)  # in the env, nothing backpropagates
+        return cls(HOCBFSafetyLayer.from_scenario(scenario, action_key=action_key, **layer_kwargs),
+                   action_key=action_key, safe_action_key=safe_action_key)
+
+    # ------------------------------------------------------------------ data path
+    def _shield(self, tensordict: TensorDictBase) -> dict:
+        missing = [k for k in [self.action_key, *self.layer.state_keys] if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"HOCBFSafetyTransform needs the keys {missing}, missing from the tensordict")
+        return self.layer.project(tensordict.get(self.action_key), *(tensordict.get(k) for k in self.layer.state_keys))
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self._shield(tensordict)
+        safe = out.pop("action")
+        tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps its own action
+        tensordict.set(self.safe_action_key, safe)
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            tensordict.set(key, out[name])
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for key in (self.safe_action_key, *self._diag_keys):
+            next_tensordict.set(key, tensordict.get(key))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # Nothing was executed yet: report a zero action and a quiet shield.
+        position = tensordict_reset.get(self.layer.state_keys[0])
+        diag_shape = (*position.shape[:-1], 1)
+        tensordict_reset.set(self.safe_action_key, torch.zeros_like(position))
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            if name == "qp_ok":
+                value = torch.ones(diag_shape, dtype=torch.bool, device=position.device)
+            elif name == "active_rows":
+                value = torch.zeros(diag_shape, dtype=torch.long, device=position.device)
+            else:
+                value = torch.zeros(diag_shape, dtype=position.dtype, device=position.device)
+            tensordict_reset.set(key, value)
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Offline use (e.g. on replay data): write the safe action and diagnostics in place."""
+        out = self._shield(tensordict)
+        tensordict.set(self.safe_action_key, out.pop("action"))
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            tensordict.set(key, out[name])
+        return tensordict
+
+    # ------------------------------------------------------------------ specs
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        position = observation_spec[self.layer.state_keys[0]]
+        shape, device = position.shape, position.device
+        diag_shape = (*shape[:-1], 1)
+        observation_spec[self.safe_action_key] = Unbounded(shape, device=device, dtype=position.dtype)
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            if name == "qp_ok":
+                spec = Categorical(2, shape=diag_shape, dtype=torch.bool, device=device)
+            elif name == "active_rows":
+                spec = Unbounded(diag_shape, dtype=torch.long, device=device)
+            else:
+                spec = Unbounded(diag_shape, dtype=position.dtype, device=device)
+            observation_spec[key] = spec
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(action_key={self.action_key}, backend={self.layer.backend!r})"
