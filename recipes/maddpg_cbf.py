@@ -13,6 +13,7 @@ log and ``eval.json``.
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -164,8 +165,8 @@ def main(cfg: DictConfig) -> None:
             opt_actor.step()
             # soft-update the targets
             target_updater.step()
-            actor_losses.append(float(out["loss_actor"]))
-            critic_losses.append(float(out["loss_value"]))
+            actor_losses.append(float(out["loss_actor"].detach()))
+            critic_losses.append(float(out["loss_value"].detach()))
         collector.update_policy_weights_()
         noise.step()
 
@@ -208,6 +209,8 @@ def main(cfg: DictConfig) -> None:
         # checkpoint
         if state["iteration"] % cfg.checkpoint.interval == 0 or final or stop["signal"] is not None:
             save_checkpoint()
+            if cfg.checkpoint.keep:
+                shutil.copyfile(ckpt_path, ckpt_path.with_name(f"iter_{state['iteration']:05d}.pt"))
         if stop["signal"] is not None:
             print(f"\nstopped by signal {stop['signal']} after {state['frames']} frames; checkpoint at {ckpt_path}")
             break

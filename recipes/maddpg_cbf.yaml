@@ -69,6 +69,7 @@ logger:
 
 checkpoint:
   interval: 10           # iterations
+  keep: false            # also keep checkpoints/iter_XXXXX.pt at every checkpoint
 
 hydra:
   run:

@@ -15,8 +15,9 @@ bear  bearing to every target k, / π         N (2-D), 2N     eq. 22 (atan2; 3-D
 obs   ‖o_k − p_i‖ / D for every obstacle k   M               eq. 23
 ====  =====================================  ==============  =========================
 
-``extended=True`` appends what the paper's observation lacks for avoidance: obstacle offsets
-(o_k − p_i) / L (dM) and teammates' velocities v_j / v_max (d(N−1)).
+``extended=True`` appends what the paper's observation lacks: the Cartesian target offsets
+(t_k − p_i) / L (dN, same order; the polar form makes a precise final approach hard to learn),
+obstacle offsets (o_k − p_i) / L (dM) and teammates' velocities v_j / v_max (d(N−1)).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool =
     """Length of one drone's observation vector (see the module docstring for the layout)."""
     size = 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
     if extended:
-        size += dim * n_obstacles + dim * (n_drones - 1)
+        size += dim * n_drones + dim * n_obstacles + dim * (n_drones - 1)
     return size
 
 
@@ -76,6 +77,7 @@ def encode_observation(
         parts.append(torch.atan2(to_target[2], horizontal) / (math.pi / 2))
     parts.append(geo["obstacle_distance"] / diag)
     if extended:
+        parts.append(interleave(to_target / world_size))
         parts.append(interleave(geo["obstacle_offset"] / world_size))
         parts.append((rolled(velocity)[..., 1:, :] / v_max).reshape(*batch, n, d * (n - 1)))
     return torch.cat(parts, dim=-1)

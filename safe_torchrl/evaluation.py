@@ -1,0 +1,447 @@
+"""Deterministic evaluation of (shielded) policies on :class:`MultiDroneEnv`, with honest intervals.
+
+Three layers, each usable on its own:
+
+* :func:`wilson_interval`: the Wilson score interval of a success count (well behaved at 0/n and
+  n/n, where the normal approximation collapses to a zero-width interval);
+* :func:`episode_metrics`: pure accounting on a [E, T] rollout (one episode per env): success,
+  reached-at-end, reached-ever, collisions per drone, reward, and the safety shield's
+  diagnostics when the rollout carries them;
+* :func:`evaluate`: runs ``episodes`` deterministic episodes in one batched env and returns the
+  metrics (and, on request, the trajectories as numpy arrays for plots).
+
+Conventions (all counts are over the T *transitions* of an episode, i.e. the states reached
+after each action, ``("next", ...)`` in the rollout; the initial state, which the policy cannot
+influence, is not counted):
+
+* an episode is a **success** when every drone is within ζ (``scenario.target_tolerance``) of its
+  target at the last step *and* no drone touched a teammate or an obstacle at any step;
+* **reached-at-end** drops the collision condition; **reached-ever** asks that every drone was
+  within ζ at some step (not necessarily the same step, not necessarily the last);
+* a **contact-step** is one (drone, step) with a physical contact; ``collisions_team_per_drone``
+  is the number of team contact-steps summed over the episode, averaged over drones and
+  episodes (likewise for obstacles); ``collisions_per_drone`` is their sum, so a step touching
+  both a teammate and an obstacle counts twice;
+* **reward per drone**: the return of each drone (sum over steps), averaged over drones; mean
+  and population standard deviation (ddof = 0) over episodes;
+* shield diagnostics are read from ``("next", "agents", "shield")`` when an
+  :class:`~safe_torchrl.safety.HOCBFSafetyTransform` shields the env (there the root copy lags
+  one step behind), else from ``("agents", "shield")`` when the policy ends in a
+  :class:`~safe_torchrl.safety.HOCBFSafetyLayer`; without either they are reported as None.
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+from typing import Callable, Dict, Optional, Tuple
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
+from safe_torchrl.envs.scenario import DroneScenario
+
+__all__ = ["wilson_interval", "episode_metrics", "evaluate", "SHIELD_METRICS"]
+
+#: Keys of the shield metrics; they are None when the rollout carries no shield diagnostics.
+SHIELD_METRICS = (
+    "slack_share",
+    "slack_mean",
+    "slack_max",
+    "intervention_mean",
+    "intervention_share",
+    "active_rows_mean",
+    "qp_fail_share",
+)
+#: An intervention (‖u_safe − u_nom‖) above this counts as the shield changing the action.
+INTERVENTION_THRESHOLD = 1e-6
+
+_INFO = ("agents", "info")
+_SHIELD = ("agents", "shield")
+_DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
+
+
+# ---------------------------------------------------------------------------------------- Wilson
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> Tuple[float, float]:
+    """Wilson score interval for a binomial proportion ``successes / trials``.
+
+    With p̂ = k/n and z the two-sided normal quantile of ``confidence``:
+    centre = (p̂ + z²/2n) / (1 + z²/n), half-width = z/(1 + z²/n) · √(p̂(1 − p̂)/n + z²/4n²).
+    At k = 0 the lower end is exactly 0 and at k = n the upper end is exactly 1.
+
+    Args:
+        successes: number of successes k, 0 ≤ k ≤ trials.
+        trials: number of trials n ≥ 1.
+        confidence: coverage in (0, 1), default 0.95.
+
+    Returns:
+        (low, high) as python floats.
+
+    Raises:
+        ValueError: trials < 1, k outside [0, n], non-integer counts, or confidence outside (0, 1).
+
+    Examples:
+        >>> tuple(round(x, 4) for x in wilson_interval(0, 10))
+        (0.0, 0.2775)
+        >>> tuple(round(x, 4) for x in wilson_interval(50, 100))
+        (0.4038, 0.5962)
+        >>> wilson_interval(1, 0)
+        Traceback (most recent call last):
+        ...
+        ValueError: wilson_interval needs trials >= 1, got 0
+    """
+    for name, value in (("successes", successes), ("trials", trials)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ValueError(f"wilson_interval needs an integer {name}, got {value!r}")
+    successes, trials = int(successes), int(trials)
+    if trials < 1:
+        raise ValueError(f"wilson_interval needs trials >= 1, got {trials}")
+    if not 0 <= successes <= trials:
+        raise ValueError(f"wilson_interval needs 0 <= successes <= trials, got {successes} of {trials}")
+    if not (isinstance(confidence, (int, float)) and 0.0 < confidence < 1.0):
+        raise ValueError(f"wilson_interval needs 0 < confidence < 1, got {confidence!r}")
+    z = NormalDist().inv_cdf(0.5 + confidence / 2.0)
+    n, p = float(trials), successes / trials
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2.0 * n)) / denom
+    half = (z / denom) * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n))
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return float(low), float(high)
+
+
+def _rate(prefix: str, flags: torch.Tensor) -> Dict[str, float]:
+    k, n = int(flags.sum()), int(flags.numel())
+    low, high = wilson_interval(k, n)
+    return {f"{prefix}_rate": k / n, f"{prefix}_ci_low": low, f"{prefix}_ci_high": high}
+
+
+# ---------------------------------------------------------------------------------------- accounting
+def _get(td: TensorDictBase, key) -> Optional[torch.Tensor]:
+    return td.get(key, None)
+
+
+def _agent_flags(td: TensorDictBase, key, shape: torch.Size, what: str) -> torch.Tensor:
+    """A per-(episode, step, drone) tensor [E, T, N] from a [E, T, N] or [E, T, N, 1] entry."""
+    value = _get(td, key)
+    if value is None:
+        raise KeyError(f"episode_metrics needs the rollout key {key} ({what})")
+    if value.dim() == len(shape) + 1 and value.shape[-1] == 1:
+        value = value.squeeze(-1)
+    if value.shape != shape:
+        raise ValueError(f"rollout key {key} must have shape {tuple(shape)} (+ trailing 1), got {tuple(value.shape)}")
+    return value
+
+
+def _shield_source(rollout: TensorDictBase) -> Optional[TensorDictBase]:
+    """Where the shield's diagnostics of each step's executed action live (None when absent)."""
+    for prefix in (("next", *_SHIELD), _SHIELD):  # next first: the root copy of a transform lags a step
+        sub = _get(rollout, prefix)
+        if sub is not None and all(_get(sub, name) is not None for name in _DIAGNOSTICS):
+            return sub
+    return None
+
+
+def _check_rollout(rollout, scenario) -> Tuple[int, int, int]:
+    if not isinstance(rollout, TensorDictBase):
+        raise TypeError(f"rollout must be a TensorDict, got {type(rollout).__name__}")
+    if not isinstance(scenario, DroneScenario):
+        raise TypeError(f"scenario must be a DroneScenario, got {type(scenario).__name__}")
+    if rollout.batch_dims != 2:
+        raise ValueError(
+            f"rollout must have batch dims [episodes, steps] (one episode per env), got {tuple(rollout.batch_size)}"
+        )
+    e, t = rollout.batch_size
+    if e < 1 or t < 1:
+        raise ValueError(f"rollout must hold at least one episode and one step, got {tuple(rollout.batch_size)}")
+    done = _get(rollout, ("next", "done"))
+    if done is not None and t > 1 and bool(done.reshape(e, t, -1)[:, :-1].any()):
+        raise ValueError(
+            "the rollout has an episode ending before its last step: episode_metrics expects one episode "
+            "per env (roll out exactly scenario.max_steps steps with break_when_any_done=False)"
+        )
+    return e, t, scenario.n_drones
+
+
+def episode_metrics(rollout: TensorDictBase, scenario: DroneScenario) -> dict:
+    """Success, collision, reward and shield accounting on a [E, T] rollout of :class:`MultiDroneEnv`.
+
+    The rollout holds one episode per env (E episodes of T = ``scenario.max_steps`` steps, as
+    ``env.rollout(scenario.max_steps, policy, break_when_any_done=False)`` returns). It must carry
+    ``("next", "agents", "info", "reached"|"collision_team"|"collision_obstacle")`` and
+    ``("next", "agents", "reward")`` ([E, T, N, 1] or [E, T, N]); shield diagnostics are optional
+    (see the module docstring for where they are looked up and every definition).
+
+    Returns:
+        A flat JSON-serialisable dict (python ints/floats, None for absent shield metrics):
+        ``episodes``, ``steps``, ``n_drones``;
+        ``success_rate``, ``success_ci_low``, ``success_ci_high`` (Wilson 95 %), and the same three
+        for ``reached_end``, ``reached_ever`` and ``collision_free`` (no contact in the episode);
+        ``collisions_team_per_drone``, ``collisions_obstacle_per_drone``, ``collisions_per_drone``;
+        ``reward_per_drone_mean``, ``reward_per_drone_std``;
+        ``shield`` (bool: diagnostics found) and :data:`SHIELD_METRICS`: ``slack_share`` (agent-steps
+        with slack > 0), ``slack_mean``, ``slack_max``, ``intervention_mean``,
+        ``intervention_share`` (agent-steps with intervention > 1e-6), ``active_rows_mean``,
+        ``qp_fail_share`` (agent-steps with ``qp_ok`` False).
+        Plus one nested entry ``per_episode``: a dict of length-E lists (``success``,
+        ``reached_end``, ``reached_ever`` as 0/1 ints; ``collisions_team``,
+        ``collisions_obstacle`` (contact-steps per drone), ``reward_per_drone`` as floats). Pop it
+        (``metrics.pop("per_episode")``) before logging the scalars.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from safe_torchrl.envs import DroneScenario
+        >>> sc = DroneScenario(n_drones=2, n_obstacles=0, max_steps=4)
+        >>> flags = lambda: torch.zeros(3, 4, 2, 1, dtype=torch.bool)
+        >>> info = {"reached": flags(), "collision_team": flags(), "collision_obstacle": flags()}
+        >>> info["reached"][0, -1] = True              # episode 0: both drones home at the end
+        >>> info["reached"][1, -1] = True              # episode 1: too, but drone 0 collided once
+        >>> info["collision_team"][1, 2, 0] = True
+        >>> td = TensorDict({"next": {"agents": {"info": info, "reward": torch.zeros(3, 4, 2, 1)}}}, [3, 4])
+        >>> m = episode_metrics(td, sc)
+        >>> m["success_rate"], m["reached_end_rate"], m["collisions_team_per_drone"]
+        (0.3333333333333333, 0.6666666666666666, 0.16666666666666666)
+        >>> m["slack_share"] is None
+        True
+    """
+    e, t, n = _check_rollout(rollout, scenario)
+    shape = torch.Size([e, t, n])
+    reached = _agent_flags(rollout, ("next", *_INFO, "reached"), shape, "reached flags").bool()
+    team = _agent_flags(rollout, ("next", *_INFO, "collision_team"), shape, "team contact flags").bool()
+    obstacle = _agent_flags(rollout, ("next", *_INFO, "collision_obstacle"), shape, "obstacle contact flags").bool()
+    reward = _agent_flags(rollout, ("next", "agents", "reward"), shape, "per-drone reward").double()
+
+    reached_end = reached[:, -1].all(-1)  # [E]
+    reached_ever = reached.any(1).all(-1)
+    collided = (team | obstacle).any(-1).any(-1)
+    success = reached_end & ~collided
+    team_steps = team.sum(1).double().mean(-1)  # [E] contact-steps per drone
+    obstacle_steps = obstacle.sum(1).double().mean(-1)
+    episode_reward = reward.sum(1).mean(-1)  # [E] return per drone
+
+    out: dict = {"episodes": e, "steps": t, "n_drones": n}
+    out.update(_rate("success", success))
+    out.update(_rate("reached_end", reached_end))
+    out.update(_rate("reached_ever", reached_ever))
+    out.update(_rate("collision_free", ~collided))
+    out["collisions_team_per_drone"] = float(team_steps.mean())
+    out["collisions_obstacle_per_drone"] = float(obstacle_steps.mean())
+    out["collisions_per_drone"] = float((team_steps + obstacle_steps).mean())
+    out["reward_per_drone_mean"] = float(episode_reward.mean())
+    out["reward_per_drone_std"] = float(episode_reward.std(correction=0))
+    out.update(_shield_metrics(rollout, shape))
+    out["per_episode"] = {
+        "success": success.int().tolist(),
+        "reached_end": reached_end.int().tolist(),
+        "reached_ever": reached_ever.int().tolist(),
+        "collisions_team": team_steps.tolist(),
+        "collisions_obstacle": obstacle_steps.tolist(),
+        "reward_per_drone": episode_reward.tolist(),
+    }
+    return out
+
+
+def _shield_metrics(rollout: TensorDictBase, shape: torch.Size) -> dict:
+    source = _shield_source(rollout)
+    if source is None:
+        return {"shield": False, **{k: None for k in SHIELD_METRICS}}
+    slack, intervention, active, ok = (
+        _agent_flags(source, name, shape, f"shield {name}") for name in _DIAGNOSTICS
+    )
+    slack, intervention = slack.double(), intervention.double()
+    return {
+        "shield": True,
+        "slack_share": float((slack > 0).double().mean()),
+        "slack_mean": float(slack.mean()),
+        "slack_max": float(slack.max()),
+        "intervention_mean": float(intervention.mean()),
+        "intervention_share": float((intervention > INTERVENTION_THRESHOLD).double().mean()),
+        "active_rows_mean": float(active.double().mean()),
+        "qp_fail_share": float((~ok.bool()).double().mean()),
+    }
+
+
+# ---------------------------------------------------------------------------------------- trajectories
+def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: list) -> Dict[str, np.ndarray]:
+    """Numpy arrays for plots; see :func:`evaluate` for the list."""
+    e, t = rollout.batch_size
+    a = lambda x: x.detach().cpu().numpy()  # noqa: E731
+    first = rollout[:, 0]
+    position = torch.cat(
+        [first.get(("agents", "position")).unsqueeze(1), rollout.get(("next", "agents", "position"))], 1
+    )
+    target = first.get(("agents", "target"))  # static
+    obstacles = first.get(("obstacles", "position"))
+    radius = first.get(("obstacles", "radius"))
+    # Executed action: the transform's safe action when the env is shielded, else the policy's.
+    safe = _get(rollout, ("next", "agents", "safe_action"))
+    policy_action = rollout.get(("agents", "action"))
+    executed = (policy_action if safe is None else safe).clamp(-scenario.u_max, scenario.u_max)
+    nominal = _get(rollout, ("agents", "nominal_action"))
+    if nominal is None and safe is not None:
+        nominal = policy_action  # under a transform the policy's own action is the nominal one
+    # Barriers h = ‖Δp‖² − δ², δ_t = 2 r_d + margin and δ_k = r_d + R_k + margin (the safety layer's).
+    delta_t = scenario.team_safety_distance
+    diff = position.unsqueeze(-2) - position.unsqueeze(-3)  # [E, T+1, N, N, d]
+    h_team = diff.square().sum(-1) - delta_t**2
+    eye = torch.eye(scenario.n_drones, dtype=torch.bool, device=h_team.device)
+    h_team = h_team.masked_fill(eye, float("inf"))
+    delta_o = scenario.drone_radius + radius + scenario.barrier_margin  # [E, M]
+    offset = position.unsqueeze(-2) - obstacles.unsqueeze(1).unsqueeze(1)  # [E, T+1, N, M, d]
+    h_obstacle = offset.square().sum(-1) - delta_o[:, None, None, :].square()
+    flag = lambda name: a(rollout.get(("next", *_INFO, name)).squeeze(-1).bool())  # noqa: E731
+    out = {
+        "positions": a(position),
+        "velocities": a(torch.cat([first.get(("agents", "velocity")).unsqueeze(1),
+                                   rollout.get(("next", "agents", "velocity"))], 1)),
+        "targets": a(target),
+        "obstacles": a(obstacles),
+        "radii": a(radius),
+        "actions": a(executed),
+        "h_team": a(h_team),
+        "h_obstacle": a(h_obstacle),
+        "h_team_min": a(h_team.amin(-1) if scenario.n_drones > 1
+                        else h_team.new_full(h_team.shape[:-1], float("inf"))),
+        "h_obstacle_min": a(h_obstacle.amin(-1) if scenario.n_obstacles > 0
+                            else h_obstacle.new_full(h_obstacle.shape[:-1], float("inf"))),
+        "target_distance": a((target.unsqueeze(1) - position).norm(dim=-1)),
+        "reached": flag("reached"),
+        "collision_team": flag("collision_team"),
+        "collision_obstacle": flag("collision_obstacle"),
+        "success": np.asarray(success, dtype=bool),
+    }
+    if nominal is not None:
+        out["nominal_actions"] = a(nominal)
+    source = _shield_source(rollout)
+    if source is not None:
+        out["slack"] = a(source.get("slack").squeeze(-1))
+        out["intervention"] = a(source.get("intervention").squeeze(-1))
+    return out
+
+
+# ---------------------------------------------------------------------------------------- evaluate
+def _base_scenario(env: EnvBase) -> Optional[DroneScenario]:
+    base = getattr(env, "base_env", env)
+    return getattr(base, "scenario", None)
+
+
+def evaluate(
+    policy: Callable,
+    scenario: DroneScenario,
+    episodes: int = 100,
+    seed: Optional[int] = 0,
+    device: torch.device | str = "cpu",
+    record: bool = False,
+    env: Optional[EnvBase] = None,
+    env_transform: Optional[Callable[[EnvBase], EnvBase]] = None,
+) -> dict:
+    """Run ``episodes`` deterministic episodes in one batched env and return :func:`episode_metrics`.
+
+    The episodes run at once in ``MultiDroneEnv(scenario, num_envs=episodes, seed=seed)`` for
+    exactly ``scenario.max_steps`` steps, under ``torch.no_grad()``, with TorchRL's exploration
+    type set to ``DETERMINISTIC`` and any ``nn.Module`` policy temporarily in ``eval()`` mode
+    (its train/eval flags are restored afterwards). The same seed gives the same scenes, so two
+    calls with the same deterministic policy and seed return identical metrics. No progress bar
+    is printed (this runs inside training loops that have their own).
+
+    Args:
+        policy: a callable that reads the rollout's tensordict and writes ``("agents", "action")``
+            (a TensorDictModule, a TensorDictSequential ending in an HOCBFSafetyLayer, ...).
+        scenario: the scene.
+        episodes: number of episodes E ≥ 1 (= the env's batch size).
+        seed: scene seed; with a caller-supplied ``env`` the env is re-seeded with it, unless None.
+        device: device of the default env.
+        record: also return ``"trajectories"`` (numpy arrays, not JSON-serialisable; pop them).
+        env: an env to use instead of the default one, e.g. a ``MultiDroneEnv`` with an
+            ``HOCBFSafetyTransform`` appended; its batch size must be ``[episodes]``.
+        env_transform: a callable applied to the default env (``lambda env:
+            env.append_transform(HOCBFSafetyTransform.from_scenario(sc))``); not with ``env``.
+
+    Returns:
+        The dict of :func:`episode_metrics`, plus with ``record=True`` ``"trajectories"``, a dict of
+        numpy arrays (E episodes, T steps, N drones, M obstacles, d dims):
+        ``positions``, ``velocities`` [E, T+1, N, d] (index 0 is the initial state); ``targets``
+        [E, N, d]; ``obstacles`` [E, M, d]; ``radii`` [E, M]; ``actions`` [E, T, N, d] (executed:
+        the transform's safe action if present, else the policy's, saturated at ±u_max as the env
+        does); ``nominal_actions`` [E, T, N, d] (only when the policy writes
+        ``("agents", "nominal_action")``, or the policy's raw action under a transform);
+        ``h_team`` [E, T+1, N, N] (h = ‖p_i − p_j‖² − δ_t², +inf on the diagonal);
+        ``h_obstacle`` [E, T+1, N, M] (h = ‖p_i − o_k‖² − δ_k², δ_k = r_d + R_k + margin, i.e.
+        ``scenario.obstacle_safety_distance`` for the scenario's obstacles); ``h_team_min``,
+        ``h_obstacle_min`` [E, T+1, N] (+inf without teammates/obstacles); ``target_distance``
+        [E, T+1, N]; ``reached``, ``collision_team``, ``collision_obstacle`` [E, T, N] (bool);
+        ``success`` [E] (bool); and, with shield diagnostics, ``slack``, ``intervention`` [E, T, N].
+
+    Raises:
+        TypeError: policy not callable, scenario not a DroneScenario, env not an EnvBase.
+        ValueError: episodes < 1, env of the wrong batch size or scenario, env and env_transform both given.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from safe_torchrl.envs import DroneScenario
+        >>> sc = DroneScenario(max_steps=20)
+        >>> still = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 2),
+        ...                          in_keys=[("agents", "observation")], out_keys=[("agents", "action")])
+        >>> metrics = evaluate(still, sc, episodes=8, seed=0, record=True)
+        >>> traj = metrics.pop("trajectories"); per_episode = metrics.pop("per_episode")
+        >>> metrics["success_rate"], metrics["episodes"], metrics["slack_share"] is None
+        (0.0, 8, True)
+        >>> traj["positions"].shape, traj["actions"].shape, traj["h_obstacle"].shape
+        ((8, 21, 3, 2), (8, 20, 3, 2), (8, 21, 3, 2))
+    """
+    if not callable(policy):
+        raise TypeError(f"policy must be callable (a TensorDictModule or similar), got {type(policy).__name__}")
+    if not isinstance(scenario, DroneScenario):
+        raise TypeError(f"scenario must be a DroneScenario, got {type(scenario).__name__}")
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    episodes = int(episodes)
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+        raise ValueError(f"seed must be an int or None, got {seed!r}")
+    if env is not None and env_transform is not None:
+        raise ValueError("give either env or env_transform, not both")
+    if env_transform is not None and not callable(env_transform):
+        raise TypeError(f"env_transform must be callable, got {type(env_transform).__name__}")
+
+    if env is None:
+        env = MultiDroneEnv(scenario, num_envs=episodes, seed=seed, device=device)
+        if env_transform is not None:
+            env = env_transform(env)
+            if not isinstance(env, EnvBase):
+                raise TypeError(f"env_transform must return a TorchRL env, got {type(env).__name__}")
+    else:
+        if not isinstance(env, EnvBase):
+            raise TypeError(f"env must be a TorchRL EnvBase, got {type(env).__name__}")
+        if seed is not None:
+            env.set_seed(int(seed))
+    if tuple(env.batch_size) != (episodes,):
+        raise ValueError(f"the env's batch size must be [episodes] = [{episodes}], got {list(env.batch_size)}")
+    env_scenario = _base_scenario(env)
+    if env_scenario is not None and env_scenario != scenario:
+        raise ValueError("the env was built for a different scenario than the one passed to evaluate")
+
+    modules = list(policy.modules()) if isinstance(policy, torch.nn.Module) else []
+    modes = [m.training for m in modules]
+    try:
+        for m in modules:
+            m.train(False)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(scenario.max_steps, policy, break_when_any_done=False)
+    finally:
+        for m, mode in zip(modules, modes):
+            m.training = mode
+    if tuple(rollout.batch_size) != (episodes, scenario.max_steps):
+        raise RuntimeError(
+            f"the rollout has batch size {list(rollout.batch_size)}, expected [{episodes}, {scenario.max_steps}]"
+        )
+    metrics = episode_metrics(rollout, scenario)
+    if record:
+        metrics["trajectories"] = _trajectories(rollout, scenario, metrics["per_episode"]["success"])
+    return metrics

@@ -1,0 +1,98 @@
+"""recipes/maddpg_cbf.py end to end: artifacts, variants, exact resume, signals, bad config."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "maddpg_cbf.py"
+TINY = [
+    "env.num_envs=4", "env.max_steps=20", "collector.frames_per_batch=80", "collector.total_frames=160",
+    "buffer.batch_size=32", "buffer.size=1000", "optim.updates_per_batch=2", "eval.episodes=4",
+    "eval.interval=1", "model.hidden=[16,16]", "threads=1", "logger.backend=csv",
+]
+
+
+def run(run_dir: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "HYDRA_FULL_ERROR": "1"}
+    proc = subprocess.run([sys.executable, str(RECIPE), *TINY, f"hydra.run.dir={run_dir}", *overrides],
+                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.mark.parametrize("algorithm", ["maddpg", "iddpg"])
+@pytest.mark.parametrize("safety", ["hocbf", "filter", "none"])
+def test_every_variant_writes_all_artifacts(tmp_path, algorithm, safety):
+    run(tmp_path, f"algorithm={algorithm}", f"safety={safety}")
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    for key in ("success_rate", "success_ci_low", "success_ci_high", "frames", "train_collisions_per_drone",
+                "test_collisions_per_drone", "reward_per_drone_mean", "slack_share", "wall_time_s"):
+        assert key in summary, key
+    assert summary["frames"] == 160 and summary["completed"]
+    assert 0 <= summary["success_ci_low"] <= summary["success_rate"] <= summary["success_ci_high"] <= 1
+    assert (tmp_path / "checkpoints" / "last.pt").is_file()
+    assert any((tmp_path / "csv" / "scalars").glob("*.csv"))
+    if safety != "none":  # the shield's accounting is reported, not hidden
+        assert summary["slack_share"] is not None
+        assert summary["train_collisions_per_drone"] == 0.0
+
+
+def test_wandb_offline_run_is_written(tmp_path):
+    run(tmp_path, "logger.backend=wandb")
+    assert list((tmp_path / "wandb").glob("offline-run-*"))
+
+
+def test_resume_continues_exactly(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    common = ["collector.total_frames=240", "checkpoint.interval=1", "checkpoint.keep=true"]
+    run(a, *common)
+    (b / "checkpoints").mkdir(parents=True)
+    shutil.copyfile(a / "checkpoints" / "iter_00002.pt", b / "checkpoints" / "last.pt")
+    run(b, *common, "resume=true")
+    final_a = torch.load(a / "checkpoints" / "iter_00003.pt", weights_only=False)
+    final_b = torch.load(b / "checkpoints" / "last.pt", weights_only=False)
+    assert final_b["state"]["frames"] == final_a["state"]["frames"] == 240
+    for key, value in final_a["loss"].items():
+        assert torch.equal(value, final_b["loss"][key]), key  # networks and targets, bit for bit
+    assert final_a["state"]["collisions_team"] == final_b["state"]["collisions_team"]
+
+
+def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    overrides = [o for o in TINY if not o.startswith("collector.total_frames")] + ["collector.total_frames=800000"]
+    proc = subprocess.Popen([sys.executable, str(RECIPE), *overrides, f"hydra.run.dir={tmp_path}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+    csv_dir = tmp_path / "csv" / "scalars"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (csv_dir.exists() and any(csv_dir.glob("*.csv"))):
+        time.sleep(0.5)  # training has started once the first scalars are logged
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out[-2000:]
+    ckpt = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    assert 0 < ckpt["state"]["frames"] < 800000
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["completed"] is False and summary["frames"] == ckpt["state"]["frames"]
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [("algorithm=ppo", "algorithm"), ("safety=cbf", "safety"), ("env.n_drones=0", "n_drones"),
+     ("collector.frames_per_batch=81", "multiple of env.num_envs"), ("optim.gamma=1.5", "optim.gamma"),
+     ("env.flying=true", "unknown env")],
+)
+def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, message):
+    proc = run(tmp_path, override, check=False)
+    assert proc.returncode != 0
+    assert message in proc.stderr + proc.stdout
+    assert not (tmp_path / "checkpoints").exists()
