@@ -105,6 +105,22 @@ def test_nearest_neighbours_and_sensing_radius():
     assert (G[0, 0] != 0).any()
 
 
+def test_padding_with_inert_rows_keeps_the_projection():
+    from safe_torchrl.safety import solve_qp
+
+    g = torch.Generator().manual_seed(1)
+    p, v = torch.rand(5, 3, 2, generator=g) * 2, (torch.rand(5, 3, 2, generator=g) - 0.5) * 0.1
+    o, R = torch.rand(5, 2, 2, generator=g) * 2, torch.full((5, 2), 0.2)
+    G, h = hocbf_rows(p, v, o, R, **KW)
+    Gp, hp = hocbf_rows(p, v, o, R, n_rows=G.shape[-2] + 4, **KW)
+    assert (Gp[..., -4:, :] == 0).all() and (hp[..., -4:] == 1).all()
+    Q = torch.diag(torch.tensor([1.0, 1.0, 1e6]))
+    q = torch.cat([-(torch.rand(5, 3, 2, generator=g) - 0.5) * 0.1, torch.zeros(5, 3, 1)], -1)
+    torch.testing.assert_close(solve_qp(Q, q, Gp, hp), solve_qp(Q, q, G, h))
+    with pytest.raises(ValueError, match="n_rows"):
+        hocbf_rows(p, v, o, R, n_rows=3, **KW)
+
+
 def test_gains_from_poles():
     assert gains_from_poles(0.2, 0.5) == pytest.approx((0.1, 0.7))
     with pytest.raises(ValueError, match="positive"):

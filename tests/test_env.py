@@ -260,3 +260,21 @@ def test_bad_constructor_arguments():
         MultiDroneEnv(num_envs=0)
     with pytest.raises(TypeError, match="DroneScenario"):
         MultiDroneEnv(scenario={"n_drones": 3})
+
+
+def test_extended_observation_appends_offsets_fine_target_and_velocities():
+    sc = DroneScenario(n_drones=2, n_obstacles=1, observation="extended")
+    p = torch.tensor([[0.5, 0.5], [1.5, 1.0]])
+    v = torch.tensor([[0.01, 0.0], [0.0, -0.05]])
+    t = torch.tensor([[0.53, 0.49], [0.2, 1.9]])
+    o = torch.tensor([[1.0, 1.2]])
+    paper = encode_observation(p, v, t, o, sc.world_size, sc.v_max)
+    ext = encode_observation(p, v, t, o, sc.world_size, sc.v_max, extended=True, target_tolerance=sc.target_tolerance)
+    assert ext.shape[-1] == sc.observation_size == paper.shape[-1] + 2 * 2 + 2 + 2 * 1 + 2 * 1
+    torch.testing.assert_close(ext[:, : paper.shape[-1]], paper)
+    extra = ext[0, paper.shape[-1]:]
+    L = sc.world_size
+    expected = torch.cat([(t[0] - p[0]) / L, (t[1] - p[0]) / L,                 # targets, own first
+                          ((t[0] - p[0]) / (10 * sc.target_tolerance)).clamp(-1, 1),  # fine own offset
+                          (o[0] - p[0]) / L, v[1] / sc.v_max])
+    torch.testing.assert_close(extra, expected)

@@ -41,7 +41,7 @@ def test_every_variant_writes_all_artifacts(tmp_path, algorithm, safety):
     assert summary["frames"] == 160 and summary["completed"]
     assert 0 <= summary["success_ci_low"] <= summary["success_rate"] <= summary["success_ci_high"] <= 1
     assert (tmp_path / "checkpoints" / "last.pt").is_file()
-    assert any((tmp_path / "csv" / "scalars").glob("*.csv"))
+    assert any((tmp_path / "csv" / "scalars").rglob("*.csv"))
     if safety != "none":  # the shield's accounting is reported, not hidden
         assert summary["slack_share"] is not None
         assert summary["train_collisions_per_drone"] == 0.0
@@ -74,7 +74,7 @@ def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
     csv_dir = tmp_path / "csv" / "scalars"
     deadline = time.time() + 120
-    while time.time() < deadline and not (csv_dir.exists() and any(csv_dir.glob("*.csv"))):
+    while time.time() < deadline and not (csv_dir.exists() and any(csv_dir.rglob("*.csv"))):
         time.sleep(0.5)  # training has started once the first scalars are logged
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
@@ -96,3 +96,20 @@ def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, mess
     assert proc.returncode != 0
     assert message in proc.stderr + proc.stdout
     assert not (tmp_path / "checkpoints").exists()
+
+
+def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path):
+    train = tmp_path / "train"
+    run(train)
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    out = tmp_path / "eval"
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "evaluate.py"),
+                           f"checkpoint={train / 'checkpoints' / 'last.pt'}", "episodes=4", "seed=1000",
+                           f"hydra.run.dir={out}", "record=true"],
+                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    a = json.loads((train / "eval.json").read_text())
+    b = json.loads((out / "eval.json").read_text())
+    for key in ("success_rate", "reward_per_drone_mean", "collisions_per_drone", "slack_share"):
+        assert a[key] == b[key], key  # same seed and policy: same episodes
+    assert (out / "trajectories.npz").is_file()

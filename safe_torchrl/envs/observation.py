@@ -17,7 +17,9 @@ obs   ‖o_k − p_i‖ / D for every obstacle k   M               eq. 23
 
 ``extended=True`` appends what the paper's observation lacks: the Cartesian target offsets
 (t_k − p_i) / L (dN, same order; the polar form makes a precise final approach hard to learn),
-obstacle offsets (o_k − p_i) / L (dM) and teammates' velocities v_j / v_max (d(N−1)).
+the own target offset at fine resolution, clamp((t_i − p_i) / (10ζ), −1, 1) (d; 0.1 km is
+1.0, so the last 10 m are not lost in a 2 km normalisation), obstacle offsets (o_k − p_i) / L
+(dM) and teammates' velocities v_j / v_max (d(N−1)).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool =
     """Length of one drone's observation vector (see the module docstring for the layout)."""
     size = 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
     if extended:
-        size += dim * n_drones + dim * n_obstacles + dim * (n_drones - 1)
+        size += dim * n_drones + dim + dim * n_obstacles + dim * (n_drones - 1)
     return size
 
 
@@ -52,6 +54,7 @@ def encode_observation(
     v_max: float,
     extended: bool = False,
     geo: Optional[Dict[str, torch.Tensor]] = None,
+    target_tolerance: float = 0.01,
 ) -> torch.Tensor:
     """Observation of every drone: [..., N, observation_size]. Inputs as in DESIGN.md §6.
 
@@ -78,6 +81,7 @@ def encode_observation(
     parts.append(geo["obstacle_distance"] / diag)
     if extended:
         parts.append(interleave(to_target / world_size))
+        parts.append((to_target[..., 0].movedim(0, -1) / (10 * target_tolerance)).clamp(-1, 1))
         parts.append(interleave(geo["obstacle_offset"] / world_size))
         parts.append((rolled(velocity)[..., 1:, :] / v_max).reshape(*batch, n, d * (n - 1)))
     return torch.cat(parts, dim=-1)
@@ -91,7 +95,8 @@ class DroneObservationEncoder(TensorDictModuleBase):
 
     Args:
         world_size, v_max: normalisation constants (see :class:`DroneScenario`).
-        extended: append obstacle offsets and teammate velocities.
+        extended: append target and obstacle offsets and teammate velocities.
+        target_tolerance: ζ, sets the fine-resolution scale of the extended own-target offset.
         in_keys: position, velocity, target, obstacle position keys.
         out_key: where the observation goes.
 
@@ -114,6 +119,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         world_size: float,
         v_max: float,
         extended: bool = False,
+        target_tolerance: float = 0.01,
         in_keys: Sequence[NestedKey] = (
             ("agents", "position"),
             ("agents", "velocity"),
@@ -124,14 +130,18 @@ class DroneObservationEncoder(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.world_size, self.v_max, self.extended = float(world_size), float(v_max), bool(extended)
+        self.target_tolerance = float(target_tolerance)
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "DroneObservationEncoder":
-        return cls(scenario.world_size, scenario.v_max, scenario.observation == "extended", **kwargs)
+        return cls(scenario.world_size, scenario.v_max, scenario.observation == "extended",
+                   scenario.target_tolerance, **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         p, v, t, o = (tensordict.get(k) for k in self.in_keys)
-        tensordict.set(self.out_keys[0], encode_observation(p, v, t, o, self.world_size, self.v_max, self.extended))
+        obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.extended,
+                                 target_tolerance=self.target_tolerance)
+        tensordict.set(self.out_keys[0], obs)
         return tensordict

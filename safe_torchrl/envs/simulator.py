@@ -109,7 +109,7 @@ class DroneSimulator:
         reward, at_target = dynamics.reward(sc, geo["target_distance"][..., 0], team, obstacle)
         observation = encode_observation(
             self.position, self.velocity, self.target, self.obstacle_position,
-            sc.world_size, sc.v_max, sc.observation == "extended", geo=geo,
+            sc.world_size, sc.v_max, sc.observation == "extended", geo=geo, target_tolerance=sc.target_tolerance,
         )
         return {
             "reward": reward,

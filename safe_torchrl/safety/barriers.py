@@ -74,6 +74,7 @@ def hocbf_rows(
     sensing_radius: Optional[float] = None,
     team_mode: str = "reciprocal",
     team_poles: Optional[Tuple[float, float]] = None,
+    n_rows: Optional[int] = None,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Build (G, h) of every drone's safety QP.
 
@@ -85,6 +86,9 @@ def hocbf_rows(
         max_neighbours / max_obstacles: keep only the nearest ones (bounds the row count as
             N and M grow); sensing_radius: neighbours and obstacles whose surface is farther
             than this get inert rows.
+        team_mode, team_poles: how teammates share a pair's condition (see the module docstring).
+        n_rows: pad with inert rows (0·z ≤ 1) to this many rows, e.g. to batch scenes of
+            different sizes into one QP call.
 
     Returns:
         G [*B, N, m, d+1], h [*B, N, m] with m = :func:`row_count`; the last column is −1 on
@@ -162,7 +166,14 @@ def hocbf_rows(
     rows_G.append(box.expand(*batch, n, 2 * d, d + 1))
     rows_h.append(position.new_full((*batch, n, 2 * d), u_max))
 
-    return torch.cat(rows_G, dim=-2), torch.cat(rows_h, dim=-1)
+    G, h = torch.cat(rows_G, dim=-2), torch.cat(rows_h, dim=-1)
+    if n_rows is not None:
+        pad = n_rows - G.shape[-2]
+        if pad < 0:
+            raise ValueError(f"n_rows={n_rows} is fewer than the {G.shape[-2]} rows this scene needs")
+        G = torch.cat([G, G.new_zeros(*G.shape[:-2], pad, d + 1)], dim=-2)
+        h = torch.cat([h, h.new_ones(*h.shape[:-1], pad)], dim=-1)
+    return G, h
 
 
 def _inert_where(mask: torch.Tensor, G: torch.Tensor, h: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,106 @@
+"""Training throughput for safety=none|filter|hocbf, side by side in one run.
+
+    python benchmarks/bench_train.py              # writes benchmarks/results/bench_train.json
+    python benchmarks/bench_train.py --quick
+
+Each variant runs the recipe's own components (MultiDroneEnv, the actor/critic builders,
+DDPGLoss, SoftUpdate, TensorDictReplayBuffer, Collector) for a few iterations with the
+default config's shapes: 32 envs, 3200 frames and 48 updates of batch 1024 per iteration.
+Reports frames/s and updates/s (medians over iterations after a warm-up) and the ratio of
+each variant's wall time to ``none``'s for the same frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
+from safe_torchrl.safety import HOCBFSafetyTransform
+
+
+def run_variant(safety: str, iterations: int, updates: int, num_envs: int, batch: int) -> dict:
+    torch.manual_seed(0)
+    sc = DroneScenario(observation="extended")
+    env = MultiDroneEnv(sc, num_envs=num_envs, seed=0)
+    if safety == "filter":
+        env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc))
+    actor, _ = make_actor(sc, safety)
+    policy, noise = make_exploration_policy(actor, sc)
+    loss = DDPGLoss(actor, make_critic(sc), delay_actor=True, delay_value=True)
+    loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"), done=("agents", "done"),
+                  terminated=("agents", "terminated"))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
+    updater = SoftUpdate(loss, tau=0.01)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(200_000), batch_size=batch)
+    frames_per_batch = num_envs * sc.max_steps
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames_per_batch * (iterations + 1),
+                          reset_at_each_iter=True, auto_register_policy_transforms=False)
+    collect_t, update_t = [], []
+    t0 = time.perf_counter()
+    for data in collector:
+        t1 = time.perf_counter()
+        buffer.extend(data.reshape(-1))
+        for _ in range(updates):
+            out = loss(buffer.sample())
+            opt.zero_grad()
+            (out["loss_actor"] + out["loss_value"]).backward()
+            opt.step()
+            updater.step()
+        noise.step()
+        t2 = time.perf_counter()
+        collect_t.append(t1 - t0)
+        update_t.append(t2 - t1)
+        t0 = time.perf_counter()
+    collector.shutdown()
+    collect_t, update_t = collect_t[1:], update_t[1:]  # drop the warm-up iteration
+    it = statistics.median([c + u for c, u in zip(collect_t, update_t)])
+    return {
+        "safety": safety,
+        "iteration_s": it,
+        "collect_s": statistics.median(collect_t),
+        "update_s": statistics.median(update_t),
+        "frames_per_s": frames_per_batch / it,
+        "collect_frames_per_s": frames_per_batch / statistics.median(collect_t),
+        "updates_per_s": updates / statistics.median(update_t),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default="benchmarks/results/bench_train.json")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore")
+    iterations, updates = (2, 8) if args.quick else (5, 48)
+    rows = [run_variant(s, iterations, updates, 32, 1024) for s in ("none", "filter", "hocbf")]
+    base = rows[0]["iteration_s"]
+    print("| safety | frames/s | collect frames/s | updates/s | wall time vs none |\n|---|---:|---:|---:|---:|")
+    for r in rows:
+        r["wall_vs_none"] = r["iteration_s"] / base
+        print(f"| {r['safety']} | {r['frames_per_s']:,.0f} | {r['collect_frames_per_s']:,.0f} | "
+              f"{r['updates_per_s']:.1f} | {r['wall_vs_none']:.2f}× |")
+    result = {"benchmark": "bench_train", "torch": torch.__version__, "threads": args.threads,
+              "cpu": platform.processor() or platform.machine(), "iterations": iterations,
+              "updates_per_iteration": updates, "quick": args.quick, "rows": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

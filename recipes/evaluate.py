@@ -1,0 +1,61 @@
+"""Evaluate a trained policy, deterministically and shielded as it was trained.
+
+    python recipes/evaluate.py checkpoint=results/checkpoints/maddpg_cbf_safe_seed0.pt episodes=100 seed=0
+
+Writes ``eval.json`` (the same keys as the training run's) to the hydra run directory.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from safe_torchrl.checkpoint import load
+from safe_torchrl.evaluation import evaluate
+from safe_torchrl.models import make_actor
+
+from common import make_scenario
+from maddpg_cbf import make_env, shield_kwargs
+
+
+@hydra.main(config_path=".", config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
+        raise ValueError(f"config episodes={cfg.episodes!r} is invalid: must be a positive int")
+    run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    ckpt = load(cfg.checkpoint)
+    train_cfg = OmegaConf.create(ckpt["config"])
+    train_cfg.device = cfg.device
+    scenario = make_scenario(train_cfg)
+    actor, _ = make_actor(scenario, train_cfg.safety, train_cfg.model.hidden, train_cfg.model.share_params,
+                          cfg.device, layer_kwargs=shield_kwargs(train_cfg))
+    actor.load_state_dict(ckpt["actor"])
+    env = make_env(train_cfg, scenario, cfg.episodes, cfg.seed)
+    metrics = evaluate(actor, scenario, episodes=cfg.episodes, seed=cfg.seed, env=env, record=cfg.record)
+    trajectories = metrics.pop("trajectories", None)
+    state = ckpt["state"]
+    summary = {
+        **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str)) or v is None},
+        "frames": state["frames"],
+        "train_collisions_per_drone": state["collisions_team"] + state["collisions_obstacle"],
+        "test_collisions_per_drone": metrics["collisions_per_drone"],
+        "algorithm": train_cfg.algorithm, "safety": train_cfg.safety, "init": train_cfg.env.init,
+        "train_seed": train_cfg.seed, "eval_seed": cfg.seed, "checkpoint": str(cfg.checkpoint),
+    }
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "eval.json").write_text(json.dumps(summary, indent=2))
+    if trajectories is not None:
+        np.savez_compressed(run_dir / "trajectories.npz", **trajectories)
+    print(json.dumps({k: summary[k] for k in ("success_rate", "success_ci_low", "success_ci_high",
+                                              "test_collisions_per_drone")}, indent=2))
+    print(f"wrote {run_dir / 'eval.json'}")
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main()

@@ -1,0 +1,11 @@
+# Evaluate a saved policy: python recipes/evaluate.py checkpoint=PATH episodes=100 seed=1000
+checkpoint: ???          # a checkpoints/*.pt written by recipes/maddpg_cbf.py
+episodes: 100
+seed: 1000
+device: cpu
+record: false            # also write trajectories.npz (for the figures)
+hydra:
+  run:
+    dir: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false
