@@ -139,9 +139,8 @@ def main(cfg: DictConfig) -> None:
                desc=f"{cfg.algorithm}-{cfg.safety}")
     start = time.perf_counter() - state["wall"]
     last_eval = None
+    t_prev, qp_prev = time.perf_counter(), 0.0  # the QP's share of each whole iteration
     for data in collector:
-        t_iter = time.perf_counter()
-        qp_before = sum(m.solve_seconds for m in shields)
         frames = data.numel()
         state["frames"] += frames
         state["iteration"] += 1
@@ -177,7 +176,8 @@ def main(cfg: DictConfig) -> None:
         state["collisions_obstacle"] += float(info["collision_obstacle"].sum()) / n
         wall = time.perf_counter() - start
         state["wall"] = wall
-        qp_share = (sum(m.solve_seconds for m in shields) - qp_before) / max(time.perf_counter() - t_iter, 1e-9)
+        qp_now, t_now = sum(m.solve_seconds for m in shields), time.perf_counter()
+        qp_share, t_prev, qp_prev = (qp_now - qp_prev) / max(t_now - t_prev, 1e-9), t_now, qp_now
         metrics = {
             "train/episode_reward_per_drone": float(data["next", "agents", "reward"].sum(dim=1).mean()),
             "train/collisions_team_per_drone_cum": state["collisions_team"],
@@ -188,7 +188,7 @@ def main(cfg: DictConfig) -> None:
             "loss/actor": sum(actor_losses) / len(actor_losses),
             "loss/critic": sum(critic_losses) / len(critic_losses),
             "perf/frames_per_s": state["frames"] / max(wall, 1e-9),
-            "perf/qp_time_share_update": qp_share,
+            "perf/qp_time_share": qp_share,
             "exploration/sigma": float(noise.sigma),
             **shield_stats(data),
         }
@@ -198,7 +198,8 @@ def main(cfg: DictConfig) -> None:
         if state["iteration"] % cfg.eval.interval == 0 or final or stop["signal"] is not None:
             last_eval = evaluate(actor, scenario, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                                  env=make_env(cfg, scenario, cfg.eval.episodes, cfg.eval.seed))
-            metrics.update({f"eval/{k}": v for k, v in last_eval.items() if isinstance(v, (int, float))})
+            metrics.update({f"eval/{k}": v for k, v in last_eval.items()
+                            if isinstance(v, (int, float)) and not isinstance(v, bool)})
         logger.log(metrics, step=state["frames"])
         bar.update(frames)
         bar.set_postfix(R=f"{metrics['train/episode_reward_per_drone']:.1f}",
@@ -226,7 +227,7 @@ def main(cfg: DictConfig) -> None:
         last_eval = evaluate(actor, scenario, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                              env=make_env(cfg, scenario, cfg.eval.episodes, cfg.eval.seed))
     summary = {
-        **{k: v for k, v in last_eval.items() if isinstance(v, (int, float, str))},
+        **{k: v for k, v in last_eval.items() if isinstance(v, (int, float, str)) or v is None},
         "frames": state["frames"],
         "train_collisions_per_drone": state["collisions_team"] + state["collisions_obstacle"],
         "train_collisions_team_per_drone": state["collisions_team"],

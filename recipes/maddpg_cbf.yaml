@@ -38,7 +38,7 @@ model:
 
 collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
-  total_frames: 480000
+  total_frames: 960000
 
 buffer:
   size: 300000

@@ -89,7 +89,7 @@ def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
     "override, message",
     [("algorithm=ppo", "algorithm"), ("safety=cbf", "safety"), ("env.n_drones=0", "n_drones"),
      ("collector.frames_per_batch=81", "multiple of env.num_envs"), ("optim.gamma=1.5", "optim.gamma"),
-     ("env.flying=true", "unknown env")],
+     ("+env.flying=true", "unknown env")],
 )
 def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, message):
     proc = run(tmp_path, override, check=False)

@@ -22,30 +22,39 @@ Method (backend ``"exact"``)
    ẑ₀ = −L⁻¹ p.  The QP becomes the Euclidean projection of ẑ₀ onto the
    polytope {ẑ : Ĝ ẑ ≤ h}:  min ½‖ẑ − ẑ₀‖².  Diagonal or shared (unbatched)
    Q is detected and whitened with one multiply / one GEMM.
-2. **Dual active set (Goldfarb–Idnani).**  Start at the unconstrained optimum
-   ẑ₀ with an empty active set S.  Repeatedly add the most violated row q
-   (violation measured as distance ``(ĝ_qᵀẑ − h_q)/‖ĝ_q‖``).  The step moves ẑ
-   along −H ĝ_q (H = projector onto the orthogonal complement of span Ĝ_S)
-   while the multipliers of S move along −N⁺ ĝ_q (N⁺ = pseudo-inverse of Ĝ_S,
-   one row per active slot).  A *full* step makes q tight and adds it; a
-   *partial* step stops when an active multiplier reaches zero and drops that
-   row.  The dual objective increases monotonically and S stays linearly
-   independent (|S| ≤ n), so the method terminates after a few steps.  N⁺ and
-   H are kept up to date with rank-one formulas on [B, n, n] tensors, so one
-   step costs a few dozen element-wise torch ops over the whole batch.
-3. **Enumeration** (small batches, and the fallback for any element the
-   active-set loop did not certify).  Every subset S of ≤ n rows (the index
-   table is built once per (m, n, device) and cached) is solved in closed
-   form by a modified Gram–Schmidt QR of Ĝ_S:  λ_S = (Ĝ_SĜ_Sᵀ)⁻¹ r_S with
-   r = Ĝ ẑ₀ − h.  Subsets with (nearly) linearly dependent rows are skipped —
+2. **Dual active set (Goldfarb–Idnani)** — batches with b·K > 4096 (K =
+   number of subsets of ≤ n rows).  Rows are scaled to unit norm.  Start at
+   the unconstrained optimum ẑ₀ with an empty active set S; repeatedly add
+   the most violated row q (largest signed distance ĝ_qᵀẑ − h_q).  The step
+   moves ẑ along −H ĝ_q (H = projector onto the orthogonal complement of
+   span Ĝ_S) while the multipliers of S move along −N⁺ ĝ_q (N⁺ = pseudo-
+   inverse of Ĝ_S, one row per active slot).  A *full* step makes q tight and
+   adds it; a *partial* step stops when an active multiplier reaches zero and
+   drops that row.  The dual objective increases monotonically and S stays
+   linearly independent (|S| ≤ n), so the method terminates.  N⁺ and H are
+   kept up to date with rank-one formulas on [n, n, b] tensors, so one step is
+   ~85 element-wise torch calls over the whole batch.
+3. **Enumeration** — small batches.  Every subset S of ≤ n rows (index
+   tables built once per (m, n, device) and cached) is solved in closed form
+   with one batched Cholesky of its Gram block:  λ_S = (Ĝ_SĜ_Sᵀ)⁻¹ r_S,
+   r = Ĝẑ₀ − h.  Subsets with (nearly) linearly dependent rows are skipped —
    by Carathéodory an optimal multiplier supported on linearly independent
-   rows always exists, so repeated / dependent / all-zero rows never hide
-   the optimum.  The subset with the smallest scaled violation of primal and
-   dual feasibility is taken; it is the optimum when that violation is ~0.
-4. **Finish.**  From the final active set, z and λ are recomputed in one shot
-   (ẑ = ẑ₀ − N⁺ᵀ r_S, λ_S = N⁺ N⁺ᵀ r_S) — not accumulated along the path — and
-   certified with :func:`kkt_residual`.  ``ok`` is the certificate:
-   ``kkt_residual <= tol``.
+   rows always exists, so repeated / dependent / all-zero rows never hide the
+   optimum.  The subset with the smallest scaled violation of primal and dual
+   feasibility wins.
+   Each method is the other's fallback: elements the first one does not
+   certify are solved again by the other and the better certificate is kept.
+4. **Finish.**  From the final active set, z and λ are computed in one shot
+   (ẑ = ẑ₀ − N⁺ᵀ r_S, λ_S = N⁺ N⁺ᵀ r_S; not accumulated along the path), then
+   refined by one step of iterative refinement on the KKT system of S in the
+   original coordinates, and certified with :func:`kkt_residual`.  ``ok`` is
+   the certificate ``kkt_residual <= tol`` (:func:`default_tol`: 1e-9 for
+   float64 outputs, 1.2e-5 for float32).
+5. **Precision.**  float32 (and lower) inputs are solved in float64 and the
+   answer rounded; the certificate is evaluated on the rounded answer.  The
+   solver is bound by per-call overhead, not arithmetic, so this is nearly
+   free, and it keeps nearly-coplanar vertices exact, which float32
+   arithmetic cannot resolve.  (MPS, without float64, computes natively.)
 
 Gradients
 ---------
@@ -78,12 +87,17 @@ Implementation notes
 Internally every tensor is *batch-last* (e.g. rows as [n, m, b]): reductions
 over the tiny n / m axes then become a few fused multiply-adds over long
 contiguous vectors, which on CPU is 10–20× cheaper than reducing a trailing
-axis of length 3.  The loop syncs with the host only on CPU (where a sync is
-free) to stop early and to compact the batch to the still-running elements.
+axis of length 3; masks are float 0/1 (bool tensors and ``where`` are several
+times slower here).  The loop syncs with the host only on CPU (where a sync is
+free) to stop early and to shrink the batch to the still-running elements.
+Input validation costs one host sync (finite values, diagonal Q); the
+fallback check costs one more.
 
-Tolerances are relative: primal rows are scaled by ``|ĝ_i|·|ẑ| + |h_i|``,
-multipliers by the size of ẑ, and all thresholds are multiples of the dtype's
-machine epsilon, so the same code works in float32 and float64.
+Tolerances are relative: row violations are measured as distances in the
+whitened space against ``64·eps·(‖ẑ₀‖ + max|h_i|/‖ĝ_i‖)``, linear dependence
+as the sine between a row and the span of the others (eps^(2/3) in the
+active-set method, 100·√eps for the Gram-based enumeration, which squares
+the condition number), and the certificate normwise (:func:`kkt_residual`).
 """
 
 from __future__ import annotations
@@ -102,10 +116,16 @@ MAX_EXACT_N = 4
 
 #: Batches with ``batch * n_subsets`` at most this use enumeration directly
 #: (fewer torch ops than the iterative method, so lower latency at tiny B).
-_ENUM_DIRECT_MAX = 2048
+_ENUM_DIRECT_MAX = 4096
 
 #: Upper bound on elements per enumeration chunk (bounds memory for large m).
 _ENUM_CHUNK_ELEMS = 1 << 21
+
+#: Work budget (batch elements × subsets) of the enumeration fallback for
+#: elements the active-set method did not certify; beyond it the remaining
+#: elements keep their uncertified answer (``ok=False``).  Only infeasible
+#: problems reach it in practice (e.g. m=32, n=4: 41 449 subsets each).
+_FALLBACK_BUDGET = 1 << 19
 
 
 class QPSolution(NamedTuple):
@@ -145,14 +165,37 @@ def _feas_tol(dtype: torch.dtype) -> float:
 
 def _dep_tol(dtype: torch.dtype) -> float:
     """A row whose component orthogonal to the other active rows is below this
-    fraction of its norm (sine of the angle to their span) counts as linearly
-    dependent."""
-    return math.sqrt(_eps(dtype))
+    fraction of its norm (the sine of the angle to their span) counts as
+    linearly dependent.  eps^(2/3): far above the rounding noise of an exact
+    duplicate (~n·eps), far below the angle of any vertex that float
+    arithmetic can still resolve (3.7e-11 in float64, 2.4e-5 in float32)."""
+    return _eps(dtype) ** (2.0 / 3.0)
 
 
-def default_tol(dtype: torch.dtype) -> float:
-    """Default certificate threshold on :func:`kkt_residual`."""
-    return 1e-9 if dtype == torch.float64 else 2e-4
+def _compute_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
+    """Arithmetic precision of the exact solver for inputs of ``dtype``.
+
+    Lower-precision inputs are solved in float64 and the answer is rounded: the
+    solver is bound by per-op overhead, not arithmetic, so this costs almost
+    nothing, and it keeps nearly-coplanar vertices (which float32 arithmetic
+    cannot resolve) exact.  Devices without float64 (MPS) use ``dtype``.
+    """
+    if dtype == torch.float64 or device.type == "mps":
+        return dtype
+    return torch.float64
+
+
+def default_tol(dtype: torch.dtype, compute_dtype: Optional[torch.dtype] = None) -> float:
+    """Default certificate threshold on :func:`kkt_residual` for outputs of ``dtype``.
+
+    1e-9 in float64.  For lower precision solved in float64 the certificate is
+    evaluated on the *rounded* answer, whose residual is a few eps: 100·eps
+    (1.2e-5 in float32).  Native float32 arithmetic (MPS only): 2e-4.
+    """
+    compute_dtype = compute_dtype or _compute_dtype(dtype, torch.device("cpu"))
+    if compute_dtype != torch.float64:
+        return 2e-4
+    return max(1e-9, 100.0 * _eps(dtype))
 
 
 #: Threshold for the qpth backend (an interior-point method is only accurate
@@ -339,17 +382,19 @@ class _Problem:
         pt = p.expand(batch + (n,)).reshape(b, n).T
         Gt = G.expand(batch + (m, n)).reshape(b, m, n).permute(2, 1, 0).contiguous()
         ht = h.expand(batch + (m,)).reshape(b, m).T.contiguous()
-        Gh = W.inv_l(Gt)  # rows of G L⁻ᵀ: coordinate k of ĝ_i is (L⁻¹ g_i)_k
+        Gh = W.inv_l(Gt)  # coordinate k of the whitened row ĝ_i = L⁻¹ g_i
         z0 = -W.inv_l(pt)
-        gn = sum(Gh[k] * Gh[k] for k in range(n)).sqrt()
-        nz = gn > 0
-        inv_gn = nz / gn.clamp_min(tiny)
+        g2 = Gh[0] * Gh[0]
+        for k in range(1, n):
+            g2.addcmul_(Gh[k], Gh[k])
+        inv_gn = g2.sqrt() / g2.clamp_min(tiny)  # 1/‖ĝ_i‖, and 0 for all-zero rows
         Gn = Gh * inv_gn
-        hn = ht * inv_gn + ht * ~nz
+        hn_nz = ht * inv_gn
+        hn = torch.addcmul(hn_nz, ht, torch.eq(g2, 0.0, out=torch.empty_like(g2)))
         rn = torch.addcmul(-hn, Gn[0], z0[0])
         for k in range(1, n):
             rn.addcmul_(Gn[k], z0[k])
-        hmax = (hn.abs() * nz).amax(0)
+        hmax = hn_nz.abs().amax(0)
         return cls(b=b, n=n, m=m, dtype=dt, W=W, shared=shared, Q=Qw, p=pt, G=Gt, h=ht,
                    z0=z0, Gn=Gn, hn=hn, rn=rn, inv_gn=inv_gn, hmax=hmax)
 
@@ -383,119 +428,197 @@ class _ActiveSet(NamedTuple):
         return _ActiveSet(*(x.index_copy(-1, idx, y) for x, y in zip(self, part)))
 
 
+def _argmax0(x: torch.Tensor, best: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Index (as float) of the last maximum of x [k, b] along axis 0, best = x.amax(0).
+
+    ``torch.max(dim)`` with indices is ~10× slower than ``amax`` on CPU for a
+    short leading axis and long batch; an equality mask (float output) times
+    the index weights w [k, 1] and a second amax do the same in three cheap ops.
+    """
+    if x.shape[-1] <= 256:
+        return x.max(0).indices.to(x.dtype)
+    return (torch.eq(x, best, out=torch.empty_like(x)) * w).amax(0)
+
+
+class _GIBuffers:
+    """Scratch tensors and views for one working-set size of ``_dual_active_set``.
+
+    Outputs of the per-step ops are written into these (``out=`` / in place), and
+    the views into the state are made once: a step is bound by per-call
+    overhead, not arithmetic, so every allocation and view call saved counts.
+    """
+
+    def __init__(self, T, HN, Gn, n, m, bb):
+        dt, dev = T.dtype, T.device
+        e = lambda *shape: torch.empty(shape, dtype=dt, device=dev)  # noqa: E731
+        self.v, self.vm = e(m, bb), e(m, bb)
+        self.D = e(2 * n, bb)
+        self.u, self.rr = self.D[:n], self.D[n:]
+        self.u_r = self.u.view(1, n, bb)
+        self.steps, self.smask = e(n + 1, bb), e(n + 1, bb)
+        self.steps_part, self.steps_full = self.steps[:n], self.steps[n]
+        self.f1, self.f2, self.f3 = e(bb), e(bb), e(bb)
+        self.ej, self.brho, self.coef, self.keep, self.rho = (e(n, bb) for _ in range(5))
+        self.EK = torch.zeros(2 * n, bb, dtype=dt, device=dev)  # [0; e_k]: upper half stays zero
+        self.ek = self.EK[n:]
+        self.A = e(2 * n, bb)
+        self.A_c = self.A.view(2 * n, 1, bb)
+        self.ek_v, self.keep_v = self.ek.view(1, n, bb), self.keep.view(1, n, bb)
+        self.brho_c, self.coef_c = self.brho.view(n, 1, bb), self.coef.view(n, 1, bb)
+        self.rho_r, self.rhok = self.rho.view(1, n, bb), self.rho.unbind(0)
+        self.one_n = torch.ones(n, bb, dtype=dt, device=dev)
+        self.vals = e(3, bb)
+        self.vals_c = self.vals.view(3, 1, bb)
+        self.zk, self.Gk, self.HNk = T[:n].unbind(0), Gn.unbind(0), HN.unbind(1)
+        self.H, self.Np = HN[:n], HN[n:]
+        self.NPk, self.NPs = self.Np.unbind(1), self.Np.unbind(0)  # columns / slot rows of N⁺
+        self.T2, self.lam, self.occ, self.R = T[: 2 * n], T[n : 2 * n], T[3 * n :], T[n:].view(3, n, bb)
+        self.Gflat = Gn.view(n, -1)
+        self.arb = torch.arange(bb, dtype=dt, device=dev)
+
+
 def _dual_active_set(P: _Problem, max_iter: int, host_checks: bool) -> _ActiveSet:
     """Batched Goldfarb–Idnani dual active-set method (module docstring, step 2).
 
     State per element, packed batch-last so that one op updates many fields:
     ``T = [ẑ; λ; row; occ]`` ([4n, b]: point, slot multipliers, slot row
-    indices, slot occupancy) and ``HN = [H; N⁺]`` ([2n, n, b]); plus the row q
-    being added and its multiplier λ_q.  Every element runs the same ops;
-    finished ones take a zero step.  With ``host_checks`` (CPU, where a host
-    sync is free) the loop stops once all are done and shrinks the batch to
-    the running elements whenever half of them have finished.
+    indices, slot occupancy) and ``HN = [H; N⁺]`` ([2n, n, b]); the row q being
+    added with its multiplier λ_q; 0/1 float flags ``fresh`` (the last step
+    was a full one, so a new row is picked) and ``done``.  Every element runs the same ops and finished ones
+    take a zero step.  Float masks and arithmetic replace bool tensors and
+    ``where``, which are several times slower on CPU for these short vectors.
+
+    With ``host_checks`` (CPU, where a host sync is free) the loop stops when
+    all elements are done, and it shrinks the batch to the running elements
+    whenever half of them have finished (down to 512: below that a step costs
+    the same at any size).  On other devices it checks for the early exit
+    every 4 steps only.  Elements still running after ``max_iter`` steps come
+    back with ``found=False``.
     """
     n, m, b = P.n, P.m, P.b
     dt, dev = P.dtype, P.Gn.device
-    tiny = torch.finfo(dt).tiny
+    tiny, fmax = torch.finfo(dt).tiny, torch.finfo(dt).max
     ftol, dtol2 = _feas_tol(dt), _dep_tol(dt) ** 2
-    ar_n = torch.arange(n, device=dev).unsqueeze(1)
+    w_m = torch.arange(m, dtype=dt, device=dev).unsqueeze(1)
+    w_n1 = torch.arange(n + 1, dtype=dt, device=dev).unsqueeze(1)
+    w_n = w_n1[:n]
     eye = torch.eye(n, dtype=dt, device=dev).unsqueeze(-1)
     Gn, nh = P.Gn, -P.hn
     thr = ftol * (P.z0.abs().amax(0) + P.hmax)  # "violated" threshold on the distance v_i
 
-    # step 0 in closed form: from S = ∅ add the most violated row (full step;
-    # no multiplier can hit zero yet).  N⁺ = ĝ_qᵀ/‖ĝ_q‖², H = I − ĝ_qĝ_qᵀ/‖ĝ_q‖².
-    best, q = P.rn.max(0)
-    gq = Gn.gather(1, q.view(1, 1, b).expand(n, 1, b)).squeeze(1)
+    # Step 0 in closed form: from S = ∅ add the most violated row q (a full
+    # step: ẑ = ẑ0 − v_q ĝ_q/‖ĝ_q‖², λ = v_q/‖ĝ_q‖², N⁺ = ĝ_qᵀ/‖ĝ_q‖², H = I − ĝ_qĝ_qᵀ/‖ĝ_q‖²).
+    best = P.rn.amax(0)
+    qf = _argmax0(P.rn, best, w_m)
+    gq = Gn.view(n, -1).index_select(1, torch.add(torch.arange(b, device=dev), qf.long(), alpha=b))
     den = (gq * gq).sum(0)
-    pick = best > thr
-    add = pick & (den > dtol2)
-    fail = pick & ~add  # a violated all-zero row: infeasible
-    done = ~add
+    pick = torch.gt(best, thr, out=torch.empty_like(best))
+    add = pick * torch.gt(den, dtol2, out=torch.empty_like(den))
+    done = 1.0 - add  # (a violated all-zero row is infeasible: left to the certificate)
     alpha = add / den.clamp_min(tiny)
-    T = torch.zeros(4 * n, b, dtype=dt, device=dev)
-    T[:n] = P.z0 - (best * alpha) * gq
-    T[n] = best * alpha
-    T[2 * n] = q * add
-    T[3 * n] = add
-    HN = torch.zeros(2 * n, n, b, dtype=dt, device=dev)
-    HN[:n] = eye - (alpha * gq).unsqueeze(1) * gq.unsqueeze(0)
-    HN[n] = alpha * gq
-    q = torch.zeros(b, dtype=torch.long, device=dev)
-    lam_q = torch.zeros(b, dtype=dt, device=dev)
-    inprog = torch.zeros(b, dtype=torch.bool, device=dev)
-    ones = torch.ones(b, dtype=dt, device=dev)
+    zer = torch.zeros(n - 1, b, dtype=dt, device=dev)
+    T = torch.cat([P.z0 - (best * alpha) * gq, (best * alpha).unsqueeze(0), zer, (qf * add).unsqueeze(0), zer,
+                   add.unsqueeze(0), zer])
+    HN = torch.cat([eye - (alpha * gq).unsqueeze(1) * gq.unsqueeze(0), (alpha * gq).unsqueeze(0),
+                    torch.zeros(n - 1, n, b, dtype=dt, device=dev)])
+    # [λ_q; q; 1]: the values a full step writes into the new slot (λ, row, occ)
+    V = torch.stack([torch.zeros(b, dtype=dt, device=dev), qf, torch.ones(b, dtype=dt, device=dev)])
+    fresh = add  # elements whose last step was a full one pick a new row next
 
     ids = None  # global indices of the working set (None: all, in order)
     out = None  # full-batch (T, HN, found) once the working set was shrunk
+    bufs = None
 
     def write_back(out, ids):
-        st = (T, HN, done & ~fail)
+        st = (T, HN, done)  # elements not done: found=False
         if ids is None:
             return st
         return tuple(o.index_copy_(-1, ids, t) for o, t in zip(out, st))
 
-    for _ in range(1, max_iter):
-        if host_checks:
-            nrun = int((~done).sum())
+    for it in range(1, max_iter):
+        if host_checks or it % 4 == 0:  # accelerators: one sync per 4 steps, for the early exit only
+            nb = done.numel()
+            nrun = nb - int(done.sum())
             if nrun == 0:
                 break
-            if 2 * nrun <= done.numel() and done.numel() >= 64:
+            if host_checks and 2 * nrun <= nb and nb >= 512:  # below ~512 a step costs the same at any size
                 out = write_back(out, ids)
-                sel = (~done).nonzero().squeeze(-1)
-                ids = sel if ids is None else ids[sel]
-                T, HN, q, lam_q, inprog = T[:, sel], HN[..., sel], q[sel], lam_q[sel], inprog[sel]
-                done, fail, thr, Gn, nh, ones = done[sel], fail[sel], thr[sel], Gn[..., sel], nh[:, sel], ones[sel]
-        bb = done.numel()
-        z, lam, occ, Np = T[:n], T[n : 2 * n], T[3 * n :], HN[n:]
-        # 1. slack (distance) of every row; elements not mid-step pick the worst
-        v = (Gn * z.unsqueeze(1)).sum(0) + nh
-        best, qn = v.max(0)
-        fresh = ~(inprog | done)
-        newpick = fresh & (best > thr)
-        done = done | (fresh ^ newpick)
-        q = torch.where(newpick, qn, q)
-        running = ~done
+                sel = (done == 0).nonzero().squeeze(-1)
+                ids = sel if ids is None else ids.index_select(0, sel)
+                T, HN, V, Gn, nh = (x.index_select(-1, sel) for x in (T, HN, V, Gn, nh))
+                fresh, done, thr = (x.index_select(0, sel) for x in (fresh, done, thr))
+                bufs = None
+        if bufs is None:  # scratch buffers and views into the in-place updated state
+            bb = done.numel()
+            bufs = _GIBuffers(T, HN, Gn, n, m, bb)
+        B_ = bufs
+        v, D, u, rr, steps = B_.v, B_.D, B_.u, B_.rr, B_.steps
+        lam_q, qf = V[0], V[1]
+        # 1. slack (signed distance) of every row; elements not mid-step pick the worst
+        torch.addcmul(nh, B_.Gk[0], B_.zk[0], out=v)
+        for k in range(1, n):
+            v.addcmul_(B_.Gk[k], B_.zk[k])
+        best = v.amax(0)
+        if bb > 256:  # arg-max via an equality mask (see _argmax0)
+            am = torch.eq(v, best, out=B_.vm).mul_(w_m).amax(0)
+        else:
+            am = v.max(0).indices.to(dt)
+        newpick = fresh * torch.gt(best, thr, out=B_.f1)
+        done.add_(fresh).sub_(newpick)
+        qf.addcmul_(newpick, am.sub_(qf))
+        idx = torch.add(B_.arb, qf, alpha=bb).long()
         # 2. directions: primal u = H ĝ_q, dual rr = N⁺ ĝ_q (both from HN at once)
-        gq = Gn.gather(1, q.view(1, 1, bb).expand(n, 1, bb)).squeeze(1)
-        vq = v.gather(0, q.view(1, bb)).squeeze(0)
-        D = (HN * gq.unsqueeze(0)).sum(1)
-        u, rr = D[:n], D[n:]
-        den = (u * u).sum(0)
-        t1 = torch.where(den > dtol2, vq / den, math.inf)  # full step; inf: ĝ_q ∈ span(Ĝ_S)
-        t2, j = torch.where(rr > ftol, lam / rr, math.inf).min(0)  # first multiplier to hit 0
-        full = t1 <= t2
-        t = torch.minimum(t1, t2)
-        fin = torch.isfinite(t)
-        step = running & fin
-        stuck = running & ~fin  # no step possible: infeasible
-        fail = fail | stuck
-        done = done | stuck
-        ts = torch.where(step, t, 0.0)
-        # 3. take the step:  ẑ −= t u,  λ_S −= t rr,  λ_q += t
-        T[: 2 * n].addcmul_(ts, D, value=-1.0)
-        lam_q = lam_q + ts
-        add = step & full
-        drop = step & ~full
-        addf, dropf = add.to(dt), drop.to(dt)
-        free = 1.0 - occ
-        ek = free * (free.cumsum(0) == 1)  # first free slot
+        g = B_.Gflat.index_select(1, idx).unbind(0)
+        vq = v.take(idx)
+        torch.mul(B_.HNk[0], g[0], out=D)
+        for k in range(1, n):
+            D.addcmul_(B_.HNk[k], g[k])
+        den = u.square().sum(0)
+        # 3. step length: first multiplier to hit zero (rows 0..n-1) or the full
+        #    step (row n; inf when ĝ_q lies in span Ĝ_S); ties prefer the full step
+        torch.div(B_.lam.clamp_min(tiny), rr.sub(ftol).clamp_min_(0.0), out=B_.steps_part)
+        torch.div(vq.clamp_min_(tiny), torch.gt(den, dtol2, out=B_.f2).mul_(den), out=B_.steps_full)
+        t = steps.amin(0)
+        jf = torch.eq(steps, t, out=B_.smask).mul_(w_n1).amax(0)
+        # a step is taken by running elements with a finite t; the others are done
+        # (no step possible: ĝ_q ∈ span Ĝ_S with no multiplier to release, i.e.
+        # infeasible, or a degenerate vertex where v_q is rounding noise: the
+        # KKT certificate tells the two apart)
+        step = torch.lt(t, math.inf, out=B_.f3).mul_(1.0 - done)
+        done = 1.0 - step
+        ts = t.clamp_max_(fmax).mul_(step)
+        B_.T2.addcmul_(ts, D, value=-1.0)  # ẑ −= t u,  λ_S −= t rr
+        lam_q.add_(ts)
+        add = torch.eq(jf, n, out=B_.f1).mul_(step)
+        drop = step.sub_(add)
+        free = 1.0 - B_.occ
+        ek = torch.eq(free.cumsum(0), 1.0, out=B_.ek).mul_(free)  # first free slot (the lower half of EK)
+        ej = torch.eq(w_n, jf, out=B_.ej)  # slot that hits zero (one-hot; none for a full step)
         # 4. rank-one updates: append ĝ_q (H −= uuᵀ/den, N⁺ += (e_k − rr)uᵀ/den) or
         #    remove slot j (ρ = N⁺_j:  H += ρρᵀ/ρ², N⁺_i −= (N⁺_i·ρ/ρ²) ρ)
-        alpha = addf / den.clamp_min(tiny)
-        rho = Np.gather(0, j.view(1, 1, bb).expand(1, n, bb)).squeeze(0)
-        beta = dropf / (rho * rho).sum(0).clamp_min(tiny)
-        coef = (Np * rho.unsqueeze(0)).sum(1)
-        HN.addcmul_((torch.cat([u, rr - ek]) * -alpha).unsqueeze(1), u.unsqueeze(0))
-        HN.addcmul_((torch.cat([rho, -coef]) * beta).unsqueeze(1), rho.unsqueeze(0))
+        alpha = add / den.clamp_min_(tiny)
+        rho = torch.mul(B_.NPs[0], ej[0], out=B_.rho)
+        for k in range(1, n):
+            rho.addcmul_(B_.NPs[k], ej[k])
+        beta = drop / rho.square().sum(0).clamp_min_(tiny)
+        coef = torch.mul(B_.NPk[0], B_.rhok[0], out=B_.coef)
+        for k in range(1, n):
+            coef.addcmul_(B_.NPk[k], B_.rhok[k])
+        torch.sub(D, B_.EK, out=B_.A).mul_(alpha)  # [u; rr − e_k]·α
+        torch.mul(rho, beta, out=B_.brho)
+        coef.mul_(beta)
+        HN.addcmul_(B_.A_c, B_.u_r, value=-1.0)  # (views: [2n, 1, bb] × [1, n, bb] outer products)
+        B_.H.addcmul_(B_.brho_c, B_.rho_r)
+        B_.Np.addcmul_(B_.coef_c, B_.rho_r, value=-1.0)
         # 5. slot bookkeeping on [λ; row; occ]: fill slot k on add, clear slot j on drop
-        R = T[n:].view(3, n, bb)
-        R.addcmul_(ek.unsqueeze(0), (torch.stack([lam_q, q.to(dt), ones]) * addf).unsqueeze(1))
-        R.mul_((1.0 - (ar_n == j) * dropf).unsqueeze(0))
-        lam_q = lam_q * dropf
-        inprog = drop
+        torch.mul(V, add, out=B_.vals)
+        B_.R.addcmul_(B_.ek_v, B_.vals_c)
+        torch.sub(B_.one_n, ej.mul_(drop), out=B_.keep)
+        B_.R.mul_(B_.keep_v)
+        lam_q.mul_(drop)
+        fresh = add.clone()
     T, HN, found = write_back(out, ids)
-    return _ActiveSet(T[2 * n : 3 * n].round().long(), T[3 * n :], HN[n:], HN[:n], found)
+    return _ActiveSet(T[2 * n : 3 * n].round().long(), T[3 * n :], HN[n:], HN[:n], found > 0.5)
 
 
 def _slot_qr(GS: torch.Tensor, rS: torch.Tensor, dep_tol: float):
@@ -606,61 +729,208 @@ def _best_over_subsets(Gb, rhs, score_fn, dep_tol):
     return best
 
 
+_TABLE_CACHE: dict = {}
+
+
+def _subset_tables(m: int, n: int, device, dtype):
+    """Index tables for all subsets of ≤ n rows, padded to n slots (cached).
+
+    rows [K, n] (row of each slot, 0 if empty), mask [K, n] (slot used),
+    flat [K, n·n] (index of (rows_i, rows_j) in a flattened [m, m] Gram),
+    pair [K, n, n] (1 where both slots are used), fill [K, n, n] (identity on
+    empty slots, so that padded Gram blocks stay positive definite).
+    """
+    key = (m, n, str(device), dtype)
+    hit = _TABLE_CACHE.get(key)
+    if hit is None:
+        rows, mask = _combos(m, n, device)
+        maskf = mask.to(dtype)
+        pair = maskf.unsqueeze(-1) * maskf.unsqueeze(-2)
+        fill = torch.diag_embed(1.0 - maskf)
+        flat = (rows.unsqueeze(-1) * m + rows.unsqueeze(-2)).reshape(-1, n * n)
+        hit = (rows, maskf, flat, pair, fill)
+        _TABLE_CACHE[key] = hit
+    return hit
+
+
+def _chol_unrolled(C, n, tiny):
+    """Cholesky of the symmetric blocks C[i][j] (tensors of any common shape), n ≤ 4.
+
+    Returns L as nested lists (L[i][j], j ≤ i) and the smallest pivot
+    min_j L[j][j] (for unit rows: the sine between a row and the span of the
+    previous ones).  Element-wise ops only, so the batch of blocks can be long.
+    """
+    L = [[None] * n for _ in range(n)]
+    piv = None
+    for j in range(n):
+        d = C[j][j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        ljj = d.clamp_min(tiny).sqrt()
+        piv = ljj if piv is None else torch.minimum(piv, ljj)
+        L[j][j] = ljj
+        for i in range(j + 1, n):
+            a = C[i][j]
+            for k in range(j):
+                a = a - L[i][k] * L[j][k]
+            L[i][j] = a / ljj
+    return L, piv
+
+
+def _chol_solve_unrolled(L, y, n):
+    """Solve L Lᵀ x = y for the nested-list factor of :func:`_chol_unrolled`; y: list of n tensors."""
+    w = []
+    for j in range(n):
+        a = y[j]
+        for k in range(j):
+            a = a - L[j][k] * w[k]
+        w.append(a / L[j][j])
+    x = [None] * n
+    for j in range(n - 1, -1, -1):
+        a = w[j]
+        for k in range(j + 1, n):
+            a = a - L[k][j] * x[k]
+        x[j] = a / L[j][j]
+    return x
+
+
 def _enumerate(P: _Problem) -> _ActiveSet:
-    """Exhaustive active-set enumeration (module docstring, step 3)."""
-    n, b = P.n, P.b
-    tiny = torch.finfo(P.dtype).tiny
-    Gb = P.Gn.permute(2, 1, 0)  # [b, m, n]
-    hb, z0b = P.hn.T, P.z0.T
-    hab = hb.abs().unsqueeze(1)
-    z0s = z0b.abs().amax(-1, keepdim=True)
-    nzb = (P.inv_gn.T > 0).to(P.dtype)
+    """Exhaustive active-set enumeration (module docstring, step 3).
 
-    def score(rows, mask, U, y, lam):
-        zS = z0b.unsqueeze(1) - (U * y.unsqueeze(-1)).sum(-2)  # ẑ0 − Uᵀy, [b, k, n]
-        zsc = torch.maximum(z0s, zS.abs().amax(-1)).clamp_min(tiny)  # [b, k]
-        v = zS @ Gb.mT - hb.unsqueeze(1)  # slack of every row, [b, k, m]
-        pv = (v / (nzb.unsqueeze(1) * zsc.unsqueeze(-1) + hab).clamp_min(tiny)).amax(-1)
-        dv = (-lam / zsc.unsqueeze(-1)).amax(-1)
-        return torch.maximum(pv, dv)
+    With unit rows and the Gram matrix C = ĜĜᵀ, subset S has multipliers
+    λ_S = C_SS⁻¹ r_S and slacks v = r − C_{:,S} λ_S (r = Ĝẑ0 − h).  All
+    subsets of all elements are solved at once (batch-last [K, b] tensors):
+    by LAPACK when there are few blocks (fewest calls), otherwise by an
+    unrolled Cholesky (LAPACK's per-matrix overhead dominates for thousands of
+    3×3 blocks).  A pivot below the dependence threshold marks a subset as
+    dependent and skips it.  The subset with the smallest violation
+    max(max_i v_i, max_s −λ_s), relative to the problem scale, is taken; it is
+    optimal when that violation is ~0.
+    """
+    n, m, b = P.n, P.m, P.b
+    dt, dev = P.dtype, P.Gn.device
+    tiny = torch.finfo(dt).tiny
+    rows_all, mask_all, flat_all, pair_all, fill_all = _subset_tables(m, n, dev, dt)
+    K = rows_all.shape[0]
+    Gn = P.Gn
+    C = (Gn.unsqueeze(2) * Gn.unsqueeze(1)).sum(0)  # [m, m, b] Gram of the unit rows
+    Cf = C.view(m * m, b)
+    inv_scale = 1.0 / (P.z0.abs().amax(0) + P.hmax).clamp_min(tiny)
+    # A Cholesky pivot of the Gram block is the sine between a row and the span
+    # of the previous ones, but forming ĜĜᵀ squares the condition number: an
+    # exact duplicate gives a pivot of ~√eps, not 0.  Hence a √eps-level
+    # threshold here (sets that are more nearly dependent than that are left to
+    # the active-set method, which resolves angles down to eps^(2/3)).
+    dtol = 100.0 * math.sqrt(_eps(dt))
+    chunk = max(1, _ENUM_CHUNK_ELEMS // max(1, b * (n * n + m)))
+    best = None
+    for c0 in range(0, K, chunk):
+        sl = slice(c0, c0 + chunk)
+        rows, maskf, k = rows_all[sl], mask_all[sl], rows_all[sl].shape[0]
+        Css = (Cf.index_select(0, flat_all[sl].reshape(-1)).view(k, n, n, b) * pair_all[sl].unsqueeze(-1)
+               + fill_all[sl].unsqueeze(-1))
+        rS = P.rn.index_select(0, rows.reshape(-1)).view(k, n, b) * maskf.unsqueeze(-1)
+        if k * b <= 1024:
+            Lm, info = torch.linalg.cholesky_ex(Css.permute(3, 0, 1, 2))  # [b, k, n, n]
+            piv = torch.diagonal(Lm, dim1=-2, dim2=-1).amin(-1).masked_fill(info != 0, 0.0).T
+            lam = torch.cholesky_solve(rS.permute(2, 0, 1).unsqueeze(-1), Lm).squeeze(-1).permute(1, 2, 0)
+        else:
+            L, piv = _chol_unrolled([list(r.unbind(1)) for r in Css.unbind(1)], n, tiny)
+            lam = torch.stack(_chol_solve_unrolled(L, list(rS.unbind(1)), n), 1)  # [k, n, b]
+        # slacks of all rows for every subset: v = r − C_{:,S} λ_S, [k, m, b]
+        Crows = C.index_select(0, rows.reshape(-1)).view(k, n, m, b)
+        v = P.rn.unsqueeze(0) - (lam.unsqueeze(2) * Crows).sum(1)
+        viol = torch.maximum(v.amax(1), (-lam).amax(1)) * inv_scale
+        sc, ci = viol.masked_fill(piv <= dtol, math.inf).min(0)
+        Cc = Css.gather(0, ci.view(1, 1, 1, b).expand(1, n, n, b)).squeeze(0)  # the winner's C_SS
+        cand = (sc, ci + c0, Cc)
+        if best is None:
+            best = cand
+        else:
+            better = sc < best[0]
+            best = tuple(torch.where(better, x, y) for x, y in zip(cand, best))
+    sc, ci, Cc = best
+    rows, maskf = rows_all[ci].T, mask_all[ci].T  # [n, b]
+    # N⁺ = C_SS⁻¹ Ĝ_S and H = I − Ĝ_Sᵀ N⁺ for the chosen subsets only (empty slots: zero rows)
+    GS = (Gn.gather(1, rows.unsqueeze(0).expand(n, n, b)) * maskf.unsqueeze(0)).permute(2, 1, 0)  # [b, slot, coord]
+    Lc, _ = torch.linalg.cholesky_ex(Cc.permute(2, 0, 1))
+    Np = torch.cholesky_solve(GS, Lc)
+    H = torch.eye(n, dtype=dt, device=dev) - GS.mT @ Np
+    return _ActiveSet(rows, maskf, Np.permute(1, 2, 0), H.permute(1, 2, 0), sc <= _feas_tol(dt))
 
-    sc, rows, mask, U, R, _ = _best_over_subsets(Gb, P.rn.T, score, _dep_tol(P.dtype))
-    Np = _back_substitute(R, U)  # R N⁺ = U  ->  N⁺ = R⁻¹ U
-    H = torch.eye(n, dtype=P.dtype, device=Gb.device) - U.mT @ U
-    return _ActiveSet(rows.T, mask.T.to(P.dtype), Np.permute(1, 2, 0), H.permute(1, 2, 0), sc <= _feas_tol(P.dtype))
+
+def _kkt_solve(W: _Whitening, Np: torch.Tensor, H: torch.Tensor, occ: torch.Tensor, v: torch.Tensor, vl):
+    """Solve the active-set KKT system  [[Q, G_Sᵀ], [G_S, 0]] [a; b] = [v; v_λ].
+
+    With v̂ = L⁻¹v:  b = N⁺(v̂ − N⁺ᵀv_λ),  a = L⁻ᵀ(H v̂ + N⁺ᵀ v_λ)  (N⁺, H for the
+    original rows of S).  Used for iterative refinement and for the backward
+    pass.  v [n, b], vl [n_slots, b] or None; returns a [n, b], b [n_slots, b].
+    """
+    n = v.shape[0]
+    vh = W.inv_l(v)
+    ah = H[:, 0] * vh[0]
+    for k in range(1, n):
+        ah.addcmul_(H[:, k], vh[k])
+    w = vh
+    if vl is not None:
+        ntv = (Np * vl.unsqueeze(1)).sum(0)
+        w, ah = vh - ntv, ah + ntv
+    bS = Np[:, 0] * w[0]
+    for k in range(1, n):
+        bS.addcmul_(Np[:, k], w[k])
+    return W.inv_lt(ah), bS * occ
+
+
+def _qmul(P: _Problem, z: torch.Tensor, absolute: bool = False) -> torch.Tensor:
+    """Q z (or |Q||z|) for z [n, b]."""
+    Q, zz = (P.Q.abs(), z.abs()) if absolute else (P.Q, z)
+    if P.shared:
+        return Q @ zz
+    return sum(Q[:, k] * zz[k] for k in range(P.n))
 
 
 def _finish(P: _Problem, act: _ActiveSet):
-    """Solution on the active set in one shot: ẑ = ẑ0 − N⁺ᵀ r_S, λ_S = N⁺ N⁺ᵀ r_S.
+    """Solution on the active set, computed in one shot and refined once.
 
-    Returns z [n, b] and λ_S [n, b] in the original scaling, plus the original-
-    row pseudo-inverse N⁺ (rows divided by ‖ĝ_i‖) used by the backward pass.
+    ẑ = ẑ0 − N⁺ᵀ r_S and λ_S = N⁺ N⁺ᵀ r_S (whitened, unit rows), mapped back to z
+    and the original row scaling; then one step of iterative refinement on
+    the KKT system of S in the original coordinates (Qz + p + G_Sᵀλ_S = 0,
+    G_S z = h_S), which removes the error that whitening and the rank-one
+    updates leave behind (a factor of up to cond(Q)·eps).
+
+    Returns z [n, b], λ_S [n, b] (≥ 0), the original-row N⁺ for the backward
+    pass, and the original slot rows G_S [n, n_slots, b].
     """
     n = P.n
-    rS = P.rn.gather(0, act.rows) * act.occ
+    occ = act.occ
+    rS = P.rn.gather(0, act.rows) * occ
     y = (act.Np * rS.unsqueeze(1)).sum(0)
-    zh = P.z0 - y
-    lam_n = sum(act.Np[:, k] * y[k] for k in range(n))
-    inv_s = P.inv_gn.gather(0, act.rows) * act.occ
-    lam_s = (lam_n * inv_s).clamp_min(0.0)
-    return P.W.inv_lt(zh), lam_s, act.Np * inv_s.unsqueeze(1)
+    lam_n = act.Np[:, 0] * y[0]
+    for k in range(1, n):
+        lam_n.addcmul_(act.Np[:, k], y[k])
+    inv_s = P.inv_gn.gather(0, act.rows) * occ
+    Np = act.Np * inv_s.unsqueeze(1)
+    z = P.W.inv_lt(P.z0 - y)
+    lam_s = lam_n * inv_s
+    GS = P.G.gather(1, act.rows.unsqueeze(0).expand(n, n, -1))  # [k, slot, b]
+    # refinement: residuals of the equality-constrained KKT system of S
+    r1 = _qmul(P, z) + P.p + (GS * lam_s.unsqueeze(0)).sum(1)
+    r2 = ((GS * z.unsqueeze(1)).sum(0) - P.h.gather(0, act.rows)) * occ
+    dz, dl = _kkt_solve(P.W, Np, act.H, occ, -r1, -r2)
+    return z + dz, (lam_s + dl).clamp_min(0.0), Np, GS
 
 
-def _residual(P: _Problem, rows: torch.Tensor, z: torch.Tensor, lam_s: torch.Tensor) -> torch.Tensor:
+def _residual(P: _Problem, GS: torch.Tensor, rows: torch.Tensor, z: torch.Tensor, lam_s: torch.Tensor) -> torch.Tensor:
     """:func:`kkt_residual` for slot-supported multipliers, batch-last (fast path)."""
     n = P.n
     tiny = torch.finfo(P.dtype).tiny
     az = z.abs()
-    if P.shared:
-        Qz, aQz = P.Q @ z, P.Q.abs() @ az
-    else:
-        Qz = sum(P.Q[:, k] * z[k] for k in range(n))
-        aQz = sum(P.Q[:, k].abs() * az[k] for k in range(n))
-    GS = P.G.gather(1, rows.unsqueeze(0).expand(n, n, -1))  # [k, slot, b]
     Gtl = (GS * lam_s.unsqueeze(0)).sum(1)
-    aGtl = (GS.abs() * lam_s.unsqueeze(0)).sum(1)
-    stat = (Qz + P.p + Gtl).abs().amax(0)
-    sscale = aQz.amax(0) + P.p.abs().amax(0) + aGtl.amax(0)
+    stat = (_qmul(P, z) + P.p + Gtl).abs().amax(0)
+    zref = torch.maximum(az.amax(0), P.h.abs().amax(0) / P.G.abs().amax(0).amax(0).clamp_min(tiny))
+    qnorm = P.Q.abs().sum(1).amax(0)
+    sscale = (_qmul(P, z, True).amax(0) + qnorm * zref + P.p.abs().amax(0)
+              + (GS.abs() * lam_s.unsqueeze(0)).sum(1).amax(0))
     slack = torch.addcmul(-P.h, P.G[0], z[0])
     rscale = torch.addcmul(P.h.abs(), P.G[0].abs(), az[0])
     for k in range(1, n):
@@ -672,32 +942,44 @@ def _residual(P: _Problem, rows: torch.Tensor, z: torch.Tensor, lam_s: torch.Ten
     return torch.maximum(torch.maximum(stat / sscale.clamp_min(tiny), prim), comp)
 
 
-def _solve_exact(P: _Problem, tol: float, max_iter: Optional[int]):
-    """Active-set solve + certificate + enumeration fallback for uncertified elements."""
-    use_enum = P.b * _n_subsets(P.m, P.n) <= _ENUM_DIRECT_MAX
+def _solve_exact(P: _Problem, tol: float, max_iter: Optional[int], out_dtype: torch.dtype):
+    """Exact solve with certificate; each exact method is the other's fallback.
+
+    Small batches are enumerated (fewest torch ops), larger ones use the dual
+    active-set method.  Elements the first method does not certify are solved
+    again by the other one (enumeration only within ``_FALLBACK_BUDGET``), and
+    the answer with the smaller certificate is kept.  The certificate is
+    computed in P.dtype, on the rounded answer when the output dtype is lower.
+    """
+    K = _n_subsets(P.m, P.n)
+    iters = max_iter or (4 * P.m + 4 * P.n + 8)
+    host = P.Gn.device.type == "cpu"
+    use_enum = P.b * K <= _ENUM_DIRECT_MAX
     if use_enum:
         act = _enumerate(P)
     else:
-        iters = max_iter or (4 * P.m + 4 * P.n + 8)
-        act = _dual_active_set(P, iters, host_checks=P.Gn.device.type == "cpu")
-    z, lam_s, Np = _finish(P, act)
-    res = _residual(P, act.rows, z, lam_s)
+        act = _dual_active_set(P, iters, host_checks=host)
+    z, lam_s, Np, GS = _finish(P, act)
+    res = _residual(P, GS, act.rows, z, lam_s)
+    retry = (~((res <= tol) & act.found)).nonzero().squeeze(-1)
     if not use_enum:
-        retry = (~((res <= tol) & act.found)).nonzero().squeeze(-1)
-        if retry.numel():
-            Ps = P.select(retry)
-            sub = _enumerate(Ps)
-            z2, lam2, Np2 = _finish(Ps, sub)
-            res2 = _residual(Ps, sub.rows, z2, lam2)
-            better = (~(res2 >= res[retry])).nonzero().squeeze(-1)  # keep the smaller certificate
-            if better.numel():
-                idx = retry[better]
-                sub = _ActiveSet(*(t[..., better] for t in sub))
-                act = act.merge(idx, sub)
-                z = z.index_copy(-1, idx, z2[..., better])
-                lam_s = lam_s.index_copy(-1, idx, lam2[..., better])
-                Np = Np.index_copy(-1, idx, Np2[..., better])
-                res = res.index_copy(-1, idx, res2[..., better])
+        retry = retry[: max(1, _FALLBACK_BUDGET // K)]
+    if retry.numel():
+        Ps = P.select(retry)
+        sub = _dual_active_set(Ps, iters, host_checks=host) if use_enum else _enumerate(Ps)
+        z2, lam2, Np2, GS2 = _finish(Ps, sub)
+        res2 = _residual(Ps, GS2, sub.rows, z2, lam2)
+        better = (~(res2 >= res[retry])).nonzero().squeeze(-1)  # keep the smaller certificate
+        if better.numel():
+            idx = retry[better]
+            act = act.merge(idx, _ActiveSet(*(t[..., better] for t in sub)))
+            z = z.index_copy(-1, idx, z2[..., better])
+            lam_s = lam_s.index_copy(-1, idx, lam2[..., better])
+            Np = Np.index_copy(-1, idx, Np2[..., better])
+            res = res.index_copy(-1, idx, res2[..., better])
+    if out_dtype != P.dtype:
+        rnd = lambda t: t.to(out_dtype).to(P.dtype)  # noqa: E731
+        res = _residual(P, P.G.gather(1, act.rows.unsqueeze(0).expand(P.n, P.n, -1)), act.rows, rnd(z), rnd(lam_s))
     return act, z, lam_s, Np, res
 
 
@@ -711,7 +993,8 @@ def kkt_residual(Q, p, G, h, z, lam) -> torch.Tensor:
 
     Returns ``[*B]``, the max of four normwise-relative violations:
 
-    * stationarity     ‖Qz + p + Gᵀλ‖∞ / (‖|Q||z|‖∞ + ‖p‖∞ + ‖|G|ᵀ|λ|‖∞)
+    * stationarity     ‖Qz + p + Gᵀλ‖∞ / (‖|Q||z|‖∞ + ‖Q‖∞ ζ + ‖p‖∞ + ‖|G|ᵀ|λ|‖∞),
+      ζ = max(‖z‖∞, ‖h‖∞/‖G‖max)
     * primal           max_i (Gz − h)_i⁺ / s,   s = max_i (|G||z| + |h|)_i
     * dual             max_i (−λ_i)⁺ / ‖λ‖∞
     * complementarity  max_i |λ_i (Gz − h)_i| / (‖λ‖∞ · s)
@@ -722,11 +1005,18 @@ def kkt_residual(Q, p, G, h, z, lam) -> torch.Tensor:
     """
     tiny = torch.finfo(z.dtype).tiny
     Qs = 0.5 * (Q + Q.mT)
+    aQ = Qs.abs()
     Qz = (Qs @ z.unsqueeze(-1)).squeeze(-1)
     Gtl = (lam.unsqueeze(-2) @ G).squeeze(-2)
     stat = (Qz + p + Gtl).abs().amax(-1)
+    # |z| is floored by the scale the constraints set, ‖h‖/‖G‖, so that an
+    # optimum at z = 0 (p = 0) does not make the relative measure 0/0
+    zref = z.abs().amax(-1)
+    if G.shape[-2]:
+        zref = torch.maximum(zref, h.abs().amax(-1) / G.abs().amax((-2, -1)).clamp_min(tiny))
     sscale = (
-        (Qs.abs() @ z.abs().unsqueeze(-1)).squeeze(-1).amax(-1)
+        (aQ @ z.abs().unsqueeze(-1)).squeeze(-1).amax(-1)
+        + aQ.sum(-1).amax(-1) * zref
         + p.abs().amax(-1)
         + (lam.abs().unsqueeze(-2) @ G.abs()).squeeze(-2).amax(-1)
     )
@@ -770,15 +1060,16 @@ class _ExactQPFunction(torch.autograd.Function):
         if not finite:
             raise ValueError("QP inputs contain NaN or inf (in Q, p, G or h)")
         P = _Problem.build(Q, p, G, h, batch, n, m, diagonal)
-        tol = opts["tol"] if opts["tol"] is not None else default_tol(P.dtype)
-        act, z, lam_s, Np, res = _solve_exact(P, tol, opts["max_iter"])
+        out_dtype = opts["out_dtype"]
+        tol = opts["tol"] if opts["tol"] is not None else default_tol(out_dtype, P.dtype)
+        act, z, lam_s, Np, res = _solve_exact(P, tol, opts["max_iter"], out_dtype)
         b = P.b
         if any(ctx.needs_input_grad[:4]):
             ctx.W = P.W
             ctx.save_for_backward(act.rows, act.occ, Np, act.H, z, lam_s)
         ctx.meta = (batch, n, m, b, Q.shape, p.shape, G.shape, h.shape)
         lam = torch.zeros(m, b, dtype=P.dtype, device=z.device).scatter_add_(0, act.rows, lam_s)
-        active = torch.zeros(m, b, dtype=torch.bool, device=z.device).scatter_(0, act.rows, act.occ > 0)
+        active = torch.zeros(m, b, dtype=P.dtype, device=z.device).scatter_add_(0, act.rows, act.occ) > 0
         outs = (
             z.T.reshape(batch + (n,)),
             lam.T.reshape(batch + (m,)),
@@ -797,15 +1088,8 @@ class _ExactQPFunction(torch.autograd.Function):
         batch, n, m, b, Qshape, pshape, Gshape, hshape = ctx.meta
         dt, dev = z.dtype, z.device
         v = gz.reshape(b, n).T if gz is not None else torch.zeros(n, b, dtype=dt, device=dev)
-        vh = W.inv_l(v)
-        ah = sum(H[:, k] * vh[k] for k in range(n))  # H v̂
-        w = vh
-        if glam is not None:
-            vl = glam.reshape(b, m).T.gather(0, rows) * occ
-            ntv = (Np * vl.unsqueeze(1)).sum(0)  # N⁺ᵀ v_λ
-            w, ah = vh - ntv, ah + ntv
-        bS = sum(Np[:, k] * w[k] for k in range(n)) * occ  # b = N⁺(v̂ − N⁺ᵀ v_λ)
-        a = W.inv_lt(ah)  # a = L⁻ᵀ(H v̂ + N⁺ᵀ v_λ)
+        vl = glam.reshape(b, m).T.gather(0, rows) * occ if glam is not None else None
+        a, bS = _kkt_solve(W, Np, H, occ, v, vl)  # [a; b] = K⁻¹ [v; v_λ]
         need = ctx.needs_input_grad
         gQ = gp = gG = gh = None
         if need[0]:
@@ -920,10 +1204,11 @@ def solve_qp_full(
         backend: ``"exact"`` (n ≤ 4; certified active-set solver) or
             ``"qpth"`` (qpth's interior-point solver, then KKT-checked).
         repair: qpth backend only: replace answers that fail the KKT check by
-            the exact solver's (needs n ≤ 4).  The exact backend always falls
-            back to full enumeration by itself.
+            the exact solver's (needs n ≤ 4).  The exact backend needs no
+            repair: its two methods are each other's fallback.
         tol: certificate threshold on :func:`kkt_residual` (default
-            :func:`default_tol`: 1e-9 in float64, 2e-4 in float32; 1e-6 for qpth).
+            :func:`default_tol`: 1e-9 for float64 outputs, 1.2e-5 for float32;
+            1e-6 for qpth).
         max_iter: cap on active-set steps (default 4m + 4n + 8).
         warn: warn (``RuntimeWarning``, with the count) about uncertified answers.
 
@@ -934,7 +1219,7 @@ def solve_qp_full(
     if backend not in ("exact", "qpth"):
         raise ValueError(f"unknown backend {backend!r}; expected 'exact' or 'qpth'")
     if backend == "exact" and n > MAX_EXACT_N:
-        raise ValueError(f"exact backend supports n ≤ {MAX_EXACT_N} (got n={n}); use backend='qpth'")
+        raise ValueError(f"exact backend supports n ≤ {MAX_EXACT_N}; use backend='qpth' (got n={n})")
     if backend == "qpth" and repair and n > MAX_EXACT_N:
         raise ValueError(f"repair=True uses the exact backend, which supports n ≤ {MAX_EXACT_N} (got n={n})")
     Q, p, G, h = (t if t.dtype == dtype else t.to(dtype) for t in (Q, p, G, h))
@@ -949,8 +1234,10 @@ def solve_qp_full(
                          torch.zeros(batch + (m,), dtype=torch.bool, device=Q.device),
                          Q.new_zeros(batch), torch.ones(batch, dtype=torch.bool, device=Q.device))
     elif backend == "exact":
-        opts = dict(batch=batch, n=n, m=m, tol=tol, max_iter=max_iter)
-        sol = QPSolution(*_ExactQPFunction.apply(Q, p, G, h, opts))
+        cdt = _compute_dtype(dtype, Q.device)
+        opts = dict(batch=batch, n=n, m=m, tol=tol, max_iter=max_iter, out_dtype=dtype)
+        z, lam, active, res, ok = _ExactQPFunction.apply(*(t.to(cdt) for t in (Q, p, G, h)), opts)
+        sol = QPSolution(z.to(dtype), lam.to(dtype), active, res.to(dtype), ok)
     else:
         z, lam, active, res, ok = _solve_qpth(Q, p, G, h, batch, n, m, _QPTH_TOL if tol is None else tol)
         z, lam, res = z.to(dtype), lam.to(dtype), res.to(dtype)

@@ -1,0 +1,372 @@
+"""Benchmark: exact certified QP solver vs qpth on HOCBF-shaped problems.
+
+Measures, in one run and side by side:
+
+* median wall time (interleaved rounds, see ``time_side_by_side``) of forward
+  (no grad) and forward+backward (gradients for Q, p, G, h) for ``solve_qp(backend="exact")`` and raw ``qpth.qp.QPFunction``
+  at B = 1, 3, 96, 768, 3072, 12288 in float32 and float64 (n = 3, m = 9:
+  z = (u_x, u_y, ε), 5 barrier rows + 4 box rows, one shared Q);
+* accuracy of both against cvxpy + Clarabel on a sample (max error, share of
+  answers off by more than 1e-6 in float64 / 1e-4 in float32);
+* the number of exact-solver answers failing the KKT certificate over ≥ 1e5
+  random HOCBF problems (2-D: n = 3, m = 9; 3-D: n = 4, m = 14);
+* cost against the number of rows (m = 8, 16, 32) at B = 3072, float64;
+* the headline shape on a second, "typical" distribution (policy action inside
+  the box, few barrier rows violated), since the exact solver's cost grows with
+  the number of active rows and qpth's does not.
+
+Usage:  python benchmarks/bench_qp.py [--quick] [--out PATH] [--threads N]
+                                      [--max-qpth-batch B]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from safe_torchrl.safety.qp import kkt_residual, solve_qp, solve_qp_full  # noqa: E402
+
+BATCHES = (1, 3, 96, 768, 3072, 12288)
+F64 = torch.float64
+
+
+# --------------------------------------------------------------------------
+# problems
+# --------------------------------------------------------------------------
+
+
+def hocbf_problems(B, n, n_barrier, dtype=F64, seed=0, k_eps=1e3, u_max=1.5, typical=False):
+    """HOCBF-shaped QPs: Q = diag(1, …, 1, Kε), p = (−u_rl, 0), rows [a, −1]·z ≤ b and ±u_i ≤ u_max.
+
+    Default ("demanding"): u_rl ~ N(0, 2²), so box rows are often active, and
+    b = a·u_rl + 0.4 + N(0, 1), about a third of the barrier rows violated at u_rl
+    (≈ 2.6 active rows per problem).  ``typical``: u_rl uniform inside the box
+    (a squashed policy output) and b = a·u_rl + 0.8 + 0.6·N(0, 1), ~10% violated.
+    """
+    g = torch.Generator().manual_seed(seed)
+    nu = n - 1
+    Q = torch.diag(torch.tensor([1.0] * nu + [k_eps], dtype=F64))
+    if typical:
+        u_rl = 0.9 * u_max * (2 * torch.rand(B, nu, generator=g, dtype=F64) - 1)
+        off, spread = 0.8, 0.6
+    else:
+        u_rl = 2.0 * torch.randn(B, nu, generator=g, dtype=F64)
+        off, spread = 0.4, 1.0
+    p = torch.cat([-u_rl, torch.zeros(B, 1, dtype=F64)], -1)
+    a = torch.randn(B, n_barrier, nu, generator=g, dtype=F64)
+    b = (a @ u_rl.unsqueeze(-1)).squeeze(-1) + off + spread * torch.randn(B, n_barrier, generator=g, dtype=F64)
+    Gb = torch.cat([a, -torch.ones(B, n_barrier, 1, dtype=F64)], -1)
+    eye = torch.eye(nu, dtype=F64)
+    Gbox = torch.cat([torch.cat([eye, -eye]), torch.zeros(2 * nu, 1, dtype=F64)], -1).expand(B, 2 * nu, n)
+    G = torch.cat([Gb, Gbox], 1).contiguous()
+    h = torch.cat([b, torch.full((B, 2 * nu), u_max, dtype=F64)], 1)
+    return tuple(t.to(dtype) for t in (Q, p, G, h))
+
+
+def cvx_solve(Q, p, G, h):
+    import cvxpy as cp
+
+    n = Q.shape[-1]
+    Qs = 0.5 * (Q + Q.T)
+
+    def solve(**tols):
+        z = cp.Variable(n)
+        cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(Qs)) + p @ z), [G @ z <= h]).solve(
+            solver=cp.CLARABEL, **tols)
+        return np.asarray(z.value)
+
+    try:
+        return solve(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
+    except cp.error.SolverError:
+        return solve()
+
+
+# --------------------------------------------------------------------------
+# solvers under test
+# --------------------------------------------------------------------------
+
+
+def qpth_solve(Q, p, G, h):
+    """Raw qpth with every argument expanded to the batch (qpth averages, not
+    sums, the gradients of arguments it broadcasts itself)."""
+    from qpth.qp import QPFunction
+
+    B, m, n = G.shape
+    e = torch.empty(0, dtype=G.dtype)
+    return QPFunction(verbose=-1)(Q.expand(B, n, n), p, G, h, e, e)
+
+
+def exact_solve(Q, p, G, h):
+    return solve_qp(Q, p, G, h)
+
+
+SOLVERS = {"exact": exact_solve, "qpth": qpth_solve}
+
+
+def make_case(name, B, dtype, mode, n_barrier=5, typical=False):
+    """A zero-argument callable running one solve (and backward) of a fixed batch."""
+    Q, p, G, h = hocbf_problems(B, 3, n_barrier, dtype, seed=B, typical=typical)
+    w = torch.randn(B, 3, dtype=dtype, generator=torch.Generator().manual_seed(1))
+    solve = SOLVERS[name]
+    if mode == "fwd":
+        def fn():
+            with torch.no_grad():
+                solve(Q, p, G, h)
+        return fn
+    ins = [t.clone().requires_grad_() for t in (Q, p, G, h)]
+
+    def fn():
+        for t in ins:
+            t.grad = None
+        (solve(*ins) * w).sum().backward()
+    return fn
+
+
+def time_side_by_side(fns, quick):
+    """Median seconds per call of each callable, sampled in interleaved rounds.
+
+    One round runs every solver (5 calls of the exact solver, 1 of qpth), so
+    both are measured over the same wall-clock window: on a shared machine the
+    load changes within seconds, and back-to-back blocks would compare
+    different conditions.  Two warm-up calls each.
+    """
+    inner = {"exact": 5, "qpth": 1}
+    min_rounds, max_rounds, budget = (2, 4, 0.5) if quick else (3, 12, 3.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for fn in fns.values():
+            fn()
+            fn()
+        times = {k: [] for k in fns}
+        t_start, rounds = time.perf_counter(), 0
+        while rounds < min_rounds or (time.perf_counter() - t_start < budget and rounds < max_rounds):
+            for k, fn in fns.items():
+                for _ in range(inner[k]):
+                    t0 = time.perf_counter()
+                    fn()
+                    times[k].append(time.perf_counter() - t0)
+            rounds += 1
+    return {k: (statistics.median(v), min(v), len(v)) for k, v in times.items()}
+
+
+# --------------------------------------------------------------------------
+# sections
+# --------------------------------------------------------------------------
+
+
+def timing_section(args):
+    rows = []
+    batches = BATCHES if not args.quick else (1, 3, 96, 768, 3072)
+    for dtype in (F64, torch.float32):
+        for B in batches:
+            for mode in ("fwd", "fwd+bwd"):
+                names = ["exact"] + (["qpth"] if B <= args.max_qpth_batch else [])
+                res = time_side_by_side({k: make_case(k, B, dtype, mode) for k in names}, args.quick)
+                entry = {"dtype": str(dtype).replace("torch.", ""), "B": B, "mode": mode}
+                for k in ("exact", "qpth"):
+                    med, best, reps = res.get(k, (None, None, 0))
+                    entry[k + "_ms"] = med * 1e3 if med is not None else None
+                    entry[k + "_min_ms"] = best * 1e3 if best is not None else None
+                    entry[k + "_reps"] = reps
+                q, e = entry["qpth_ms"], entry["exact_ms"]
+                entry["speedup"] = q / e if q else None
+                rows.append(entry)
+                print(f"  {entry['dtype']:8s} B={B:6d} {mode:8s} exact {e:9.3f} ms   qpth "
+                      + (f"{q:9.2f} ms   ×{q / e:6.1f}" if q else "   (skipped)"), flush=True)
+    return rows
+
+
+def accuracy_section(args):
+    out = {}
+    count = 60 if args.quick else 300
+    for dtype, thr in ((F64, 1e-6), (torch.float32, 1e-4)):
+        Q, p, G, h = hocbf_problems(count, 3, 5, dtype, seed=12345)
+        ref = torch.tensor(np.stack([cvx_solve(Q.double().numpy(), p[i].double().numpy(), G[i].double().numpy(),
+                                               h[i].double().numpy()) for i in range(count)]))
+        scale = ref.abs().amax(-1).clamp_min(1.0)
+        res = {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for name, solve in SOLVERS.items():
+                with torch.no_grad():
+                    z = solve(Q, p, G, h).double()
+                err = (z - ref).abs().amax(-1) / scale
+                err = torch.where(torch.isfinite(err), err, torch.full_like(err, math.inf))
+                res[name] = {"max_err": err.max().item(), "median_err": err.median().item(),
+                             "share_wrong": (err > thr).double().mean().item(), "threshold": thr}
+        sol = solve_qp_full(Q, p, G, h)
+        res["exact"]["certified"] = int(sol.ok.sum())
+        res["mean_active_rows"] = sol.active.sum(-1).double().mean().item()
+        out[str(dtype).replace("torch.", "")] = {"problems": count, **res}
+        print(f"  {dtype}: " + ", ".join(
+            f"{k}: max err {v['max_err']:.2e}, wrong {100 * v['share_wrong']:.1f}%"
+            for k, v in res.items() if isinstance(v, dict)), flush=True)
+    return out
+
+
+def certificate_section(args):
+    total = 20_000 if args.quick else 100_000
+    chunk = 10_000
+    out = {}
+    for label, n, nb in (("2d_n3_m9", 3, 5), ("3d_n4_m14", 4, 8)):
+        fails = worst = checked = 0
+        public_worst = 0.0
+        act = []
+        t0 = time.perf_counter()
+        for k in range(total // chunk):
+            Q, p, G, h = hocbf_problems(chunk, n, nb, seed=10_000 + k)
+            sol = solve_qp_full(Q, p, G, h)
+            fails += int((~sol.ok).sum())
+            worst = max(worst, sol.kkt_residual.max().item())
+            public_worst = max(public_worst, kkt_residual(Q, p, G, h, sol.z, sol.lam).max().item())
+            act.append(sol.active.sum(-1))
+            checked += chunk
+        act = torch.cat(act)
+        out[label] = {"problems": checked, "kkt_failures": fails, "max_kkt_residual": worst,
+                      "max_public_kkt_residual": public_worst, "seconds": time.perf_counter() - t0,
+                      "active_rows_histogram": torch.bincount(act, minlength=n + 1).tolist()}
+        print(f"  {label}: {fails} KKT failures in {checked} problems, max residual {worst:.2e}, "
+              f"active rows {out[label]['active_rows_histogram']}", flush=True)
+    return out
+
+
+def rows_section(args):
+    rows = []
+    B = 768 if args.quick else 3072
+    for m in (8, 16, 32):
+        res = time_side_by_side({k: make_case(k, B, F64, "fwd+bwd", n_barrier=m - 4) for k in ("exact", "qpth")},
+                                args.quick)
+        entry = {"m": m, "B": B, "dtype": "float64", "mode": "fwd+bwd",
+                 "exact_ms": res["exact"][0] * 1e3, "qpth_ms": res["qpth"][0] * 1e3}
+        entry["speedup"] = entry["qpth_ms"] / entry["exact_ms"]
+        rows.append(entry)
+        print(f"  m={m:3d}: exact {entry['exact_ms']:.3f} ms  qpth {entry['qpth_ms']:.1f} ms  "
+              f"×{entry['speedup']:.1f}", flush=True)
+    return rows
+
+
+def distribution_section(args):
+    """Same headline shape on the 'typical' distribution (qpth's cost does not
+    depend on the active set; the active-set method's does)."""
+    rows = []
+    for B in ((768,) if args.quick else (768, 3072)):
+        Q, p, G, h = hocbf_problems(B, 3, 5, seed=B, typical=True)
+        hist = torch.bincount(solve_qp_full(Q, p, G, h).active.sum(-1), minlength=4).tolist()
+        res = time_side_by_side({k: make_case(k, B, F64, "fwd+bwd", typical=True) for k in ("exact", "qpth")},
+                                args.quick)
+        entry = {"distribution": "typical", "B": B, "dtype": "float64", "mode": "fwd+bwd",
+                 "exact_ms": res["exact"][0] * 1e3, "qpth_ms": res["qpth"][0] * 1e3, "active_rows_histogram": hist}
+        entry["speedup"] = entry["qpth_ms"] / entry["exact_ms"]
+        rows.append(entry)
+        print(f"  typical B={B}: exact {entry['exact_ms']:.3f} ms  qpth {entry['qpth_ms']:.1f} ms  "
+              f"×{entry['speedup']:.1f}  active rows {hist}", flush=True)
+    return rows
+
+
+# --------------------------------------------------------------------------
+# report
+# --------------------------------------------------------------------------
+
+
+def cpu_name():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def markdown(report):
+    lines = ["| dtype | B | mode | exact (ms) | qpth (ms) | speed-up |", "|---|---:|---|---:|---:|---:|"]
+    for r in report["timing"]:
+        q = f"{r['qpth_ms']:.2f}" if r["qpth_ms"] else "–"
+        s = f"×{r['speedup']:.1f}" if r["speedup"] else "–"
+        lines.append(f"| {r['dtype']} | {r['B']} | {r['mode']} | {r['exact_ms']:.3f} | {q} | {s} |")
+    lines += ["", "| m (rows) | exact (ms) | qpth (ms) | speed-up |", "|---:|---:|---:|---:|"]
+    for r in report["rows"]:
+        lines.append(f"| {r['m']} | {r['exact_ms']:.3f} | {r['qpth_ms']:.1f} | ×{r['speedup']:.1f} |")
+    lines += ["", "| typical distribution, float64 fwd+bwd | exact (ms) | qpth (ms) | speed-up | active rows 0/1/2/3 |",
+              "|---|---:|---:|---:|---|"]
+    for r in report["typical"]:
+        lines.append(f"| B={r['B']} | {r['exact_ms']:.3f} | {r['qpth_ms']:.1f} | ×{r['speedup']:.1f} | "
+                     f"{'/'.join(map(str, r['active_rows_histogram']))} |")
+    lines += ["", "| dtype | solver | max error | share wrong |", "|---|---|---:|---:|"]
+    for dt, acc in report["accuracy"].items():
+        for name in ("exact", "qpth"):
+            a = acc[name]
+            lines.append(f"| {dt} | {name} | {a['max_err']:.2e} | {100 * a['share_wrong']:.2f}% (>{a['threshold']:g}) |")
+    lines += ["", "| problems | KKT failures (exact) | max residual |", "|---|---:|---:|"]
+    for label, c in report["certificate"].items():
+        lines.append(f"| {label}: {c['problems']} | {c['kkt_failures']} | {c['max_kkt_residual']:.1e} |")
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="short run (fewer repeats, batches and problems)")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                                 "bench_qp.json"))
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch.set_num_threads (default 1: these kernels are too small to gain from "
+                         "intra-op threads, and on a shared machine OpenMP barriers dominate)")
+    ap.add_argument("--max-qpth-batch", type=int, default=12288, help="skip qpth above this batch size")
+    args = ap.parse_args()
+    if args.quick:
+        args.max_qpth_batch = min(args.max_qpth_batch, 768)
+    torch.set_num_threads(args.threads)
+    import qpth
+
+    report = {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "torch": torch.__version__,
+        "qpth": getattr(qpth, "__version__", "0.0.18"),
+        "cpu": cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "quick": args.quick,
+        "problem": "HOCBF: n=3 (u_x, u_y, eps), m=9 (5 barrier + 4 box rows), Q=diag(1,1,1e3) shared; "
+                   "u_rl ~ N(0, 2^2), u_max=1.5, b = a.u_rl + 0.4 + N(0,1) (demanding: ~2.6 active rows)",
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+    }
+    print(f"torch {report['torch']}, {report['cpu']}, threads={report['threads']}", flush=True)
+    print("timing (median):", flush=True)
+    report["timing"] = timing_section(args)
+    print("cost vs rows:", flush=True)
+    report["rows"] = rows_section(args)
+    print("typical distribution:", flush=True)
+    report["typical"] = distribution_section(args)
+    print("accuracy vs cvxpy/Clarabel:", flush=True)
+    report["accuracy"] = accuracy_section(args)
+    print("KKT certificate:", flush=True)
+    report["certificate"] = certificate_section(args)
+    head = next(r for r in report["timing"] if r["dtype"] == "float64" and r["B"] == 3072 and r["mode"] == "fwd+bwd")
+    report["headline"] = {"B": 3072, "dtype": "float64", "mode": "fwd+bwd", "exact_ms": head["exact_ms"],
+                          "qpth_ms": head["qpth_ms"], "speedup": head["speedup"]}
+    report["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
+    md = markdown(report)
+    report["markdown"] = md
+    print("\n" + md)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(report, f, indent=2)
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
