@@ -1,6 +1,6 @@
 """Evaluate a trained policy, deterministically and shielded as it was trained.
 
-    python recipes/evaluate.py checkpoint=results/checkpoints/maddpg_cbf_safe_seed0.pt episodes=100 seed=0
+    python recipes/evaluate.py checkpoint=results/checkpoints/maddpg_cbf_safe_seed0.pt episodes=100 seed=1000
 
 Writes ``eval.json`` (the same keys as the training run's) to the hydra run directory.
 """

@@ -28,7 +28,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from tqdm import tqdm
 
-from safe_torchrl.checkpoint import atomic_save, load, rng_state, set_rng_state
+from safe_torchrl.checkpoint import atomic_save, export_policy, load, rng_state, set_rng_state
 from safe_torchrl.envs import MultiDroneEnv
 from safe_torchrl.evaluation import evaluate
 from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
@@ -121,11 +121,13 @@ def main(cfg: DictConfig) -> None:
         base_env(env).sim.generator.set_state(checkpoint["env_generator"])
 
     def save_checkpoint() -> None:
-        atomic_save({"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
-                     "opt_critic": opt_critic.state_dict(), "noise": noise.state_dict(),
-                     "buffer": buffer.state_dict(), "state": dict(state), "rng": rng_state(),
-                     "env_generator": base_env(env).sim.generator.get_state(),
-                     "actor": actor.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True)}, ckpt_path)
+        full = {"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
+                "opt_critic": opt_critic.state_dict(), "noise": noise.state_dict(),
+                "buffer": buffer.state_dict(), "state": dict(state), "rng": rng_state(),
+                "env_generator": base_env(env).sim.generator.get_state(),
+                "actor": actor.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True)}
+        atomic_save(full, ckpt_path)
+        export_policy(full, ckpt_path.with_name("policy.pt"))  # small: what evaluate.py needs
 
     stop = {"signal": None}
 

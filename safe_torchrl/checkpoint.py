@@ -11,7 +11,7 @@ from typing import Any, Dict
 import numpy as np
 import torch
 
-__all__ = ["atomic_save", "load", "rng_state", "set_rng_state"]
+__all__ = ["atomic_save", "load", "rng_state", "set_rng_state", "export_policy"]
 
 
 def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
@@ -52,3 +52,10 @@ def set_rng_state(state: Dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
+
+
+def export_policy(checkpoint: Dict[str, Any], path: str | os.PathLike) -> Path:
+    """Write the small part of a training checkpoint a policy needs (actor weights, config,
+    counters): kilobytes instead of the replay buffer's hundreds of megabytes."""
+    small = {k: checkpoint[k] for k in ("actor", "config", "state")}
+    return atomic_save(small, path)

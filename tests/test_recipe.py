@@ -104,7 +104,7 @@ def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path):
     env = {**os.environ, "WANDB_MODE": "offline"}
     out = tmp_path / "eval"
     proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "evaluate.py"),
-                           f"checkpoint={train / 'checkpoints' / 'last.pt'}", "episodes=4", "seed=1000",
+                           f"checkpoint={train / 'checkpoints' / 'policy.pt'}", "episodes=4", "seed=1000",
                            f"hydra.run.dir={out}", "record=true"],
                           capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -227,8 +227,11 @@ def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radiu
         raise ValueError(f"obstacle positions must be [*B, M, {d}] with *B={tuple(batch)}, got {tuple(obstacle_position.shape)}")
     if obstacle_radius.shape != obstacle_position.shape[:-1]:
         raise ValueError(f"obstacle radii must be {tuple(obstacle_position.shape[:-1])}, got {tuple(obstacle_radius.shape)}")
-    if not bool(torch.isfinite(nominal).all()):
-        raise ValueError("the nominal action contains NaN or inf: the policy diverged (check its loss/learning rate)")
-    for name, x in (("position", position), ("velocity", velocity), ("obstacle position", obstacle_position), ("obstacle radius", obstacle_radius)):
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError(f"the {name} given to the safety layer contains NaN or inf")
+    values = (("nominal action", nominal), ("position", position), ("velocity", velocity),
+              ("obstacle position", obstacle_position), ("obstacle radius", obstacle_radius))
+    finite = torch.stack([torch.isfinite(x).all() for _, x in values])
+    if not bool(finite.all()):  # one host sync on the hot path; the message is built only on failure
+        name = values[int((~finite).nonzero()[0])][0]
+        if name == "nominal action":
+            raise ValueError("the nominal action contains NaN or inf: the policy diverged (check its loss/learning rate)")
+        raise ValueError(f"the {name} given to the safety layer contains NaN or inf")
