@@ -21,7 +21,6 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
@@ -30,7 +29,7 @@ from tqdm import tqdm
 
 from safe_torchrl.checkpoint import atomic_save, export_policy, load, rng_state, set_rng_state
 from safe_torchrl.envs import MultiDroneEnv
-from safe_torchrl.evaluation import evaluate
+from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
 from safe_torchrl.safety import HOCBFSafetyTransform
 
@@ -48,19 +47,6 @@ def make_env(cfg: DictConfig, scenario, num_envs: int, seed: int):
     if cfg.safety == "filter":  # the shield is part of the environment: the losses never see it
         env = env.append_transform(HOCBFSafetyTransform.from_scenario(scenario, **shield_kwargs(cfg)))
     return env
-
-
-def shield_stats(data: TensorDictBase) -> dict:
-    """Slack share and intervention of the executed actions (root for hocbf, next for filter)."""
-    for prefix in ((), ("next",)):
-        key = (*prefix, "agents", "shield", "slack")
-        if key in data.keys(True):
-            slack = data.get(key)
-            inter = data.get((*prefix, "agents", "shield", "intervention"))
-            return {"shield/slack_share": float((slack > 0).float().mean()),
-                    "shield/intervention_mean": float(inter.mean()),
-                    "shield/intervened_share": float((inter > 1e-6).float().mean())}
-    return {}
 
 
 @hydra.main(config_path=".", config_name="maddpg_cbf", version_base="1.3")
@@ -192,7 +178,7 @@ def main(cfg: DictConfig) -> None:
             "perf/frames_per_s": state["frames"] / max(wall, 1e-9),
             "perf/qp_time_share": qp_share,
             "exploration/sigma": float(noise.sigma),
-            **shield_stats(data),
+            **{f"shield/{k}": v for k, v in shield_metrics(data).items() if k in SHIELD_METRICS and v is not None},
         }
 
         # evaluate

@@ -45,7 +45,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
 from safe_torchrl.envs.scenario import DroneScenario
 
-__all__ = ["wilson_interval", "episode_metrics", "evaluate", "SHIELD_METRICS"]
+__all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "SHIELD_METRICS"]
 
 #: Keys of the shield metrics; they are None when the rollout carries no shield diagnostics.
 SHIELD_METRICS = (
@@ -265,6 +265,15 @@ def _shield_metrics(rollout: TensorDictBase, shape: torch.Size) -> dict:
         "active_rows_mean": float(active.double().mean()),
         "qp_fail_share": float((~ok.bool()).double().mean()),
     }
+
+
+def shield_metrics(rollout: TensorDictBase) -> dict:
+    """The shield's diagnostics (:data:`SHIELD_METRICS`, None when absent) of any batch of
+    transitions with batch dims ``rollout.batch_size`` — e.g. a collector's batch in training."""
+    source = _shield_source(rollout)
+    if source is None:
+        return _shield_metrics(rollout, torch.Size())
+    return _shield_metrics(rollout, source.get(_DIAGNOSTICS[0]).shape[: rollout.batch_dims + 1])
 
 
 # ---------------------------------------------------------------------------------------- trajectories
