@@ -120,53 +120,33 @@ class MultiDroneEnv(EnvBase):
     def _set_seed(self, seed: Optional[int]) -> None:
         self.sim.seed(seed)
 
-    def _observation(self, flags: dict) -> dict:
-        sim = self.sim
-        return {
-            "agents": {
-                "observation": flags["observation"],
-                "position": sim.position,
-                "velocity": sim.velocity,
-                "target": sim.target,
-                "info": {
-                    "collision_team": flags["collision_team"].unsqueeze(-1),
-                    "collision_obstacle": flags["collision_obstacle"].unsqueeze(-1),
-                    "reached": flags["reached"].unsqueeze(-1),
-                },
-            },
-            "obstacles": {"position": sim.obstacle_position, "radius": sim.obstacle_radius},
-        }
-
-    def _done_entries(self, truncated: torch.Tensor) -> dict:
-        n = self.scenario.n_drones
-        root = truncated.unsqueeze(-1)
-        per_agent = root.unsqueeze(-2).expand(-1, n, 1)
-        never = torch.zeros_like(root)
-        return {
-            "done": root,
-            "terminated": never,
-            "truncated": root,
-            "agents_done": {
-                "done": per_agent,
-                "terminated": never.unsqueeze(-2).expand(-1, n, 1),
-                "truncated": per_agent,
-            },
-        }
-
     def _pack(self, flags: dict, truncated: torch.Tensor, reward: Optional[torch.Tensor]) -> TensorDictBase:
-        sc, b, dev = self.scenario, self.batch_size, self.device
-        obs = self._observation(flags)
-        done = self._done_entries(truncated)
-        agents = obs["agents"]
-        agents.update(done.pop("agents_done"))
+        """The simulator's state and flags as the TensorDict of the specs (see the class docstring)."""
+        sim, n, b, dev = self.sim, self.scenario.n_drones, self.batch_size, self.device
+        done = truncated.unsqueeze(-1)  # [B, 1]; episodes only truncate
+        never = torch.zeros_like(done)
+        per_agent = lambda x: x.unsqueeze(-2).expand(-1, n, 1)  # noqa: E731
+        agents = {
+            "observation": flags["observation"],
+            "position": sim.position,
+            "velocity": sim.velocity,
+            "target": sim.target,
+            "info": TensorDict({k: flags[k].unsqueeze(-1) for k in ("collision_team", "collision_obstacle", "reached")},
+                               batch_size=(*b, n), device=dev),
+            "done": per_agent(done),
+            "terminated": per_agent(never),
+            "truncated": per_agent(done),
+        }
         if reward is not None:
             agents["reward"] = reward.unsqueeze(-1)
-        agents["info"] = TensorDict(agents["info"], batch_size=(*b, sc.n_drones), device=dev)
         return TensorDict(
             {
-                "agents": TensorDict(agents, batch_size=(*b, sc.n_drones), device=dev),
-                "obstacles": TensorDict(obs["obstacles"], batch_size=(*b, sc.n_obstacles), device=dev),
-                **done,
+                "agents": TensorDict(agents, batch_size=(*b, n), device=dev),
+                "obstacles": TensorDict({"position": sim.obstacle_position, "radius": sim.obstacle_radius},
+                                        batch_size=(*b, self.scenario.n_obstacles), device=dev),
+                "done": done,
+                "terminated": never,
+                "truncated": done,
             },
             batch_size=b,
             device=dev,

@@ -111,19 +111,15 @@ def hocbf_rows(
         dist2 = r.square().sum(-1)
         if max_obstacles is not None and max_obstacles < r.shape[-2]:
             idx = _nearest(dist2, max_obstacles)
-            r = r.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
-            dist2 = dist2.gather(-1, idx)
+            r, dist2 = _take(r, idx), dist2.gather(-1, idx)
             delta = delta.expand(*batch, n, delta.shape[-1]).gather(-1, idx)
         v = velocity.unsqueeze(-2)
         bound = 2 * v.square().sum(-1) + 2 * k2 * (r * v).sum(-1) + k1 * (dist2 - delta.square())
-        G = torch.cat([-2 * r, -torch.ones_like(dist2).unsqueeze(-1)], dim=-1)
-        if sensing_radius is not None:
-            far = dist2.sqrt() - delta > sensing_radius
-            G, bound = _inert_where(far, G, bound)
+        G, bound = _slack_rows(r, dist2, delta, bound, sensing_radius)
         rows_G.append(G)
         rows_h.append(bound)
 
-    # teammate rows (reciprocal half)
+    # teammate rows
     if n > 1:
         r = position.unsqueeze(-2) - position.unsqueeze(-3)  # [*B, N, N, d], r[i, j] = p_i − p_j
         w = velocity.unsqueeze(-2) - velocity.unsqueeze(-3)
@@ -136,9 +132,7 @@ def hocbf_rows(
         else:
             # the nearest ones (self excluded by an infinite distance)
             idx = _nearest(dist2.masked_fill(eye, float("inf")), max_neighbours)  # [*B, N, k]
-        r = r.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
-        w = w.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
-        dist2 = dist2.gather(-1, idx)
+        r, w, dist2 = _take(r, idx), _take(w, idx), dist2.gather(-1, idx)
         delta_t = 2 * drone_radius + margin
         h_team = dist2 - delta_t**2
         if team_mode == "reciprocal":
@@ -148,10 +142,7 @@ def hocbf_rows(
             v_i = velocity.unsqueeze(-2)
             psi = 2 * (r * v_i).sum(-1) + 0.5 * p_slow * h_team
             bound = 2 * (w * v_i).sum(-1) + p_slow * (r * w).sum(-1) + p_fast * psi
-        G = torch.cat([-2 * r, -torch.ones_like(dist2).unsqueeze(-1)], dim=-1)
-        if sensing_radius is not None:
-            far = dist2.sqrt() - delta_t > sensing_radius
-            G, bound = _inert_where(far, G, bound)
+        G, bound = _slack_rows(r, dist2, delta_t, bound, sensing_radius)
         rows_G.append(G)
         rows_h.append(bound)
 
@@ -176,6 +167,15 @@ def hocbf_rows(
     return G, h
 
 
-def _inert_where(mask: torch.Tensor, G: torch.Tensor, h: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Replace rows where mask is True by the inert row 0·z ≤ 1."""
-    return G.masked_fill(mask.unsqueeze(-1), 0.0), h.masked_fill(mask, 1.0)
+def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x [..., K, d] at the entities idx [..., k] -> [..., k, d]."""
+    return x.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, x.shape[-1]))
+
+
+def _slack_rows(r, dist2, delta, bound, sensing_radius) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Rows −2rᵀu − ε ≤ bound, inert (0·z ≤ 1) where the surface is beyond the sensing radius."""
+    G = torch.cat([-2 * r, -torch.ones_like(dist2).unsqueeze(-1)], dim=-1)
+    if sensing_radius is not None:
+        far = (dist2.sqrt() - delta > sensing_radius).unsqueeze(-1)
+        G, bound = G.masked_fill(far, 0.0), bound.masked_fill(far.squeeze(-1), 1.0)
+    return G, bound
