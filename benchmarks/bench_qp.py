@@ -39,6 +39,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from safe_torchrl.safety.qp import kkt_residual, solve_qp, solve_qp_full  # noqa: E402
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+from test_qp import cvx_solve  # noqa: E402  (one cvxpy/Clarabel reference for tests and benchmark)
+
 BATCHES = (1, 3, 96, 768, 3072, 12288)
 F64 = torch.float64
 
@@ -74,24 +77,6 @@ def hocbf_problems(B, n, n_barrier, dtype=F64, seed=0, k_eps=1e3, u_max=1.5, typ
     G = torch.cat([Gb, Gbox], 1).contiguous()
     h = torch.cat([b, torch.full((B, 2 * nu), u_max, dtype=F64)], 1)
     return tuple(t.to(dtype) for t in (Q, p, G, h))
-
-
-def cvx_solve(Q, p, G, h):
-    import cvxpy as cp
-
-    n = Q.shape[-1]
-    Qs = 0.5 * (Q + Q.T)
-
-    def solve(**tols):
-        z = cp.Variable(n)
-        cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(Qs)) + p @ z), [G @ z <= h]).solve(
-            solver=cp.CLARABEL, **tols)
-        return np.asarray(z.value)
-
-    try:
-        return solve(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
-    except cp.error.SolverError:
-        return solve()
 
 
 # --------------------------------------------------------------------------
