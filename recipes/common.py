@@ -1,4 +1,4 @@
-"""What the recipes share: reading the config into a scenario, validating it, logging."""
+"""What the recipes share: config → scenario/env/shield, validation, logging, loading a policy."""
 
 from __future__ import annotations
 
@@ -9,7 +9,10 @@ from typing import Optional
 
 from omegaconf import DictConfig, OmegaConf
 
-from safe_torchrl.envs import DroneScenario
+from safe_torchrl.checkpoint import load
+from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+from safe_torchrl.models import make_actor
+from safe_torchrl.safety import HOCBFSafetyTransform
 
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
@@ -33,6 +36,33 @@ def make_scenario(cfg: DictConfig) -> DroneScenario:
         raise ValueError(f"bad env.* value: {err}") from None
 
 
+def shield_kwargs(cfg: DictConfig) -> dict:
+    """HOCBFSafetyLayer / HOCBFSafetyTransform keyword arguments from ``cfg.shield``."""
+    kw = OmegaConf.to_container(cfg.shield, resolve=True)
+    kw["poles"] = tuple(kw["poles"])
+    return kw
+
+
+def make_env(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int):
+    """The batched env of a run; with ``safety=filter`` the shield is part of it."""
+    env = MultiDroneEnv(scenario, num_envs=num_envs, seed=seed, device=cfg.device)
+    if cfg.safety == "filter":  # the losses never see the shield
+        env = env.append_transform(HOCBFSafetyTransform.from_scenario(scenario, **shield_kwargs(cfg)))
+    return env
+
+
+def load_policy(path, device: str = "cpu"):
+    """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained."""
+    ckpt = load(path)
+    cfg = OmegaConf.create(ckpt["config"])
+    cfg.device = device
+    scenario = make_scenario(cfg)
+    actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, device,
+                          layer_kwargs=shield_kwargs(cfg))
+    actor.load_state_dict(ckpt["actor"])
+    return actor, scenario, cfg, ckpt
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Fail at start, with the config key, on values that would fail (or mislead) later."""
 
@@ -40,6 +70,7 @@ def validate_config(cfg: DictConfig) -> None:
         if not ok:
             raise ValueError(f"config {key}={OmegaConf.select(cfg, key)!r} is invalid: must be {rule}")
 
+    need(cfg.resume in (True, False, "auto"), "resume", "true, false or auto")
     need(cfg.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}")
     need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
@@ -56,6 +87,7 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.buffer.batch_size <= cfg.buffer.size, "buffer.batch_size", f"<= buffer.size={cfg.buffer.size}")
     for key in ("optim.lr_actor", "optim.lr_critic", "optim.max_grad_norm", "optim.tau"):
         need(float(OmegaConf.select(cfg, key)) > 0, key, "> 0")
+    need(float(cfg.optim.intervention_coef) >= 0, "optim.intervention_coef", ">= 0")
     need(0 < float(cfg.optim.gamma) < 1, "optim.gamma", "in (0, 1)")
     need(0 < float(cfg.optim.tau) <= 1, "optim.tau", "in (0, 1]")
     need(0 < float(cfg.exploration.anneal_fraction) <= 1, "exploration.anneal_fraction", "in (0, 1]")

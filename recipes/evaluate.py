@@ -13,14 +13,11 @@ from pathlib import Path
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from safe_torchrl.checkpoint import load
 from safe_torchrl.evaluation import evaluate
-from safe_torchrl.models import make_actor
 
-from common import make_scenario
-from maddpg_cbf import make_env, shield_kwargs
+from common import load_policy, make_env
 
 
 @hydra.main(config_path=".", config_name="evaluate", version_base="1.3")
@@ -28,13 +25,7 @@ def main(cfg: DictConfig) -> None:
     if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
         raise ValueError(f"config episodes={cfg.episodes!r} is invalid: must be a positive int")
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    ckpt = load(cfg.checkpoint)
-    train_cfg = OmegaConf.create(ckpt["config"])
-    train_cfg.device = cfg.device
-    scenario = make_scenario(train_cfg)
-    actor, _ = make_actor(scenario, train_cfg.safety, train_cfg.model.hidden, train_cfg.model.share_params,
-                          cfg.device, layer_kwargs=shield_kwargs(train_cfg))
-    actor.load_state_dict(ckpt["actor"])
+    actor, scenario, train_cfg, ckpt = load_policy(cfg.checkpoint, cfg.device)
     env = make_env(train_cfg, scenario, cfg.episodes, cfg.seed)
     metrics = evaluate(actor, scenario, episodes=cfg.episodes, seed=cfg.seed, env=env, record=cfg.record)
     trajectories = metrics.pop("trajectories", None)

@@ -4,6 +4,7 @@
     python recipes/maddpg_cbf.py algorithm=iddpg safety=none       # a baseline
     python recipes/maddpg_cbf.py collector.total_frames=64000 logger.backend=csv
     python recipes/maddpg_cbf.py resume=true hydra.run.dir=outputs/my_run
+    python recipes/maddpg_cbf.py +experiment=paper_sweep          # the paper's comparison (multirun)
 
 The loop reads top to bottom: collect → extend the buffer → update → soft-update → log →
 evaluate → checkpoint. The run directory gets ``checkpoints/``, the wandb offline run, a CSV
@@ -24,29 +25,15 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import SoftUpdate, ValueEstimators
 from tqdm import tqdm
 
 from safe_torchrl.checkpoint import atomic_save, export_policy, load, rng_state, set_rng_state
-from safe_torchrl.envs import MultiDroneEnv
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
-from safe_torchrl.safety import HOCBFSafetyTransform
+from safe_torchrl.objectives import SafeDDPGLoss
 
-from common import RunLogger, base_env, make_scenario, validate_config
-
-
-def shield_kwargs(cfg: DictConfig) -> dict:
-    kw = OmegaConf.to_container(cfg.shield, resolve=True)
-    kw["poles"] = tuple(kw["poles"])
-    return kw
-
-
-def make_env(cfg: DictConfig, scenario, num_envs: int, seed: int):
-    env = MultiDroneEnv(scenario, num_envs=num_envs, seed=seed, device=cfg.device)
-    if cfg.safety == "filter":  # the shield is part of the environment: the losses never see it
-        env = env.append_transform(HOCBFSafetyTransform.from_scenario(scenario, **shield_kwargs(cfg)))
-    return env
+from common import RunLogger, base_env, make_env, make_scenario, shield_kwargs, validate_config
 
 
 @hydra.main(config_path=".", config_name="maddpg_cbf", version_base="1.3")
@@ -69,7 +56,9 @@ def main(cfg: DictConfig) -> None:
     )
     critic = make_critic(scenario, centralized=cfg.algorithm == "maddpg", hidden=cfg.model.hidden,
                          share_params=cfg.model.share_params, device=cfg.device)
-    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss = SafeDDPGLoss(actor, critic, delay_actor=True, delay_value=True,
+                        intervention_coef=cfg.optim.intervention_coef if cfg.safety == "hocbf" else 0.0,
+                        u_scale=scenario.u_max)
     loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"),
                   done=("agents", "done"), terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
@@ -84,7 +73,8 @@ def main(cfg: DictConfig) -> None:
     state = {"frames": 0, "iteration": 0, "collisions_team": 0.0, "collisions_obstacle": 0.0,
              "wandb_id": None, "wall": 0.0, "train_episodes": 0}
     checkpoint = None
-    if cfg.resume:
+    resume = ckpt_path.exists() if cfg.resume == "auto" else cfg.resume  # "auto": sweeps re-run in place
+    if resume:
         checkpoint = load(ckpt_path)
         loss.load_state_dict(checkpoint["loss"])
         opt_actor.load_state_dict(checkpoint["opt_actor"])
@@ -138,7 +128,7 @@ def main(cfg: DictConfig) -> None:
         buffer.extend(data.reshape(-1))
 
         # update
-        actor_losses, critic_losses = [], []
+        actor_losses, critic_losses, penalties = [], [], []
         for _ in range(cfg.optim.updates_per_batch):
             batch = buffer.sample()
             out = loss(batch)
@@ -154,6 +144,7 @@ def main(cfg: DictConfig) -> None:
             target_updater.step()
             actor_losses.append(float(out["loss_actor"].detach()))
             critic_losses.append(float(out["loss_value"].detach()))
+            penalties.append(float(out["loss_intervention"]))
         collector.update_policy_weights_()
         noise.step()
 
@@ -175,6 +166,7 @@ def main(cfg: DictConfig) -> None:
             "train/episodes": state["train_episodes"],
             "loss/actor": sum(actor_losses) / len(actor_losses),
             "loss/critic": sum(critic_losses) / len(critic_losses),
+            "loss/intervention": sum(penalties) / len(penalties),
             "perf/frames_per_s": state["frames"] / max(wall, 1e-9),
             "perf/qp_time_share": qp_share,
             "exploration/sigma": float(noise.sigma),

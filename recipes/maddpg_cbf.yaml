@@ -1,10 +1,13 @@
 # MADDPG-CBF (paper: Drones 2024, 8(9), 481) on MultiDroneEnv. Every value can be overridden
 # on the command line, e.g. `python recipes/maddpg_cbf.py algorithm=iddpg safety=none seed=3`.
+defaults:
+  - _self_
+
 seed: 0
 algorithm: maddpg        # maddpg (centralised critic) | iddpg (decentralised critic)
 safety: hocbf            # hocbf (differentiable layer in the actor) | filter (shield in the env, gradient stops) | none
 device: cpu
-resume: false            # continue the run in hydra.run.dir from checkpoints/last.pt
+resume: false            # continue the run in hydra.run.dir from checkpoints/last.pt; auto: if it exists
 threads: 2               # torch intra-op threads
 
 env:                     # any DroneScenario field; see safe_torchrl/envs/scenario.py
@@ -49,6 +52,7 @@ optim:
   lr_actor: 3.0e-4
   lr_critic: 1.0e-3
   max_grad_norm: 1.0
+  intervention_coef: 1.0 # hocbf only: actor-loss penalty on ‖u_safe − u_nom‖²/u_max² (see SafeDDPGLoss)
   gamma: 0.95            # paper
   tau: 0.01              # paper
 
