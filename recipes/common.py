@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from functools import partial
 from pathlib import Path
 from typing import Optional
 
 from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.checkpoint import load
-from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+from safe_torchrl.envs import DroneScenario
+from safe_torchrl.factory import make_env as build_env
 from safe_torchrl.models import make_actor
-from safe_torchrl.safety import HOCBFSafetyTransform
 
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
@@ -45,10 +46,42 @@ def shield_kwargs(cfg: DictConfig) -> dict:
 
 def make_env(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int):
     """The batched env of a run; with ``safety=filter`` the shield is part of it."""
-    env = MultiDroneEnv(scenario, num_envs=num_envs, seed=seed, device=cfg.device)
-    if cfg.safety == "filter":  # the losses never see the shield
-        env = env.append_transform(HOCBFSafetyTransform.from_scenario(scenario, **shield_kwargs(cfg)))
-    return env
+    return env_factory(cfg, scenario, num_envs, seed)()
+
+
+def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int):
+    """A picklable zero-argument callable building :func:`make_env`'s env (for workers, Ray actors)."""
+    shield = shield_kwargs(cfg) if cfg.safety == "filter" else None  # the losses never see this shield
+    return partial(build_env, scenario, num_envs, seed, cfg.device, shield)
+
+
+def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frames: int, seed_offset: int = 0,
+                   **kwargs):
+    """TorchRL's collector for ``cfg.collector``: one process, K worker processes, or K Ray actors.
+
+    With K workers each collects ``env.num_envs / K`` parallel scenes (its own seed) per batch, so a
+    batch has the same [env.num_envs, max_steps] shape as in one process; the policy's weights
+    (and buffers, e.g. the annealed exploration σ) are sent to the workers after every update.
+    ``seed_offset`` moves the workers' scene streams (a resumed multi-worker run must not replay
+    the scenes of its start; a one-process run restores its env generator exactly instead).
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    k = cfg.collector.num_workers
+    common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=total_frames,
+                  reset_at_each_iter=True, **kwargs)
+    if cfg.collector.backend == "local" and k == 1:
+        return Collector(make_env(cfg, scenario, cfg.env.num_envs, cfg.seed), policy, **common)
+    env_fns = [env_factory(cfg, scenario, cfg.env.num_envs // k, cfg.seed + 7919 * (i + 1) + seed_offset)
+               for i in range(k)]
+    if cfg.collector.backend == "local":
+        return MultiSyncCollector(env_fns, policy, cat_results=0, num_threads=1, num_sub_threads=1, **common)
+    from torchrl.collectors.distributed import RayCollector
+
+    ray_init = {"address": cfg.collector.ray_address} if cfg.collector.ray_address else {"num_cpus": k}
+    return RayCollector(env_fns, policy, collector_class=Collector, collector_kwargs=kwargs, num_collectors=k,
+                        sync=True, ray_init_config=ray_init, remote_configs={"num_cpus": 1},
+                        **{key: v for key, v in common.items() if key not in kwargs})
 
 
 def load_policy(path, device: str = "cpu"):
@@ -80,6 +113,10 @@ def validate_config(cfg: DictConfig) -> None:
                 "checkpoint.interval", "threads"):
         value = OmegaConf.select(cfg, key)
         need(isinstance(value, int) and not isinstance(value, bool) and value > 0, key, "a positive int")
+    need(cfg.collector.backend in ("local", "ray"), "collector.backend", "local or ray")
+    need(isinstance(cfg.collector.num_workers, int) and cfg.collector.num_workers >= 1
+         and cfg.env.num_envs % cfg.collector.num_workers == 0, "collector.num_workers",
+         f"a positive int dividing env.num_envs={cfg.env.num_envs}")
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",
          f"a multiple of env.num_envs={cfg.env.num_envs}")
     need(cfg.collector.total_frames >= cfg.collector.frames_per_batch, "collector.total_frames",

@@ -22,7 +22,6 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import SoftUpdate, ValueEstimators
@@ -33,7 +32,7 @@ from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
 from safe_torchrl.objectives import SafeDDPGLoss
 
-from common import RunLogger, base_env, make_env, make_scenario, shield_kwargs, validate_config
+from common import RunLogger, base_env, make_collector, make_env, make_scenario, shield_kwargs, validate_config
 
 
 @hydra.main(config_path=".", config_name="maddpg_cbf", version_base="1.3")
@@ -46,7 +45,6 @@ def main(cfg: DictConfig) -> None:
     scenario = make_scenario(cfg)
 
     # ---------------------------------------------------------------- components
-    env = make_env(cfg, scenario, cfg.env.num_envs, cfg.seed)
     actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
                           layer_kwargs=shield_kwargs(cfg))
     iterations = cfg.collector.total_frames // cfg.collector.frames_per_batch
@@ -67,7 +65,6 @@ def main(cfg: DictConfig) -> None:
     opt_critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=cfg.optim.lr_critic)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer.size, device=cfg.device),
                                     batch_size=cfg.buffer.batch_size)
-    shields = [m for m in (*actor.modules(), *env.modules()) if hasattr(m, "solve_seconds")]
 
     # ---------------------------------------------------------------- resume
     state = {"frames": 0, "iteration": 0, "collisions_team": 0.0, "collisions_obstacle": 0.0,
@@ -89,18 +86,21 @@ def main(cfg: DictConfig) -> None:
     if remaining < cfg.collector.frames_per_batch:
         print(f"nothing to do: {state['frames']} of {cfg.collector.total_frames} frames already trained")
         return
-    collector = Collector(env, policy, frames_per_batch=cfg.collector.frames_per_batch,
-                          total_frames=remaining, reset_at_each_iter=True,
-                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+    collector = make_collector(cfg, scenario, policy, remaining, seed_offset=104729 * state["iteration"],
+                               exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+    env = getattr(collector, "env", None)  # in this process only with one worker: exact resume
     if checkpoint is not None:  # after the collector's own initial reset, so the next batch matches
         set_rng_state(checkpoint["rng"])
-        base_env(env).sim.generator.set_state(checkpoint["env_generator"])
+        if env is not None and checkpoint.get("env_generator") is not None:
+            base_env(env).sim.generator.set_state(checkpoint["env_generator"])
+    # the QP time of this process (the actor's layer, and the env's transform when it runs here)
+    shields = [m for m in (*actor.modules(), *(env.modules() if env is not None else ())) if hasattr(m, "solve_seconds")]
 
     def save_checkpoint() -> None:
         full = {"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
                 "opt_critic": opt_critic.state_dict(), "noise": noise.state_dict(),
                 "buffer": buffer.state_dict(), "state": dict(state), "rng": rng_state(),
-                "env_generator": base_env(env).sim.generator.get_state(),
+                "env_generator": None if env is None else base_env(env).sim.generator.get_state(),
                 "actor": actor.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True)}
         atomic_save(full, ckpt_path)
         export_policy(full, ckpt_path.with_name("policy.pt"))  # small: what evaluate.py needs
@@ -119,6 +119,7 @@ def main(cfg: DictConfig) -> None:
     last_eval = None
     t_prev, qp_prev = time.perf_counter(), 0.0  # the QP's share of each whole iteration
     for data in collector:
+        data = data.reshape(-1, data.shape[-1])  # [scenes, steps] (the Ray backend stacks its collectors)
         frames = data.numel()
         state["frames"] += frames
         state["iteration"] += 1

@@ -42,6 +42,9 @@ model:
 collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
   total_frames: 960000
+  num_workers: 1         # >1: TorchRL's MultiSyncCollector, env.num_envs split over worker processes
+  backend: local         # local | ray (TorchRL's RayCollector over num_workers remote collectors)
+  ray_address: null      # ray backend: null starts a local Ray instance; "ray://host:10001" joins a cluster
 
 buffer:
   size: 300000

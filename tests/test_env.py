@@ -278,3 +278,23 @@ def test_extended_observation_appends_offsets_fine_target_and_velocities():
                           ((t[0] - p[0]) / (10 * sc.target_tolerance)).clamp(-1, 1),  # fine own offset
                           (o[0] - p[0]) / L, v[1] / sc.v_max])
     torch.testing.assert_close(extra, expected)
+
+
+def test_a_reset_never_rewrites_data_handed_out_earlier():
+    # Rollouts, collectors and replay buffers keep the env's output tensors; a reset that wrote
+    # the next scene into them in place would pair every stored transition with the wrong
+    # obstacles and targets (and the safety layer, run again in the loss, with the wrong rows).
+    sc = DroneScenario(max_steps=3)
+    env = MultiDroneEnv(sc, num_envs=4, seed=0)
+    td = env.reset()
+    kept = td.clone()
+    for _ in range(sc.max_steps):
+        td = env.step(td.set(("agents", "action"), torch.zeros(4, sc.n_drones, sc.dim)))
+        last = td["next"]
+        td = env.step_mdp(td)
+    before_reset = last.clone()
+    env.reset()
+    for key in [("obstacles", "position"), ("obstacles", "radius"), ("agents", "target")]:
+        torch.testing.assert_close(kept[key], before_reset[key])  # static within the episode
+    torch.testing.assert_close(last, before_reset)  # the handed-out step output is untouched
+    assert not torch.equal(env.sim.obstacle_position, before_reset["obstacles", "position"])

@@ -89,13 +89,21 @@ def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
     "override, message",
     [("algorithm=ppo", "algorithm"), ("safety=cbf", "safety"), ("env.n_drones=0", "n_drones"),
      ("collector.frames_per_batch=81", "multiple of env.num_envs"), ("optim.gamma=1.5", "optim.gamma"),
-     ("+env.flying=true", "unknown env")],
+     ("+env.flying=true", "unknown env"), ("collector.num_workers=3", "collector.num_workers"),
+     ("collector.backend=slurm", "collector.backend"), ("resume=maybe", "resume"),
+     ("optim.intervention_coef=-1", "optim.intervention_coef")],
 )
 def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, message):
     proc = run(tmp_path, override, check=False)
     assert proc.returncode != 0
     assert message in proc.stderr + proc.stdout
     assert not (tmp_path / "checkpoints").exists()
+
+
+def test_two_collector_workers_train_and_evaluate(tmp_path):
+    run(tmp_path, "collector.num_workers=2", "safety=filter")
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["frames"] == 160 and summary["completed"] and summary["train_collisions_per_drone"] == 0.0
 
 
 def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path):

@@ -58,20 +58,22 @@ class DroneSimulator:
     def reset(self, mask: Optional[torch.Tensor] = None) -> None:
         """Draw new scenes for the environments where ``mask`` [B] is True (all when None)."""
         if mask is None:
-            idx = slice(None)
-            n = self.num_envs
+            idx = torch.arange(self.num_envs, device=self.device)
         else:
             idx = mask.nonzero().squeeze(-1)
-            n = idx.numel()
-            if n == 0:
-                return
+        n = idx.numel()
+        if n == 0:
+            return
         scene = sample_scene(self.scenario, n, self.generator, self.device, self.dtype)
-        self.position[idx] = scene["position"]
-        self.velocity[idx] = scene["velocity"]
-        self.target[idx] = scene["target"]
-        self.obstacle_position[idx] = scene["obstacle_position"]
-        self.obstacle_radius[idx] = scene["obstacle_radius"]
-        self.step_count[idx] = 0
+        # Out of place: the TensorDicts handed out earlier (rollouts, collector buffers, replay
+        # data) hold these very tensors; writing the new scene into them would rewrite the past
+        # episode's obstacles, targets and last state with the next episode's.
+        self.position = self.position.index_copy(0, idx, scene["position"])
+        self.velocity = self.velocity.index_copy(0, idx, scene["velocity"])
+        self.target = self.target.index_copy(0, idx, scene["target"])
+        self.obstacle_position = self.obstacle_position.index_copy(0, idx, scene["obstacle_position"])
+        self.obstacle_radius = self.obstacle_radius.index_copy(0, idx, scene["obstacle_radius"])
+        self.step_count = self.step_count.index_copy(0, idx, torch.zeros_like(idx))
 
     def check_action(self, action: torch.Tensor) -> None:
         """Raise ValueError for an action of the wrong shape or with NaN/inf (state untouched)."""
@@ -96,7 +98,7 @@ class DroneSimulator:
         sc = self.scenario
         u = action.to(self.dtype).clamp(-sc.u_max, sc.u_max)
         self.position, self.velocity = dynamics.integrate(self.position, self.velocity, u, sc.dt, sc.v_max)
-        self.step_count += 1
+        self.step_count = self.step_count + 1
         out = self.evaluate()
         out["truncated"] = self.step_count >= sc.max_steps
         return out

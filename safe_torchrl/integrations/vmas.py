@@ -1,0 +1,603 @@
+"""The HOCBF shield on VMAS (the Vectorized Multi-Agent Simulator), through TorchRL's ``VmasEnv``.
+
+Two TorchRL transforms and one scenario:
+
+* :class:`VmasState` — on every reset and step, reads the VMAS world and writes the shield's state
+  keys: ``("agents", "position")``, ``("agents", "velocity")`` [B, N, 2], ``("obstacles",
+  "position")`` [B, M, 2], ``("obstacles", "radius")`` [B, M], and ``("agents", "contact")``
+  [B, N, 1] (centre distance < sum of radii to another agent or to an obstacle). It changes no
+  action, so it is the unshielded baseline with the same measurements.
+* :class:`VmasShield` — the same, plus the shield on the inverse path: VMAS's action is turned
+  into an acceleration, projected by :meth:`HOCBFSafetyLayer.project`, and turned back; the
+  executed action goes to ``("next", "agents", "safe_action")`` and the diagnostics (``slack``,
+  ``intervention``, ``active_rows``, ``qp_ok``) to ``("next", "agents", "shield", ...)``.
+* :class:`ObstacleNavigationScenario` — agents going to goals among static circular obstacles
+  (VMAS's own ``navigation`` has none); the shield works on any VMAS scenario with holonomic
+  agents, see :class:`VmasShield`.
+
+The rows on VMAS's update (what was derived, what was measured)
+---------------------------------------------------------------
+VMAS (``World.step`` / ``_integrate_state``) turns the action ``x`` into a force ``F = x·μ``
+(μ = ``u_multiplier``, ``|x_c| ≤ u_range``) and integrates, per step of ``dt`` with ``S``
+substeps, ``v ← (1 − c)·v`` once (c = ``drag``), then S times ``v ← v + (F/m)·dt/S``
+(then the ``max_speed`` / ``v_range`` clamps), ``p ← p + v·dt/S``. That is the semi-implicit
+Euler discretisation of ``ṗ = v, v̇ = a − β(t)·v`` with ``a = F/m`` and a braking coefficient
+``β ≥ 0`` (β = c/dt for the drag; linear friction and the speed clamps are also of this form:
+they only ever shrink ``v``).
+
+Derived: the shield works in ``a = F/m``, with the box ``|a_c| ≤ u_range·μ/m`` (exactly VMAS's
+bound), and keeps the double-integrator rows of :func:`~safe_torchrl.safety.hocbf_rows`
+unchanged, because these rows, evaluated with ``v̇ = a``, are valid HOCBF rows of the braked
+dynamics for *every* β(t) ≥ 0:
+
+* obstacle, h = ‖r‖² − δ², ψ = ḣ + p₁h: the row is ḧ_a + k₂ḣ + k₁h ≥ 0 with ḧ_a = 2‖v‖² + 2rᵀa.
+  The true ḧ = ḧ_a − β·ḣ, so ψ̇ + (p₂ + β)ψ ≥ β·p₁·h ≥ 0 while h ≥ 0: ψ ≥ 0 and then h ≥ 0
+  stay invariant (the braking only adds decay);
+* teammate (``team_mode="velocity"``), ψ_i = 2rᵀv_i + ½p_s·h: the true ψ̇_i is the row's minus
+  2β_i·rᵀv_i, so ψ̇_i + (p_f + β_i)ψ_i ≥ ½β_i·p_s·h ≥ 0; the neighbour's acceleration (and so its
+  drag) never enters the row;
+* speed: 2vᵀv̇ = 2vᵀa − 2β‖v‖² ≤ 2vᵀa, so the row in ``a`` is conservative.
+
+So drag needs no row change (it is not subtracted; it is known braking the certificate ignores).
+Measured: what is left is the discretisation — the action is held for ``dt`` and integrated by
+semi-implicit Euler, so the continuous guarantee can be missed by O(dt²) per step. The ``margin``
+(added to every contact distance) absorbs it: ``benchmarks/bench_vmas.py`` sweeps it and
+reports the smallest clearance reached; the default below was chosen from that sweep.
+
+Not covered: world bounds (``x_semidim``/``y_semidim`` clamp positions, not forces: walls are
+no barrier here), action noise (``u_noise``), movable landmarks (ignored), non-holonomic agents
+(rejected). Agents of different radii share the largest radius; non-spherical static landmarks
+are enclosed by their circumscribed circle; the box is the smallest over agents.
+
+Examples:
+    >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
+    >>> import torch
+    >>> from torchrl.envs import TransformedEnv
+    >>> from torchrl.envs.libs.vmas import VmasEnv
+    >>> from safe_torchrl.integrations.vmas import ObstacleNavigationScenario, VmasShield
+    >>> env = TransformedEnv(VmasEnv(ObstacleNavigationScenario(), num_envs=8, seed=0, n_agents=3),
+    ...                      VmasShield())
+    >>> td = env.rollout(20)  # uniformly random actions, shielded
+    >>> bool(td["next", "agents", "contact"].any())
+    False
+    >>> td["next", "agents", "shield", "slack"].shape
+    torch.Size([8, 20, 3, 1])
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from safe_torchrl.safety.layer import HOCBFSafetyLayer
+
+try:  # vmas is an optional extra: the module imports without it, its classes then say so
+    from vmas.simulator.core import Agent, Landmark, Sphere, World
+    from vmas.simulator.dynamics.holonomic import Holonomic
+    from vmas.simulator.dynamics.holonomic_with_rot import HolonomicWithRotation
+    from vmas.simulator.scenario import BaseScenario
+    from vmas.simulator.utils import ScenarioUtils
+
+    _VMAS_IMPORT_ERROR: Optional[ImportError] = None
+except ImportError as err:  # pragma: no cover - exercised only where vmas is absent
+    BaseScenario = object
+    _VMAS_IMPORT_ERROR = err
+
+__all__ = [
+    "ObstacleNavigationScenario",
+    "VmasState",
+    "VmasShield",
+    "world_state",
+    "clearance",
+    "contacts",
+    "uniform_policy",
+    "toward_nearest_policy",
+    "toward_centre_policy",
+    "DEFAULT_MARGIN",
+    "DEFAULT_POLES",
+]
+
+#: Added to every contact distance; covers the O(dt²) discretisation gap (see the module docstring
+#: and benchmarks/bench_vmas.py, which sweeps it). In metres of VMAS's world (agents r = 0.1).
+DEFAULT_MARGIN = 0.01
+#: Poles (1/s) of the rows in a = F/m, measured on VMAS's defaults (a_max = 1 m/s², drag 0.25,
+#: dt 0.1, speed ≤ 0.57 m/s; benchmarks/bench_vmas.py): (3, 3) needed no slack, left ~90% of random
+#: actions untouched and stayed inside the 0.01 margin; (2, 2) intervenes ~3× as often, (5, 5)
+#: needs slack in crowds and eats half the margin. Slower dynamics (heavier agents, smaller
+#: u_multiplier) want slower poles.
+DEFAULT_POLES = (3.0, 3.0)
+
+_DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
+
+
+def _require_vmas() -> None:
+    if _VMAS_IMPORT_ERROR is not None:
+        raise ImportError("safe_torchrl.integrations.vmas needs vmas: pip install 'safe_torchrl[vmas]'") from _VMAS_IMPORT_ERROR
+
+
+# ---------------------------------------------------------------------------------------------- scenario
+class ObstacleNavigationScenario(BaseScenario):
+    """N holonomic agents going to their goals among M static circular obstacles.
+
+    Every entity (agent, obstacle, goal) spawns at least ``agent_radius + obstacle_radius +
+    spawn_clearance`` from every other one, at rest, in ``[-spawn_half_width, spawn_half_width]²``:
+    a safe start for a shield whose ``margin`` is at most ``spawn_clearance``. Obstacles are
+    ``Landmark(shape=Sphere(R), collide=True, movable=False)``; goals do not collide. The world is
+    unbounded (walls would be no barrier for the shield).
+
+    Scenario kwargs (pass them to ``VmasEnv``): ``n_agents`` (4), ``n_obstacles`` (4),
+    ``agent_radius`` (0.1), ``obstacle_radius`` (0.15), ``spawn_half_width`` (1.0),
+    ``spawn_clearance`` (0.05), ``mass`` (1.0), ``u_multiplier`` (1.0), ``u_range`` (1.0),
+    ``drag`` (VMAS's 0.25), ``dt`` (0.1), ``substeps`` (1), ``pos_shaping`` (1.0),
+    ``contact_penalty`` (-1.0).
+
+    Observation per agent: own position and velocity, goal offset, obstacle offsets (2M),
+    teammate offsets (2(N − 1)). Reward: progress to the goal (× ``pos_shaping``) plus
+    ``contact_penalty`` on every step in contact. Never done by itself (use ``max_steps``).
+    """
+
+    def make_world(self, batch_dim: int, device: torch.device, **kwargs) -> "World":
+        _require_vmas()
+        self.n_agents = int(kwargs.pop("n_agents", 4))
+        self.n_obstacles = int(kwargs.pop("n_obstacles", 4))
+        self.agent_radius = float(kwargs.pop("agent_radius", 0.1))
+        self.obstacle_radius = float(kwargs.pop("obstacle_radius", 0.15))
+        self.spawn_half_width = float(kwargs.pop("spawn_half_width", 1.0))
+        self.spawn_clearance = float(kwargs.pop("spawn_clearance", 0.05))
+        mass = float(kwargs.pop("mass", 1.0))
+        u_multiplier = float(kwargs.pop("u_multiplier", 1.0))
+        u_range = float(kwargs.pop("u_range", 1.0))
+        drag = kwargs.pop("drag", None)
+        dt = float(kwargs.pop("dt", 0.1))
+        substeps = int(kwargs.pop("substeps", 1))
+        self.pos_shaping = float(kwargs.pop("pos_shaping", 1.0))
+        self.contact_penalty = float(kwargs.pop("contact_penalty", -1.0))
+        ScenarioUtils.check_kwargs_consumed(kwargs)
+
+        world_kwargs = dict(dt=dt, substeps=substeps)
+        if drag is not None:
+            world_kwargs["drag"] = float(drag)
+        world = World(batch_dim, device, **world_kwargs)
+        for i in range(self.n_agents):
+            agent = Agent(name=f"agent_{i}", shape=Sphere(self.agent_radius), collide=True,
+                          mass=mass, u_multiplier=u_multiplier, u_range=u_range)
+            world.add_agent(agent)
+            agent.goal = Landmark(name=f"goal_{i}", collide=False, shape=Sphere(0.03))
+            world.add_landmark(agent.goal)
+            agent.goal_distance = torch.zeros(batch_dim, device=device)
+        self.obstacles = []
+        for k in range(self.n_obstacles):
+            obstacle = Landmark(name=f"obstacle_{k}", shape=Sphere(self.obstacle_radius), collide=True, movable=False)
+            world.add_landmark(obstacle)
+            self.obstacles.append(obstacle)
+        return world
+
+    def reset_world_at(self, env_index: Optional[int] = None) -> None:
+        entities = list(self.world.agents) + self.obstacles + [a.goal for a in self.world.agents]
+        w = self.spawn_half_width
+        ScenarioUtils.spawn_entities_randomly(
+            entities, self.world, env_index,
+            min_dist_between_entities=self.agent_radius + self.obstacle_radius + self.spawn_clearance,
+            x_bounds=(-w, w), y_bounds=(-w, w),
+        )
+        for agent in self.world.agents:
+            distance = torch.linalg.vector_norm(agent.state.pos - agent.goal.state.pos, dim=-1)
+            if env_index is None:
+                agent.goal_distance = distance
+            else:
+                agent.goal_distance[env_index] = distance[env_index]
+
+    def observation(self, agent: "Agent") -> torch.Tensor:
+        parts = [agent.state.pos, agent.state.vel, agent.goal.state.pos - agent.state.pos]
+        parts += [o.state.pos - agent.state.pos for o in self.obstacles]
+        parts += [a.state.pos - agent.state.pos for a in self.world.agents if a is not agent]
+        return torch.cat(parts, dim=-1)
+
+    def reward(self, agent: "Agent") -> torch.Tensor:
+        distance = torch.linalg.vector_norm(agent.state.pos - agent.goal.state.pos, dim=-1)
+        progress = agent.goal_distance - distance
+        agent.goal_distance = distance
+        index = self.world.agents.index(agent)
+        contact = contacts(self.world)[:, index]
+        return self.pos_shaping * progress + self.contact_penalty * contact.to(distance.dtype)
+
+    def done(self) -> torch.Tensor:
+        return torch.zeros(self.world.batch_dim, dtype=torch.bool, device=self.world.device)
+
+
+# ---------------------------------------------------------------------------------------------- state
+def _obstacles(world) -> list:
+    """The static collidable landmarks of a VMAS world (the shield's obstacles)."""
+    return [lm for lm in world.landmarks if lm.collide and not lm.movable]
+
+
+def _radius(entity) -> float:
+    shape = entity.shape
+    return float(shape.radius) if isinstance(shape, Sphere) else float(shape.circumscribed_radius())
+
+
+def world_state(world) -> dict:
+    """The shield's view of a VMAS world: plain tensors, agents in ``world.agents`` order.
+
+    Returns a dict with ``position``, ``velocity`` [B, N, 2], ``agent_radius`` [N],
+    ``obstacle_position`` [B, M, 2] and ``obstacle_radius`` [B, M].
+    """
+    agents, obstacles = world.agents, _obstacles(world)
+    b, dev = world.batch_dim, world.device
+    position = torch.stack([a.state.pos for a in agents], dim=-2)
+    velocity = torch.stack([a.state.vel for a in agents], dim=-2)
+    if obstacles:
+        obstacle_position = torch.stack([o.state.pos for o in obstacles], dim=-2)
+    else:
+        obstacle_position = position.new_zeros(b, 0, 2)
+    obstacle_radius = torch.tensor([_radius(o) for o in obstacles], dtype=position.dtype, device=dev).expand(b, -1)
+    agent_radius = torch.tensor([_radius(a) for a in agents], dtype=position.dtype, device=dev)
+    return dict(position=position, velocity=velocity, agent_radius=agent_radius,
+                obstacle_position=obstacle_position, obstacle_radius=obstacle_radius)
+
+
+def clearance(world, state: Optional[dict] = None) -> torch.Tensor:
+    """[B, N]: each agent's distance to the nearest other body's surface, minus its own radius.
+
+    Negative means contact (centre distance < sum of radii); ``inf`` where there is no other body.
+    """
+    s = world_state(world) if state is None else state
+    p, r = s["position"], s["agent_radius"]
+    n = p.shape[-2]
+    gap = torch.cdist(p, p) - (r.unsqueeze(-1) + r.unsqueeze(-2))
+    gap = gap.masked_fill(torch.eye(n, dtype=torch.bool, device=p.device), float("inf"))
+    if s["obstacle_position"].shape[-2] > 0:
+        gap_o = torch.cdist(p, s["obstacle_position"]) - (r.view(1, n, 1) + s["obstacle_radius"].unsqueeze(-2))
+        gap = torch.cat([gap, gap_o], dim=-1)
+    return gap.amin(-1)
+
+
+def contacts(world, state: Optional[dict] = None) -> torch.Tensor:
+    """[B, N] bool: the agent's centre is closer than the sum of radii to another agent or an obstacle."""
+    return clearance(world, state) < 0
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+class VmasState(Transform):
+    """Writes the VMAS world's state (and contacts) into the tensordict; changes no action.
+
+    Append it to a ``VmasEnv``/``VmasWrapper`` (continuous actions, one agent group). Keys, each
+    configurable: ``position_key``/``velocity_key`` [B, N, 2], ``obstacle_position_key``
+    [B, M, 2], ``obstacle_radius_key`` [B, M], ``contact_key`` [B, N, 1] (bool: centre distance
+    < sum of radii) and ``clearance_key`` [B, N, 1] (distance to the nearest surface, m; see
+    :func:`clearance`).
+
+    Examples:
+        >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.envs.libs.vmas import VmasEnv
+        >>> from safe_torchrl.integrations.vmas import ObstacleNavigationScenario, VmasState
+        >>> env = TransformedEnv(VmasEnv(ObstacleNavigationScenario(), num_envs=4, seed=0), VmasState())
+        >>> td = env.reset()
+        >>> td["agents", "position"].shape, td["obstacles", "radius"].shape
+        (torch.Size([4, 4, 2]), torch.Size([4, 4]))
+    """
+
+    def __init__(
+        self,
+        group: str = "agents",
+        position_key: NestedKey = ("agents", "position"),
+        velocity_key: NestedKey = ("agents", "velocity"),
+        obstacle_position_key: NestedKey = ("obstacles", "position"),
+        obstacle_radius_key: NestedKey = ("obstacles", "radius"),
+        contact_key: NestedKey = ("agents", "contact"),
+        clearance_key: NestedKey = ("agents", "clearance"),
+        in_keys_inv: Sequence[NestedKey] = (),
+        out_keys_inv: Sequence[NestedKey] = (),
+    ) -> None:
+        _require_vmas()
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=list(in_keys_inv), out_keys_inv=list(out_keys_inv))
+        self.group = group
+        self.state_keys = [_as_tuple(k) for k in (position_key, velocity_key, obstacle_position_key, obstacle_radius_key)]
+        self.contact_key, self.clearance_key = _as_tuple(contact_key), _as_tuple(clearance_key)
+
+    # ------------------------------------------------------------------ the VMAS side
+    @property
+    def vmas_env(self):
+        """The ``vmas`` Environment under this transform's TorchRL env."""
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError(f"{type(self).__name__} must be appended to a TransformedEnv around a VmasEnv/VmasWrapper")
+        base = parent.base_env
+        env = getattr(base, "_env", None)
+        if env is None or not hasattr(env, "world"):
+            raise TypeError(f"{type(self).__name__} needs a torchrl VmasEnv/VmasWrapper underneath, got {type(base).__name__}")
+        group_map = getattr(base, "group_map", {})
+        names = [a.name for a in env.world.agents]
+        if self.group not in group_map or list(group_map[self.group]) != names:
+            raise ValueError(f"{type(self).__name__} needs every agent in group {self.group!r}, in world order; "
+                             f"got group_map={group_map} (pass group_map=MarlGroupMapType.ALL_IN_ONE_GROUP)")
+        return env
+
+    @property
+    def world(self):
+        return self.vmas_env.world
+
+    def _write_state(self, out: TensorDictBase) -> TensorDictBase:
+        s = world_state(self.world)
+        values = [s["position"], s["velocity"], s["obstacle_position"], s["obstacle_radius"]]
+        for key, value in zip(self.state_keys, values):
+            out.set(key, value.to(out.device) if out.device is not None else value)
+        gap = clearance(self.world, s).unsqueeze(-1)
+        out.set(self.clearance_key, gap)
+        out.set(self.contact_key, gap < 0)
+        return out
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._write_state(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._write_state(next_tensordict)
+
+    # ------------------------------------------------------------------ specs
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        world = self.world
+        b, n, m = world.batch_dim, len(world.agents), len(_obstacles(world))
+        dev = observation_spec.device
+        for key in self.state_keys[2:]:  # the obstacles' group, e.g. "obstacles", batched like the env
+            if len(key) > 1 and observation_spec.get(key[:-1], None) is None:
+                observation_spec[key[:-1]] = Composite(shape=(b,), device=dev)
+        observation_spec[self.state_keys[0]] = Unbounded((b, n, 2), device=dev)
+        observation_spec[self.state_keys[1]] = Unbounded((b, n, 2), device=dev)
+        observation_spec[self.state_keys[2]] = Unbounded((b, m, 2), device=dev)
+        observation_spec[self.state_keys[3]] = Unbounded((b, m), device=dev)
+        observation_spec[self.contact_key] = Categorical(2, shape=(b, n, 1), dtype=torch.bool, device=dev)
+        observation_spec[self.clearance_key] = Unbounded((b, n, 1), device=dev)
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(group={self.group!r})"
+
+
+# ---------------------------------------------------------------------------------------------- stress policies
+def uniform_policy(env, seed: int = 0, action_key: NestedKey = ("agents", "action")):
+    """Uniformly random actions in VMAS's box, from its own seeded generator (reproducible)."""
+    from tensordict.nn import TensorDictModule
+
+    spec = env.full_action_spec[action_key]
+    low, high = spec.space.low, spec.space.high
+    g = torch.Generator(device=low.device).manual_seed(seed)
+
+    def act(position):
+        u = torch.rand(low.shape, generator=g, device=low.device, dtype=low.dtype)
+        return low + (high - low) * u
+
+    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[action_key])
+
+
+def _full_force(direction: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    # along `direction`, as far as the box allows (one axis at its bound)
+    scale = (direction.abs() / high[..., : direction.shape[-1]]).amax(-1, keepdim=True).clamp_min(1e-12)
+    return direction / scale
+
+
+def toward_nearest_policy(env, action_key: NestedKey = ("agents", "action")):
+    """Adversarial: every agent pushes at full force toward the nearest surface (agent or obstacle)."""
+    from tensordict.nn import TensorDictModule
+
+    high = env.full_action_spec[action_key].space.high
+
+    def act(p, o, r):
+        n = p.shape[-2]
+        offsets = torch.cat([p.unsqueeze(-3) - p.unsqueeze(-2), o.unsqueeze(-3) - p.unsqueeze(-2)], dim=-2)
+        gap = torch.cat([torch.cdist(p, p) + torch.eye(n, device=p.device) * 1e9,
+                         torch.cdist(p, o) - r.unsqueeze(-2)], dim=-1)
+        nearest = gap.argmin(-1)[..., None, None].expand(*gap.shape[:-1], 1, 2)
+        return _full_force(offsets.gather(-2, nearest).squeeze(-2), high)
+
+    return TensorDictModule(act, in_keys=[("agents", "position"), ("obstacles", "position"), ("obstacles", "radius")],
+                            out_keys=[action_key])
+
+
+def toward_centre_policy(env, action_key: NestedKey = ("agents", "action")):
+    """Adversarial: every agent pushes at full force toward the swarm's centroid (a crowd)."""
+    from tensordict.nn import TensorDictModule
+
+    high = env.full_action_spec[action_key].space.high
+
+    def act(p):
+        return _full_force(p.mean(-2, keepdim=True) - p, high)
+
+    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[action_key])
+
+
+# ---------------------------------------------------------------------------------------------- shield
+class VmasShield(VmasState):
+    """Shields a VMAS env: every holonomic agent's force is projected onto the HOCBF-safe set.
+
+    On the inverse path (policy → VMAS) it reads the state keys written by :class:`VmasState`
+    at the previous reset/step, maps the action to an acceleration ``a = x·μ/m`` per agent and
+    axis, projects it with :meth:`HOCBFSafetyLayer.project` (double-integrator rows in ``a``,
+    valid for VMAS's drag/friction dynamics — see the module docstring), maps it back
+    ``x = a·m/μ`` and clips it into ``±u_range`` (VMAS asserts the range; the clip only removes
+    solver round-off). Action dims past the first two (rotation torque, communication) pass
+    through. The policy's own action stays in the data; what VMAS executed is
+    ``("next", *safe_action_key)``, the shield's ``slack``/``intervention`` (in m/s²)/
+    ``active_rows``/``qp_ok`` are under ``("next", *diagnostics_key)``.
+
+    The scene's numbers are read from the world: the contact distance uses the largest agent
+    radius and each obstacle's radius; ``u_max`` is the smallest ``u_range·μ/m``; ``v_max``
+    defaults to 1.25 × the fastest speed VMAS can reach (``max_speed``, ``v_range``·√2, or the
+    drag-limited √2·u_max·dt/c), so the speed row stays out of the way.
+
+    Args:
+        margin: added to every contact distance (m); see :data:`DEFAULT_MARGIN`.
+        poles: poles of the rows (1/s); see :data:`DEFAULT_POLES`.
+        u_max, v_max, drone_radius: override what is read from the world.
+        team_mode: ``"velocity"`` (default) or ``"reciprocal"`` (see :mod:`safe_torchrl.safety.barriers`).
+        action_key, safe_action_key, diagnostics_key: where the action, the executed action and
+            the diagnostics live.
+        **layer_kwargs: anything else for :class:`HOCBFSafetyLayer` (``max_obstacles``, ...).
+
+    Examples:
+        >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.envs.libs.vmas import VmasEnv
+        >>> from safe_torchrl.integrations.vmas import ObstacleNavigationScenario, VmasShield
+        >>> env = TransformedEnv(VmasEnv(ObstacleNavigationScenario(), num_envs=4, seed=0), VmasShield())
+        >>> env.transform.layer.row_kwargs["u_max"], round(env.transform.layer.row_kwargs["v_max"], 3)
+        (1.0, 0.707)
+    """
+
+    def __init__(
+        self,
+        margin: float = DEFAULT_MARGIN,
+        poles: tuple = DEFAULT_POLES,
+        *,
+        u_max: Optional[float] = None,
+        v_max: Optional[float] = None,
+        drone_radius: Optional[float] = None,
+        team_mode: str = "velocity",
+        group: str = "agents",
+        action_key: NestedKey = ("agents", "action"),
+        safe_action_key: NestedKey = ("agents", "safe_action"),
+        diagnostics_key: NestedKey = ("agents", "shield"),
+        position_key: NestedKey = ("agents", "position"),
+        velocity_key: NestedKey = ("agents", "velocity"),
+        obstacle_position_key: NestedKey = ("obstacles", "position"),
+        obstacle_radius_key: NestedKey = ("obstacles", "radius"),
+        contact_key: NestedKey = ("agents", "contact"),
+        clearance_key: NestedKey = ("agents", "clearance"),
+        **layer_kwargs,
+    ) -> None:
+        super().__init__(group, position_key, velocity_key, obstacle_position_key, obstacle_radius_key, contact_key,
+                         clearance_key, in_keys_inv=[action_key], out_keys_inv=[action_key])
+        self.action_key, self.safe_action_key = _as_tuple(action_key), _as_tuple(safe_action_key)
+        self.diagnostics_key = (diagnostics_key,) if isinstance(diagnostics_key, str) else tuple(diagnostics_key)
+        self._diag_keys = [(*self.diagnostics_key, name) for name in _DIAGNOSTICS]
+        self._options = dict(margin=float(margin), poles=tuple(poles), u_max=u_max, v_max=v_max,
+                             drone_radius=drone_radius, team_mode=team_mode, layer_kwargs=layer_kwargs)
+        self._layer: Optional[HOCBFSafetyLayer] = None
+        self._scale: Optional[torch.Tensor] = None  # [N, 2]: a = x · scale
+        self._x_max: Optional[torch.Tensor] = None  # [N, 2]: |x| ≤ x_max
+
+    # ------------------------------------------------------------------ the scene, read once
+    @property
+    def layer(self) -> HOCBFSafetyLayer:
+        """The projection, built from the world on first use."""
+        if self._layer is None:
+            self._build(self.vmas_env)
+        return self._layer
+
+    def _build(self, env) -> None:
+        if not env.continuous_actions:
+            raise ValueError("VmasShield needs continuous actions (VmasEnv(..., continuous_actions=True))")
+        world, agents = env.world, env.world.agents
+        for a in agents:
+            if not isinstance(a.dynamics, (Holonomic, HolonomicWithRotation)):
+                raise ValueError(f"VmasShield supports holonomic force dynamics only; {a.name} has {type(a.dynamics).__name__}")
+            if not a.movable:
+                raise ValueError(f"agent {a.name} is not movable")
+        dev = world.device
+        mult = torch.stack([a.action.u_multiplier_tensor[:2].to(dev, torch.float32) for a in agents])  # [N, 2]
+        x_max = torch.stack([a.action.u_range_tensor[:2].to(dev, torch.float32) for a in agents])
+        mass = torch.tensor([float(a.mass) for a in agents], device=dev).unsqueeze(-1)
+        self._scale, self._x_max = mult / mass, x_max
+        o = self._options
+        u_max = float((x_max * self._scale).min()) if o["u_max"] is None else float(o["u_max"])
+        v_max = self._reachable_speed(world, agents, self._scale * x_max) * 1.25 if o["v_max"] is None else float(o["v_max"])
+        radius = max(_radius(a) for a in agents) if o["drone_radius"] is None else float(o["drone_radius"])
+        kwargs = dict(differentiable=False)
+        kwargs.update(o["layer_kwargs"])
+        self._layer = HOCBFSafetyLayer(
+            drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],
+            team_mode=o["team_mode"], action_key=self.action_key, out_action_key=self.action_key,
+            position_key=self.state_keys[0], velocity_key=self.state_keys[1],
+            obstacle_position_key=self.state_keys[2], obstacle_radius_key=self.state_keys[3],
+            diagnostics_key=self.diagnostics_key, **kwargs,
+        )
+
+    @staticmethod
+    def _reachable_speed(world, agents, a_max: torch.Tensor) -> float:
+        """The fastest speed VMAS lets any agent reach (its clamps, or the drag's terminal speed)."""
+        speeds = []
+        for i, a in enumerate(agents):
+            candidates = []
+            if a.max_speed is not None:
+                candidates.append(float(a.max_speed))
+            if a.v_range is not None:
+                candidates.append(float(a.v_range) * math.sqrt(2))
+            drag = a.drag if a.drag is not None else world._drag
+            if drag > 0:  # v' = (1 − c)v + a·dt has the fixed point a·dt/c per axis
+                candidates.append(float(a_max[i].norm()) * world.dt / drag)
+            if not candidates:
+                raise ValueError(f"agent {a.name} has no drag and no speed limit: pass v_max to VmasShield")
+            speeds.append(min(candidates))
+        return max(speeds)
+
+    # ------------------------------------------------------------------ data path
+    def _state(self, tensordict: TensorDictBase) -> list:
+        values = [tensordict.get(k, None) for k in self.state_keys]
+        if any(v is None for v in values):  # e.g. a hand-made tensordict: the world is the truth
+            s = world_state(self.world)
+            values = [s["position"], s["velocity"], s["obstacle_position"], s["obstacle_radius"]]
+        return values
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        layer = self.layer
+        action = tensordict.get(self.action_key)
+        if action is None:
+            raise KeyError(f"VmasShield needs the action under {self.action_key}")
+        position, velocity, obstacle_position, obstacle_radius = self._state(tensordict)
+        scale, x_max = self._scale.to(action.device), self._x_max.to(action.device)
+        nominal = action[..., :2].clamp(-x_max, x_max) * scale
+        out = layer.project(nominal, position.to(nominal.dtype), velocity.to(nominal.dtype),
+                            obstacle_position.to(nominal.dtype), obstacle_radius.to(nominal.dtype))
+        safe_xy = (out.pop("action") / scale).clamp(-x_max, x_max)
+        safe = torch.cat([safe_xy, action[..., 2:]], dim=-1) if action.shape[-1] > 2 else safe_xy
+        tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps the policy's action
+        tensordict.set(self.safe_action_key, safe)
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            tensordict.set(key, out[name])
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for key in (self.safe_action_key, *self._diag_keys):
+            next_tensordict.set(key, tensordict.get(key))
+        return self._write_state(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        tensordict_reset = self._write_state(tensordict_reset)
+        # nothing executed yet: a zero action and a quiet shield
+        position = tensordict_reset.get(self.state_keys[0])
+        action_shape = self.parent.full_action_spec[self.action_key].shape
+        diag_shape = (*position.shape[:-1], 1)
+        tensordict_reset.set(self.safe_action_key, torch.zeros(action_shape, dtype=position.dtype, device=position.device))
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            dtype = {"qp_ok": torch.bool, "active_rows": torch.long}.get(name, position.dtype)
+            fill = 1 if name == "qp_ok" else 0
+            tensordict_reset.set(key, torch.full(diag_shape, fill, dtype=dtype, device=position.device))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec = super().transform_observation_spec(observation_spec)
+        action_spec = self.parent.full_action_spec[self.action_key]
+        dev = observation_spec.device
+        observation_spec[self.safe_action_key] = Unbounded(action_spec.shape, device=dev)
+        diag_shape = (*action_spec.shape[:-1], 1)
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            if name == "qp_ok":
+                observation_spec[key] = Categorical(2, shape=diag_shape, dtype=torch.bool, device=dev)
+            elif name == "active_rows":
+                observation_spec[key] = Unbounded(diag_shape, dtype=torch.long, device=dev)
+            else:
+                observation_spec[key] = Unbounded(diag_shape, device=dev)
+        return observation_spec
+
+    def __repr__(self) -> str:
+        o = self._options
+        return f"{type(self).__name__}(margin={o['margin']}, poles={o['poles']}, team_mode={o['team_mode']!r})"
