@@ -55,7 +55,7 @@ optim:
   lr_actor: 3.0e-4
   lr_critic: 1.0e-3
   max_grad_norm: 1.0
-  intervention_coef: 1.0 # hocbf only: actor-loss penalty on ‖u_safe − u_nom‖²/u_max² (see SafeDDPGLoss)
+  intervention_coef: 0.0 # hocbf only: actor-loss penalty on ‖u_safe − u_nom‖²/u_max² (SafeDDPGLoss); 0.3 learnt slower
   gamma: 0.95            # paper
   tau: 0.01              # paper
 

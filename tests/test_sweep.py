@@ -71,6 +71,14 @@ def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path):
     assert (tmp_path / "checkpoints" / "maddpg_cbf_safe_seed0.pt").is_file()
 
 
+def test_the_slurm_launcher_config_composes():
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="pip install -e '.[cluster]'")
+    proc = _run("maddpg_cbf.py", "+experiment=paper_sweep", "launcher=slurm", "--cfg", "hydra")
+    assert "SlurmLauncher" in proc.stdout and "submitit_folder" in proc.stdout
+    job = _run("maddpg_cbf.py", "+experiment=paper_sweep", "launcher=slurm", "--cfg", "job").stdout
+    assert "resume: auto" in job and "group: paper_sweep" in job
+
+
 def _fake(name, init, seed, rate, coll, episodes=100):
     return dict(name=name, init=init, seed=seed, episodes=episodes, success_rate=rate,
                 train_collisions_per_drone=coll, test_collisions_per_drone=0.0, reward_per_drone_mean=0.0,

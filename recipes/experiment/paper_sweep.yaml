@@ -6,9 +6,9 @@
 #   python recipes/maddpg_cbf.py +experiment=paper_sweep
 #   python recipes/summarize.py                 # results/summary.json, results/*.png
 #
-# On a SLURM cluster: add `+launcher=slurm` (recipes/launcher/slurm.yaml).
+# On a SLURM cluster: add `launcher=slurm` (recipes/launcher/slurm.yaml).
 defaults:
-  - override /hydra/launcher: joblib
+  - /launcher: local        # joblib, 2 jobs (recipes/launcher/local.yaml)
 
 resume: auto
 threads: 1                       # one core per run, two runs side by side
@@ -26,11 +26,9 @@ hydra:
   sweep:
     dir: runs/paper_sweep
     subdir: ${algorithm}_${safety}_${env.init}_s${seed}
-  launcher:
-    n_jobs: 2
   sweeper:
-    params:
-      safety: hocbf,none,filter
-      algorithm: maddpg,iddpg
+    params:                      # first listed varies slowest: SI seed 0's comparison comes first
       env.init: safe,unsafe
       seed: 0,1,2
+      safety: hocbf,none,filter
+      algorithm: maddpg,iddpg
