@@ -40,9 +40,13 @@ dynamics for *every* β(t) ≥ 0:
 
 So drag needs no row change (it is not subtracted; it is known braking the certificate ignores).
 Measured: what is left is the discretisation — the action is held for ``dt`` and integrated by
-semi-implicit Euler, so the continuous guarantee can be missed by O(dt²) per step. The ``margin``
-(added to every contact distance) absorbs it: ``benchmarks/bench_vmas.py`` sweeps it and
-reports the smallest clearance reached; the default below was chosen from that sweep.
+semi-implicit Euler — which the ``margin`` (added to every contact distance) absorbs.
+``benchmarks/bench_vmas.py`` (64 envs × 200 steps × 3 seeds, VMAS defaults) found, at margin 0
+and the default poles, bodies at most 0.0006 m inside contact (all agents pushing to their
+centroid), shrinking with the step (at margin 0 over 10 s: 7e-5 m at dt 0.1, 1e-5 m with 4
+substeps, 8e-6 m at dt 0.05, 4e-8 m — float32 round-off — at dt 0.025: the rows fit VMAS's
+dynamics and the gap is the step); at
+:data:`DEFAULT_MARGIN` = 0.01 no contact in any run and at least 0.0089 m of clearance.
 
 Not covered: world bounds (``x_semidim``/``y_semidim`` clamp positions, not forces: walls are
 no barrier here), action noise (``u_noise``), movable landmarks (ignored), non-holonomic agents
@@ -103,15 +107,16 @@ __all__ = [
     "DEFAULT_POLES",
 ]
 
-#: Added to every contact distance; covers the O(dt²) discretisation gap (see the module docstring
+#: Added to every contact distance; covers the gap left by the discrete step (see the module docstring
 #: and benchmarks/bench_vmas.py, which sweeps it). In metres of VMAS's world (agents r = 0.1).
 DEFAULT_MARGIN = 0.01
 #: Poles (1/s) of the rows in a = F/m, measured on VMAS's defaults (a_max = 1 m/s², drag 0.25,
-#: dt 0.1, speed ≤ 0.57 m/s; benchmarks/bench_vmas.py): (3, 3) needed no slack, left ~90% of random
-#: actions untouched and stayed inside the 0.01 margin; (2, 2) intervenes ~3× as often, (5, 5)
-#: needs slack in crowds and eats half the margin. Slower dynamics (heavier agents, smaller
-#: u_multiplier) want slower poles.
-DEFAULT_POLES = (3.0, 3.0)
+#: dt 0.1, speed ≤ 0.57 m/s; benchmarks/bench_vmas.py, 64 envs × 200 steps × 3 seeds): (2, 2) needed
+#: no slack in any run and lost at most ~0.001 m of the margin to the discrete step. (3, 3) intervenes
+#: on ~2.6× fewer random actions (8% vs 22%) but needs slack in crowds (0.06% of agent-steps, all
+#: agents pushing to their centroid) and lost up to 0.0044 m; (5, 5) more so. Slower dynamics
+#: (heavier agents, smaller u_multiplier) want slower poles.
+DEFAULT_POLES = (2.0, 2.0)
 
 _DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
 
