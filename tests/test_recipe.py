@@ -121,3 +121,11 @@ def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path):
     for key in ("success_rate", "reward_per_drone_mean", "collisions_per_drone", "slack_share"):
         assert a[key] == b[key], key  # same seed and policy: same episodes
     assert (out / "trajectories.npz").is_file()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine (run where one is lent)")
+@pytest.mark.parametrize("safety", ["hocbf", "filter"])
+def test_recipe_runs_unchanged_on_cuda(tmp_path, safety):
+    run(tmp_path, "device=cuda", f"safety={safety}")
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["completed"] and summary["train_collisions_per_drone"] == 0.0
