@@ -45,6 +45,27 @@ def table(summary: dict) -> str:
     return "\n".join([head, *rows])
 
 
+def claims_table(claims: dict) -> str:
+    def fmt(c):
+        m = c["measured"]
+        if m is None:
+            return "not measured"
+        if "cuts training collisions" in c["claim"]:
+            return "0 (none at all)" if m == 0 else f"1/{1 / m:.0f}" if m > 0 else "–"
+        if "more often" in c["claim"]:
+            a, b = c["measured_absolute"]
+            return f"{b:.2f} vs {a:.2f} ({m:+.0%})" if m != float("inf") else f"{b:.2f} vs {a:.2f}"
+        return f"{m:.2f}"
+
+    # success claims: "holds" = better, with the pooled Wilson intervals apart (the size may differ)
+    verdict = {True: "holds", False: "does not hold", None: "–"}
+    rows = ["| claim (paper §5.2) | init | ours | verdict |", "|---|---|---|---|"]
+    for init, cs in claims.items():
+        for c in cs:
+            rows.append(f"| {c['claim']} | {'SI' if init == 'safe' else 'UI'} | {fmt(c)} | {verdict[c['holds']]} |")
+    return "\n".join(rows)
+
+
 def record(run: dict, cfg: DictConfig) -> dict:
     actor, scenario, train_cfg, _ = load_policy(Path(run["dir"]) / "checkpoints" / "policy.pt")
     env = make_env(train_cfg, scenario, cfg.episodes, cfg.eval_seed)
@@ -66,7 +87,7 @@ def main(cfg: DictConfig) -> None:
     (out / f"{p}summary.json").write_text(json.dumps(summary, indent=2))
     claims = {init: paper_claims(summary, init) for init in ("safe", "unsafe")}
     (out / f"{p}claims.json").write_text(json.dumps(claims, indent=2))
-    (out / f"{p}summary.md").write_text(table(summary) + "\n")
+    (out / f"{p}summary.md").write_text(table(summary) + "\n\n" + claims_table(claims) + "\n")
 
     # training curves (Figs. 6, 7) and test collisions (Fig. 8)
     def curves(key):
