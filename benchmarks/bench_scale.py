@@ -41,16 +41,17 @@ from safe_torchrl.envs import DroneScenario  # noqa: E402
 from safe_torchrl.models import make_actor, make_exploration_policy  # noqa: E402
 
 
-def collection(workers: int, backend: str, threads: int, batches: int) -> dict:
+def collection(workers: int, backend: str, threads: int, batches: int, num_envs: int = 32) -> dict:
     torch.set_num_threads(threads)
     sc = DroneScenario(observation="extended")
-    cfg = OmegaConf.create({"seed": 0, "device": "cpu", "safety": "hocbf", "env": {"num_envs": 32},
-                            "collector": {"frames_per_batch": 3200, "num_workers": workers, "backend": backend,
+    fpb = num_envs * sc.max_steps
+    cfg = OmegaConf.create({"seed": 0, "device": "cpu", "safety": "hocbf", "env": {"num_envs": num_envs},
+                            "collector": {"frames_per_batch": fpb, "num_workers": workers, "backend": backend,
                                           "ray_address": None}, "shield": {"poles": [0.2, 0.2]}})
     torch.manual_seed(0)
     actor, _ = make_actor(sc, "hocbf")
     policy, _ = make_exploration_policy(actor, sc)
-    collector = make_collector(cfg, sc, policy, total_frames=3200 * (batches + 1),
+    collector = make_collector(cfg, sc, policy, total_frames=fpb * (batches + 1),
                                exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
     times, t = [], time.perf_counter()
     try:
@@ -66,17 +67,17 @@ def collection(workers: int, backend: str, threads: int, batches: int) -> dict:
 
             ray.shutdown()
     rates = [n / dt for dt, n in times[1:]]
-    return {"workers": workers, "backend": backend, "threads": threads, "batches": len(rates),
+    return {"workers": workers, "backend": backend, "threads": threads, "num_envs": num_envs, "batches": len(rates),
             "frames_per_s": statistics.median(rates), "frames_per_s_all": rates}
 
 
 def sweep(launcher: str, frames: int) -> float:
     out = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
-    args = [sys.executable, str(ROOT / "recipes" / "maddpg_cbf.py"), "+experiment=paper_sweep",
+    args = [sys.executable, str(ROOT / "recipes" / "maddpg_cbf.py"), "-m", "+experiment=paper_sweep",
             f"hydra.sweep.dir={out}", "safety=hocbf,none", "algorithm=maddpg,iddpg", "env.init=safe", "seed=0",
             f"collector.total_frames={frames}", "logger.backend=csv", "eval.episodes=20"]
     if launcher == "basic":
-        args.append("hydra/launcher=basic")
+        args.append("launcher=sequential")
     env = {**os.environ, "WANDB_MODE": "offline", "HYDRA_FULL_ERROR": "1"}
     t = time.perf_counter()
     proc = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, env=env)
@@ -95,36 +96,44 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     batches = 3 if args.quick else 8
     load0 = os.getloadavg()
-    settings = [(1, "local", 1), (1, "local", 2), (2, "local", 1)]
+    settings = [(1, "local", 1, 32), (1, "local", 2, 32), (2, "local", 1, 32)]
     try:
         import ray  # noqa: F401
 
-        settings.append((2, "ray", 1))
+        settings.append((2, "ray", 1, 32))
     except ImportError:
         print("ray not installed: skipping the Ray backend (pip install -e '.[distributed]')")
+    # 32 scenes is the recipe's default (each step is per-call-overhead bound); 512 scenes make each
+    # worker's step compute-bound, the setting where processes can add throughput on 2 cores
+    settings += [(1, "local", 1, 512), (2, "local", 1, 512)]
     rows = []
-    for w, b, th in settings:
-        rows.append(collection(w, b, th, batches))
-        print(f"collected: workers={w} backend={b} threads={th}: {rows[-1]['frames_per_s']:.0f} frames/s", flush=True)
-    base = rows[0]["frames_per_s"]
-    mp2 = next(r for r in rows if r["workers"] == 2 and r["backend"] == "local")["frames_per_s"]
+    for w, b, th, ne in settings:
+        rows.append(collection(w, b, th, max(2, batches // (4 if ne > 32 else 1)), ne))
+        print(f"collected: envs={ne} workers={w} backend={b} threads={th}: {rows[-1]['frames_per_s']:.0f} frames/s",
+              flush=True)
     for r in rows:
-        r["vs_one_worker_one_thread"] = r["frames_per_s"] / base
+        base = next(x for x in rows if x["num_envs"] == r["num_envs"] and x["workers"] == 1 and x["threads"] == 1)
+        r["vs_one_worker_one_thread"] = r["frames_per_s"] / base["frames_per_s"]
+    base = rows[0]["frames_per_s"]
+    mp2 = next(r for r in rows if r["workers"] == 2 and r["backend"] == "local" and r["num_envs"] == 32)["frames_per_s"]
+    big = [r for r in rows if r["num_envs"] == 512]
     frames = 3200 if args.quick else 6400
     walls = {name: sweep(name, frames) for name in ("basic", "joblib")}
     result = {
         "date": time.strftime("%Y-%m-%d %H:%M"), "torch": torch.__version__, "cpu": platform.processor(),
         "cpu_count": os.cpu_count(), "quick": args.quick, "load_average": load0, "collection": rows,
         "two_workers_vs_one": mp2 / base,
+        "two_workers_vs_one_512_envs": big[1]["frames_per_s"] / big[0]["frames_per_s"],
         "ray_vs_multiprocess": (next((r["frames_per_s"] for r in rows if r["backend"] == "ray"), float("nan")) / mp2),
         "sweep": {"runs": 4, "frames_per_run": frames, "sequential_s": walls["basic"], "joblib_2_jobs_s": walls["joblib"],
                   "speedup": walls["basic"] / walls["joblib"]},
         "load_average_end": os.getloadavg(),
     }
-    print("\n| collector | workers | threads/worker | frames/s | vs 1 worker, 1 thread |\n|---|---|---|---|---|")
+    print("\n| collector | scenes | workers | threads/worker | frames/s | vs 1 worker, 1 thread |\n|---|---|---|---|---|---|")
     for r in rows:
         name = {"local": "Collector" if r["workers"] == 1 else "MultiSyncCollector", "ray": "RayCollector"}[r["backend"]]
-        print(f"| {name} | {r['workers']} | {r['threads']} | {r['frames_per_s']:,.0f} | {r['vs_one_worker_one_thread']:.2f}× |")
+        print(f"| {name} | {r['num_envs']} | {r['workers']} | {r['threads']} | {r['frames_per_s']:,.0f} "
+              f"| {r['vs_one_worker_one_thread']:.2f}× |")
     s = result["sweep"]
     print(f"\nsweep of {s['runs']} runs × {frames} frames: sequential {s['sequential_s']:.0f} s, "
           f"joblib 2 jobs {s['joblib_2_jobs_s']:.0f} s ({s['speedup']:.2f}×)")

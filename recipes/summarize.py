@@ -124,7 +124,7 @@ def main(cfg: DictConfig) -> None:
             if match:
                 ship.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(Path(match[0]["dir"]) / "checkpoints" / "policy.pt",
-                                ship / f"{p}{name}_{init}_seed{seed}.pt")
+                                ship / f"{cfg.ship_prefix}{p}{name}_{init}_seed{seed}.pt")
     print(table(summary))
     print(f"{len(runs)} finished runs, {len(pending)} unfinished: {[str(d) for d in pending]}")
     print(f"wrote {out}/{p}summary.json, {p}claims.json, {p}summary.md and figures")

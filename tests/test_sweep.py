@@ -68,7 +68,7 @@ def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path):
     assert {c["claim"] for c in claims["safe"]} >= {"maddpg_cbf: no test collisions"}
     for fig in ("fig6_reward", "fig7_train_collisions", "fig8_test_collisions", "fig9_trajectories", "fig10_drone1"):
         assert (tmp_path / f"{fig}.png").read_bytes()[:8] == PNG, fig
-    assert (tmp_path / "checkpoints" / "maddpg_cbf_safe_seed0.pt").is_file()
+    assert (tmp_path / "checkpoints" / "sweep_maddpg_cbf_safe_seed0.pt").is_file()
 
 
 def test_the_slurm_launcher_config_composes():
