@@ -78,13 +78,16 @@ def run(scene: str, policy: str, shield: bool, seed: int, num_envs: int, steps: 
     with torch.no_grad():
         td = env.rollout(steps, policy=pol, break_when_any_done=False)
     wall = time.perf_counter() - start
-    nxt = td["next", "agents"]
+    return {**contact_counts(td["next", "agents"], shield), "wall_s": wall}
+
+
+def contact_counts(nxt, shield: bool) -> dict:
+    """Contact and (when shielded) shield counts of a rollout's ``("next", "agents")`` [B, T, N, ...]."""
     out = {
         "agent_steps": nxt["contact"].numel(),
         "contact_steps": int(nxt["contact"].sum()),
         "envs_with_contact": int(nxt["contact"].flatten(1).any(-1).sum()),
         "min_clearance": float(nxt["clearance"].min()),
-        "wall_s": wall,
     }
     if shield:
         diag = nxt["shield"]
@@ -94,15 +97,20 @@ def run(scene: str, policy: str, shield: bool, seed: int, num_envs: int, steps: 
     return out
 
 
-def aggregate(runs: list) -> dict:
-    keys = [k for k in runs[0] if k not in ("min_clearance",)]
-    agg = {k: sum(r[k] for r in runs) for k in keys}
-    agg["min_clearance"] = min(r["min_clearance"] for r in runs)
+def add_shares(agg: dict) -> dict:
+    """Contact, slack and intervention shares of summed counts (in place)."""
     agg["contact_share"] = agg["contact_steps"] / agg["agent_steps"]
     if "slack_steps" in agg:
         agg["slack_share"] = agg["slack_steps"] / agg["agent_steps"]
         agg["intervention_share"] = agg["intervention_steps"] / agg["agent_steps"]
     return agg
+
+
+def aggregate(runs: list) -> dict:
+    keys = [k for k in runs[0] if k not in ("min_clearance",)]
+    agg = {k: sum(r[k] for r in runs) for k in keys}
+    agg["min_clearance"] = min(r["min_clearance"] for r in runs)
+    return add_shares(agg)
 
 
 def main() -> None:

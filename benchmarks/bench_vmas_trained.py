@@ -55,6 +55,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal  # noqa: E402
 from torchrl.objectives import ClipPPOLoss, ValueEstimators  # noqa: E402
 
+from bench_vmas import add_shares, contact_counts  # noqa: E402  (the same accounting as the random-policy bench)
 from safe_torchrl.integrations.vmas import (  # noqa: E402
     DEFAULT_MARGIN,
     DEFAULT_POLES,
@@ -187,11 +188,8 @@ def evaluate(policy, shield: bool, seed: int, num_envs: int, steps: int, mid_ste
     final, mid = dist[:, -1], dist[:, min(mid_step, steps) - 1]
     out = {
         "seed": seed,
-        "agent_steps": nxt["contact"].numel(),
-        "contact_steps": int(nxt["contact"].sum()),
+        **contact_counts(nxt, shield),
         "agents_with_contact": int(nxt["contact"].any(1).sum()),
-        "envs_with_contact": int(nxt["contact"].flatten(1).any(-1).sum()),
-        "min_clearance": float(nxt["clearance"].min()),
         "agents": final.numel(),
         "initial_goal_distance_sum": float(goal_distance(td["agents"])[:, 0].sum()),
         "final_goal_distance_sum": float(final.sum()),
@@ -201,11 +199,6 @@ def evaluate(policy, shield: bool, seed: int, num_envs: int, steps: int, mid_ste
         "start_position_checksum": float(td["agents", "position"][:, 0].sum()),
         "wall_s": wall,
     }
-    if shield:
-        diag = nxt["shield"]
-        out["slack_steps"] = int((diag["slack"] > 0).sum())
-        out["intervention_steps"] = int((diag["intervention"] > 1e-6).sum())
-        out["qp_not_ok_steps"] = int((~diag["qp_ok"]).sum())
     return out
 
 
@@ -213,16 +206,13 @@ def aggregate(runs: list) -> dict:
     sums = [k for k in runs[0] if k not in ("seed", "min_clearance", "start_position_checksum")]
     agg = {k: sum(r[k] for r in runs) for k in sums}
     agg["min_clearance"] = min(r["min_clearance"] for r in runs)
-    agg["contact_share"] = agg["contact_steps"] / agg["agent_steps"]
+    add_shares(agg)
     agg["agents_with_contact_share"] = agg["agents_with_contact"] / agg["agents"]
     for when in ("initial", "mid", "final"):
         agg[f"{when}_goal_distance_mean"] = agg.pop(f"{when}_goal_distance_sum") / agg["agents"]
     for tol in GOAL_TOLERANCES:
         agg[f"final_within_{tol:g}_share"] = agg[f"final_within_{tol:g}"] / agg["agents"]
         agg[f"mid_within_{tol:g}_share"] = agg[f"mid_within_{tol:g}"] / agg["agents"]
-    if "slack_steps" in agg:
-        agg["slack_share"] = agg["slack_steps"] / agg["agent_steps"]
-        agg["intervention_share"] = agg["intervention_steps"] / agg["agent_steps"]
     agg["per_seed"] = runs
     return agg
 

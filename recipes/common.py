@@ -96,23 +96,29 @@ def load_policy(path, device: str = "cpu"):
     return actor, scenario, cfg, ckpt
 
 
+def require(cfg: DictConfig, ok: bool, key: str, rule: str) -> None:
+    """Raise a ValueError naming the config key, its value and the rule it breaks."""
+    if not ok:
+        raise ValueError(f"config {key}={OmegaConf.select(cfg, key)!r} is invalid: must be {rule}")
+
+
+def require_positive_ints(cfg: DictConfig, keys) -> None:
+    for key in keys:
+        value = OmegaConf.select(cfg, key)
+        require(cfg, isinstance(value, int) and not isinstance(value, bool) and value > 0, key, "a positive int")
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Fail at start, with the config key, on values that would fail (or mislead) later."""
-
-    def need(ok: bool, key: str, rule: str) -> None:
-        if not ok:
-            raise ValueError(f"config {key}={OmegaConf.select(cfg, key)!r} is invalid: must be {rule}")
-
+    need = partial(require, cfg)
     need(cfg.resume in (True, False, "auto"), "resume", "true, false or auto")
     need(cfg.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}")
     need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
     need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
-    for key in ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
-                "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
-                "checkpoint.interval", "threads"):
-        value = OmegaConf.select(cfg, key)
-        need(isinstance(value, int) and not isinstance(value, bool) and value > 0, key, "a positive int")
+    require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
+                                "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
+                                "checkpoint.interval", "threads"))
     need(cfg.collector.backend in ("local", "ray"), "collector.backend", "local or ray")
     need(isinstance(cfg.collector.num_workers, int) and cfg.collector.num_workers >= 1
          and cfg.env.num_envs % cfg.collector.num_workers == 0, "collector.num_workers",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+from functools import partial
 from pathlib import Path
 
 import hydra
@@ -32,7 +33,7 @@ from safe_torchrl.envs import MultiDroneEnv
 from safe_torchrl.evaluation import evaluate, shield_metrics
 from safe_torchrl.safety import HOCBFSafetyTransform
 
-from common import RunLogger, make_scenario
+from common import RunLogger, make_scenario, require, require_positive_ints
 
 LOG_PROB = ("agents", "action_log_prob")
 
@@ -72,15 +73,10 @@ def make_critic(scenario, cfg: DictConfig) -> TensorDictModule:
 
 
 def validate(cfg: DictConfig) -> None:
-    def need(ok, key, rule):
-        if not ok:
-            raise ValueError(f"config {key}={OmegaConf.select(cfg, key)!r} is invalid: must be {rule}")
-
+    need = partial(require, cfg)
     need(isinstance(cfg.shield, bool), "shield", "true or false")
-    for key in ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "ppo.epochs",
-                "ppo.minibatch_size", "eval.episodes", "eval.interval", "threads"):
-        v = OmegaConf.select(cfg, key)
-        need(isinstance(v, int) and not isinstance(v, bool) and v > 0, key, "a positive int")
+    require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "ppo.epochs",
+                                "ppo.minibatch_size", "eval.episodes", "eval.interval", "threads"))
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",
          f"a multiple of env.num_envs={cfg.env.num_envs}")
     need(cfg.ppo.minibatch_size <= cfg.collector.frames_per_batch, "ppo.minibatch_size",

@@ -118,13 +118,11 @@ def main(cfg: DictConfig) -> None:
 
     # ship the small policies
     ship = out / "checkpoints"
-    for (name, init), r in sorted(first.items()):
-        for seed in cfg.ship_seeds:
-            match = [x for x in runs if x["name"] == name and x["init"] == init and x["seed"] == seed]
-            if match:
-                ship.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(Path(match[0]["dir"]) / "checkpoints" / "policy.pt",
-                                ship / f"{cfg.ship_prefix}{p}{name}_{init}_seed{seed}.pt")
+    for r in runs:
+        if r["seed"] in cfg.ship_seeds:
+            ship.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(Path(r["dir"]) / "checkpoints" / "policy.pt",
+                            ship / f"{cfg.ship_prefix}{p}{r['name']}_{r['init']}_seed{r['seed']}.pt")
     print(table(summary))
     print(f"{len(runs)} finished runs, {len(pending)} unfinished: {[str(d) for d in pending]}")
     print(f"wrote {out}/{p}summary.json, {p}claims.json, {p}summary.md and figures")

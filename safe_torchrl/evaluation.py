@@ -44,6 +44,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
 from safe_torchrl.envs.scenario import DroneScenario
+from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 
 __all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "SHIELD_METRICS"]
 
@@ -62,7 +63,6 @@ INTERVENTION_THRESHOLD = 1e-6
 
 _INFO = ("agents", "info")
 _SHIELD = ("agents", "shield")
-_DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
 
 
 # ---------------------------------------------------------------------------------------- Wilson

@@ -85,11 +85,9 @@ def plot_test_collisions(summary: dict, path) -> Path:
     for k, init in enumerate(inits):
         values = [summary[n].get(init, {}).get("test_collisions_per_drone") for n in names]
         xs = np.arange(len(names)) + (k - (len(inits) - 1) / 2) * width
-        bars = ax.bar(xs, [v or 0.0 for v in values], width, label=INIT_TITLES[init],
-                      color=["tab:gray", "tab:olive"][k])
+        ax.bar(xs, [v or 0.0 for v in values], width, label=INIT_TITLES[init], color=["tab:gray", "tab:olive"][k])
         for x, v in zip(xs, values):
             ax.text(x, (v or 0.0), "n/a" if v is None else f"{v:.2f}", ha="center", va="bottom", fontsize=7)
-        del bars
     ax.set_xticks(np.arange(len(names)), [_label(n) for n in names], rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("test collisions per drone (contact-steps / episode)")
     ax.set_title("Test collisions, 100 deterministic episodes per seed")

@@ -79,7 +79,9 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
+from safe_torchrl.safety.transform import diagnostics_specs, quiet_diagnostics
 
 try:  # vmas is an optional extra: the module imports without it, its classes then say so
     from vmas.simulator.core import Agent, Landmark, Sphere, World
@@ -118,7 +120,6 @@ DEFAULT_MARGIN = 0.01
 #: (heavier agents, smaller u_multiplier) want slower poles.
 DEFAULT_POLES = (2.0, 2.0)
 
-_DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
 
 
 def _require_vmas() -> None:
@@ -580,12 +581,10 @@ class VmasShield(VmasState):
         # nothing executed yet: a zero action and a quiet shield
         position = tensordict_reset.get(self.state_keys[0])
         action_shape = self.parent.full_action_spec[self.action_key].shape
-        diag_shape = (*position.shape[:-1], 1)
         tensordict_reset.set(self.safe_action_key, torch.zeros(action_shape, dtype=position.dtype, device=position.device))
-        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
-            dtype = {"qp_ok": torch.bool, "active_rows": torch.long}.get(name, position.dtype)
-            fill = 1 if name == "qp_ok" else 0
-            tensordict_reset.set(key, torch.full(diag_shape, fill, dtype=dtype, device=position.device))
+        quiet = quiet_diagnostics(self._diag_keys, (*position.shape[:-1], 1), position.dtype, position.device)
+        for key, value in quiet.items():
+            tensordict_reset.set(key, value)
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -593,14 +592,8 @@ class VmasShield(VmasState):
         action_spec = self.parent.full_action_spec[self.action_key]
         dev = observation_spec.device
         observation_spec[self.safe_action_key] = Unbounded(action_spec.shape, device=dev)
-        diag_shape = (*action_spec.shape[:-1], 1)
-        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
-            if name == "qp_ok":
-                observation_spec[key] = Categorical(2, shape=diag_shape, dtype=torch.bool, device=dev)
-            elif name == "active_rows":
-                observation_spec[key] = Unbounded(diag_shape, dtype=torch.long, device=dev)
-            else:
-                observation_spec[key] = Unbounded(diag_shape, device=dev)
+        for key, spec in diagnostics_specs(self._diag_keys, (*action_spec.shape[:-1], 1), torch.float32, dev).items():
+            observation_spec[key] = spec
         return observation_spec
 
     def __repr__(self) -> str:

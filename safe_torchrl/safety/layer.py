@@ -13,7 +13,10 @@ from tensordict.utils import NestedKey
 from safe_torchrl.safety.barriers import gains_from_poles, hocbf_rows
 from safe_torchrl.safety.qp import solve_qp_full
 
-__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT"]
+__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DIAGNOSTICS"]
+
+#: Names of the shield's diagnostics, written under the layer's ``diagnostics_key``.
+DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
 
 #: Real poles (1/s) of s² + k2 s + k1: 0.2/s ≈ 5 s, so the braking the barrier asks for near an
 #: obstacle (≈ pole × v_max = 0.02 km/s²) stays within the default |u| ≤ 0.02 km/s².
@@ -134,7 +137,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         self.diagnostics_key = (diagnostics_key,) if isinstance(diagnostics_key, str) else tuple(diagnostics_key)
         self.in_keys = [action_key, *self.state_keys]
         self.out_keys = [out_action_key] + [
-            (*self.diagnostics_key, name) for name in ("slack", "intervention", "active_rows", "qp_ok")
+            (*self.diagnostics_key, name) for name in DIAGNOSTICS
         ]
 
     @classmethod

@@ -8,11 +8,30 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
-__all__ = ["HOCBFSafetyTransform"]
+__all__ = ["HOCBFSafetyTransform", "diagnostics_specs", "quiet_diagnostics"]
 
-_DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
+
+def diagnostics_specs(keys, shape, dtype, device) -> dict:
+    """Specs of the diagnostics under ``keys`` (one per :data:`DIAGNOSTICS` name), [*shape]."""
+    specs = {}
+    for key, name in zip(keys, _DIAGNOSTICS):
+        if name == "qp_ok":
+            specs[key] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
+        elif name == "active_rows":
+            specs[key] = Unbounded(shape, dtype=torch.long, device=device)
+        else:
+            specs[key] = Unbounded(shape, dtype=dtype, device=device)
+    return specs
+
+
+def quiet_diagnostics(keys, shape, dtype, device) -> dict:
+    """Diagnostics of a shield that has not acted (after a reset): zeros, and ``qp_ok`` True."""
+    quiet = {key: spec.zero() for key, spec in diagnostics_specs(keys, shape, dtype, device).items()}
+    quiet[keys[_DIAGNOSTICS.index("qp_ok")]] = torch.ones(shape, dtype=torch.bool, device=device)
+    return quiet
 
 
 class HOCBFSafetyTransform(Transform):
@@ -92,15 +111,9 @@ class HOCBFSafetyTransform(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         # Nothing was executed yet: report a zero action and a quiet shield.
         position = tensordict_reset.get(self.layer.state_keys[0])
-        diag_shape = (*position.shape[:-1], 1)
         tensordict_reset.set(self.safe_action_key, torch.zeros_like(position))
-        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
-            if name == "qp_ok":
-                value = torch.ones(diag_shape, dtype=torch.bool, device=position.device)
-            elif name == "active_rows":
-                value = torch.zeros(diag_shape, dtype=torch.long, device=position.device)
-            else:
-                value = torch.zeros(diag_shape, dtype=position.dtype, device=position.device)
+        quiet = quiet_diagnostics(self._diag_keys, (*position.shape[:-1], 1), position.dtype, position.device)
+        for key, value in quiet.items():
             tensordict_reset.set(key, value)
         return tensordict_reset
 
@@ -116,15 +129,8 @@ class HOCBFSafetyTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         position = observation_spec[self.layer.state_keys[0]]
         shape, device = position.shape, position.device
-        diag_shape = (*shape[:-1], 1)
         observation_spec[self.safe_action_key] = Unbounded(shape, device=device, dtype=position.dtype)
-        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
-            if name == "qp_ok":
-                spec = Categorical(2, shape=diag_shape, dtype=torch.bool, device=device)
-            elif name == "active_rows":
-                spec = Unbounded(diag_shape, dtype=torch.long, device=device)
-            else:
-                spec = Unbounded(diag_shape, dtype=position.dtype, device=device)
+        for key, spec in diagnostics_specs(self._diag_keys, (*shape[:-1], 1), position.dtype, device).items():
             observation_spec[key] = spec
         return observation_spec
 
