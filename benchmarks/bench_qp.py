@@ -3,9 +3,12 @@
 Measures, in one run and side by side:
 
 * median wall time (interleaved rounds, see ``time_side_by_side``) of forward
-  (no grad) and forward+backward (gradients for Q, p, G, h) for ``solve_qp(backend="exact")`` and raw ``qpth.qp.QPFunction``
+  (no grad) and forward+backward (gradients for Q, p, G, h) for ``solve_qp(backend="exact")``
+  (on CPU: the compiled kernel, ``safe_torchrl.safety.native``), the same backend's torch
+  implementation (the GPU path and the kernel's fallback) and raw ``qpth.qp.QPFunction``
   at B = 1, 3, 96, 768, 3072, 12288 in float32 and float64 (n = 3, m = 9:
-  z = (u_x, u_y, ε), 5 barrier rows + 4 box rows, one shared Q);
+  z = (u_x, u_y, ε), 5 barrier rows + 4 box rows, one shared Q), and the headline shape
+  with 2 threads;
 * accuracy of both against cvxpy + Clarabel on a sample (max error, share of
   answers off by more than 1e-6 in float64 / 1e-4 in float32);
 * the number of exact-solver answers failing the KKT certificate over ≥ 1e5
@@ -37,6 +40,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from safe_torchrl.safety import native  # noqa: E402
 from safe_torchrl.safety.qp import kkt_residual, solve_qp, solve_qp_full  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
@@ -98,7 +102,14 @@ def exact_solve(Q, p, G, h):
     return solve_qp(Q, p, G, h)
 
 
-SOLVERS = {"exact": exact_solve, "qpth": qpth_solve}
+def exact_torch_solve(Q, p, G, h):
+    """The exact backend's torch implementation (the GPU path; the kernel's fallback)."""
+    with native.disabled():
+        return solve_qp(Q, p, G, h)
+
+
+SOLVERS = {"exact": exact_solve, "exact_torch": exact_torch_solve, "qpth": qpth_solve}
+EXACT = ("exact", "exact_torch")
 
 
 def make_case(name, B, dtype, mode, n_barrier=5, typical=False):
@@ -128,7 +139,7 @@ def time_side_by_side(fns, quick):
     load changes within seconds, and back-to-back blocks would compare
     different conditions.  Two warm-up calls each.
     """
-    inner = {"exact": 5, "qpth": 1}
+    inner = {"exact": 5, "exact_torch": 5, "qpth": 1}
     min_rounds, max_rounds, budget = (2, 4, 0.5) if quick else (3, 12, 3.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -158,18 +169,19 @@ def timing_section(args):
     for dtype in (F64, torch.float32):
         for B in batches:
             for mode in ("fwd", "fwd+bwd"):
-                names = ["exact"] + (["qpth"] if B <= args.max_qpth_batch else [])
+                names = list(EXACT) + (["qpth"] if B <= args.max_qpth_batch else [])
                 res = time_side_by_side({k: make_case(k, B, dtype, mode) for k in names}, args.quick)
                 entry = {"dtype": str(dtype).replace("torch.", ""), "B": B, "mode": mode}
-                for k in ("exact", "qpth"):
+                for k in SOLVERS:
                     med, best, reps = res.get(k, (None, None, 0))
                     entry[k + "_ms"] = med * 1e3 if med is not None else None
                     entry[k + "_min_ms"] = best * 1e3 if best is not None else None
                     entry[k + "_reps"] = reps
-                q, e = entry["qpth_ms"], entry["exact_ms"]
+                q, e, et = entry["qpth_ms"], entry["exact_ms"], entry["exact_torch_ms"]
                 entry["speedup"] = q / e if q else None
+                entry["speedup_torch"] = q / et if q else None
                 rows.append(entry)
-                print(f"  {entry['dtype']:8s} B={B:6d} {mode:8s} exact {e:9.3f} ms   qpth "
+                print(f"  {entry['dtype']:8s} B={B:6d} {mode:8s} exact {e:8.3f} ms  (torch impl. {et:8.3f})  qpth "
                       + (f"{q:9.2f} ms   ×{q / e:6.1f}" if q else "   (skipped)"), flush=True)
     return rows
 
@@ -232,15 +244,32 @@ def rows_section(args):
     rows = []
     B = 768 if args.quick else 3072
     for m in (8, 16, 32):
-        res = time_side_by_side({k: make_case(k, B, F64, "fwd+bwd", n_barrier=m - 4) for k in ("exact", "qpth")},
-                                args.quick)
-        entry = {"m": m, "B": B, "dtype": "float64", "mode": "fwd+bwd",
-                 "exact_ms": res["exact"][0] * 1e3, "qpth_ms": res["qpth"][0] * 1e3}
+        res = time_side_by_side({k: make_case(k, B, F64, "fwd+bwd", n_barrier=m - 4) for k in SOLVERS}, args.quick)
+        entry = {"m": m, "B": B, "dtype": "float64", "mode": "fwd+bwd", "exact_ms": res["exact"][0] * 1e3,
+                 "exact_torch_ms": res["exact_torch"][0] * 1e3, "qpth_ms": res["qpth"][0] * 1e3}
         entry["speedup"] = entry["qpth_ms"] / entry["exact_ms"]
         rows.append(entry)
-        print(f"  m={m:3d}: exact {entry['exact_ms']:.3f} ms  qpth {entry['qpth_ms']:.1f} ms  "
+        print(f"  m={m:3d}: exact {entry['exact_ms']:.3f} ms (torch impl. {entry['exact_torch_ms']:.3f})  "
+              f"qpth {entry['qpth_ms']:.1f} ms  "
               f"×{entry['speedup']:.1f}", flush=True)
     return rows
+
+
+def threads_section(args):
+    """The headline shape with 2 intra-op threads for every solver."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        B = 768 if args.quick else 3072
+        res = time_side_by_side({k: make_case(k, B, F64, "fwd+bwd") for k in ("exact", "qpth")}, args.quick)
+    finally:
+        torch.set_num_threads(old)
+    entry = {"B": B, "dtype": "float64", "mode": "fwd+bwd", "threads": 2,
+             "exact_ms": res["exact"][0] * 1e3, "qpth_ms": res["qpth"][0] * 1e3}
+    entry["speedup"] = entry["qpth_ms"] / entry["exact_ms"]
+    print(f"  B={B}: exact {entry['exact_ms']:.3f} ms  qpth {entry['qpth_ms']:.1f} ms  ×{entry['speedup']:.1f}",
+          flush=True)
+    return entry
 
 
 def distribution_section(args):
@@ -250,13 +279,14 @@ def distribution_section(args):
     for B in ((768,) if args.quick else (768, 3072)):
         Q, p, G, h = hocbf_problems(B, 3, 5, seed=B, typical=True)
         hist = torch.bincount(solve_qp_full(Q, p, G, h).active.sum(-1), minlength=4).tolist()
-        res = time_side_by_side({k: make_case(k, B, F64, "fwd+bwd", typical=True) for k in ("exact", "qpth")},
-                                args.quick)
+        res = time_side_by_side({k: make_case(k, B, F64, "fwd+bwd", typical=True) for k in SOLVERS}, args.quick)
         entry = {"distribution": "typical", "B": B, "dtype": "float64", "mode": "fwd+bwd",
-                 "exact_ms": res["exact"][0] * 1e3, "qpth_ms": res["qpth"][0] * 1e3, "active_rows_histogram": hist}
+                 "exact_ms": res["exact"][0] * 1e3, "exact_torch_ms": res["exact_torch"][0] * 1e3,
+                 "qpth_ms": res["qpth"][0] * 1e3, "active_rows_histogram": hist}
         entry["speedup"] = entry["qpth_ms"] / entry["exact_ms"]
         rows.append(entry)
-        print(f"  typical B={B}: exact {entry['exact_ms']:.3f} ms  qpth {entry['qpth_ms']:.1f} ms  "
+        print(f"  typical B={B}: exact {entry['exact_ms']:.3f} ms (torch impl. {entry['exact_torch_ms']:.3f})  "
+              f"qpth {entry['qpth_ms']:.1f} ms  "
               f"×{entry['speedup']:.1f}  active rows {hist}", flush=True)
     return rows
 
@@ -278,22 +308,30 @@ def cpu_name():
 
 
 def markdown(report):
-    lines = ["| dtype | B | mode | exact (ms) | qpth (ms) | speed-up |", "|---|---:|---|---:|---:|---:|"]
+    lines = [f"exact: {report['native']}; exact (torch): the same method in torch ops (GPU path, fallback)", "",
+             "| dtype | B | mode | exact (ms) | exact, torch (ms) | qpth (ms) | speed-up vs qpth |",
+             "|---|---:|---|---:|---:|---:|---:|"]
     for r in report["timing"]:
         q = f"{r['qpth_ms']:.2f}" if r["qpth_ms"] else "–"
         s = f"×{r['speedup']:.1f}" if r["speedup"] else "–"
-        lines.append(f"| {r['dtype']} | {r['B']} | {r['mode']} | {r['exact_ms']:.3f} | {q} | {s} |")
-    lines += ["", "| m (rows) | exact (ms) | qpth (ms) | speed-up |", "|---:|---:|---:|---:|"]
+        lines.append(f"| {r['dtype']} | {r['B']} | {r['mode']} | {r['exact_ms']:.3f} | {r['exact_torch_ms']:.3f} | "
+                     f"{q} | {s} |")
+    lines += ["", "| m (rows) | exact (ms) | exact, torch (ms) | qpth (ms) | speed-up |", "|---:|---:|---:|---:|---:|"]
     for r in report["rows"]:
-        lines.append(f"| {r['m']} | {r['exact_ms']:.3f} | {r['qpth_ms']:.1f} | ×{r['speedup']:.1f} |")
-    lines += ["", "| typical distribution, float64 fwd+bwd | exact (ms) | qpth (ms) | speed-up | active rows 0/1/2/3 |",
-              "|---|---:|---:|---:|---|"]
+        lines.append(f"| {r['m']} | {r['exact_ms']:.3f} | {r['exact_torch_ms']:.3f} | {r['qpth_ms']:.1f} | "
+                     f"×{r['speedup']:.1f} |")
+    lines += ["", "| typical distribution, float64 fwd+bwd | exact (ms) | exact, torch (ms) | qpth (ms) | speed-up "
+              "| active rows 0/1/2/3 |", "|---|---:|---:|---:|---:|---|"]
     for r in report["typical"]:
-        lines.append(f"| B={r['B']} | {r['exact_ms']:.3f} | {r['qpth_ms']:.1f} | ×{r['speedup']:.1f} | "
-                     f"{'/'.join(map(str, r['active_rows_histogram']))} |")
+        lines.append(f"| B={r['B']} | {r['exact_ms']:.3f} | {r['exact_torch_ms']:.3f} | {r['qpth_ms']:.1f} | "
+                     f"×{r['speedup']:.1f} | {'/'.join(map(str, r['active_rows_histogram']))} |")
+    if report.get("threads_2"):
+        t = report["threads_2"]
+        lines += ["", f"2 threads, float64 fwd+bwd, B={t['B']}: exact {t['exact_ms']:.3f} ms, qpth {t['qpth_ms']:.1f} ms "
+                  f"(×{t['speedup']:.1f})"]
     lines += ["", "| dtype | solver | max error | share wrong |", "|---|---|---:|---:|"]
     for dt, acc in report["accuracy"].items():
-        for name in ("exact", "qpth"):
+        for name in SOLVERS:
             a = acc[name]
             lines.append(f"| {dt} | {name} | {a['max_err']:.2e} | {100 * a['share_wrong']:.2f}% (>{a['threshold']:g}) |")
     lines += ["", "| problems | KKT failures (exact) | max residual |", "|---|---:|---:|"]
@@ -328,6 +366,7 @@ def main():
         "problem": "HOCBF: n=3 (u_x, u_y, eps), m=9 (5 barrier + 4 box rows), Q=diag(1,1,1e3) shared; "
                    "u_rl ~ N(0, 2^2), u_max=1.5, b = a.u_rl + 0.4 + N(0,1) (demanding: ~2.6 active rows)",
         "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+        "native": native.status(),
     }
     print(f"torch {report['torch']}, {report['cpu']}, threads={report['threads']}", flush=True)
     print("timing (median):", flush=True)
@@ -336,13 +375,17 @@ def main():
     report["rows"] = rows_section(args)
     print("typical distribution:", flush=True)
     report["typical"] = distribution_section(args)
+    print("2 threads (exact splits the batch, qpth's batched LAPACK uses both cores):", flush=True)
+    report["threads_2"] = threads_section(args)
     print("accuracy vs cvxpy/Clarabel:", flush=True)
     report["accuracy"] = accuracy_section(args)
     print("KKT certificate:", flush=True)
     report["certificate"] = certificate_section(args)
     head = next(r for r in report["timing"] if r["dtype"] == "float64" and r["B"] == 3072 and r["mode"] == "fwd+bwd")
     report["headline"] = {"B": 3072, "dtype": "float64", "mode": "fwd+bwd", "exact_ms": head["exact_ms"],
-                          "qpth_ms": head["qpth_ms"], "speedup": head["speedup"]}
+                          "exact_torch_ms": head["exact_torch_ms"], "qpth_ms": head["qpth_ms"],
+                          "speedup": head["speedup"], "speedup_torch": head["speedup_torch"],
+                          "threads": report["threads"]}
     report["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     md = markdown(report)
     report["markdown"] = md

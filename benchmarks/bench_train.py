@@ -6,8 +6,9 @@
 Each variant runs the recipe's own components (MultiDroneEnv, the actor/critic builders,
 DDPGLoss, SoftUpdate, TensorDictReplayBuffer, Collector) for a few iterations with the
 default config's shapes: 32 envs, 3200 frames and 48 updates of batch 1024 per iteration.
-Reports frames/s and updates/s (medians over iterations after a warm-up) and the ratio of
-each variant's wall time to ``none``'s for the same frames.
+The variants' iterations are interleaved (one of each in turn) so that all three see the same
+load on a shared machine. Reports frames/s and updates/s (medians over iterations after a
+warm-up) and the ratio of each variant's wall time to ``none``'s for the same frames.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_
 from safe_torchrl.safety import HOCBFSafetyTransform
 
 
-def run_variant(safety: str, iterations: int, updates: int, num_envs: int, batch: int) -> dict:
+def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int, batch: int):
+    """Yields (collect seconds, update seconds) of each training iteration of one variant."""
     torch.manual_seed(0)
     sc = DroneScenario(observation="extended")
     env = MultiDroneEnv(sc, num_envs=num_envs, seed=0)
@@ -48,7 +50,6 @@ def run_variant(safety: str, iterations: int, updates: int, num_envs: int, batch
     frames_per_batch = num_envs * sc.max_steps
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames_per_batch * (iterations + 1),
                           reset_at_each_iter=True, auto_register_policy_transforms=False)
-    collect_t, update_t = [], []
     t0 = time.perf_counter()
     for data in collector:
         t1 = time.perf_counter()
@@ -61,21 +62,37 @@ def run_variant(safety: str, iterations: int, updates: int, num_envs: int, batch
             updater.step()
         noise.step()
         t2 = time.perf_counter()
-        collect_t.append(t1 - t0)
-        update_t.append(t2 - t1)
+        yield t1 - t0, t2 - t1
         t0 = time.perf_counter()
     collector.shutdown()
-    collect_t, update_t = collect_t[1:], update_t[1:]  # drop the warm-up iteration
-    it = statistics.median([c + u for c, u in zip(collect_t, update_t)])
-    return {
-        "safety": safety,
-        "iteration_s": it,
-        "collect_s": statistics.median(collect_t),
-        "update_s": statistics.median(update_t),
-        "frames_per_s": frames_per_batch / it,
-        "collect_frames_per_s": frames_per_batch / statistics.median(collect_t),
-        "updates_per_s": updates / statistics.median(update_t),
-    }
+
+
+def run_interleaved(variants, iterations: int, updates: int, num_envs: int, batch: int) -> list:
+    """Every variant's iterations, taken in turn (the order rotating each round), so that all are
+    timed over the same stretch of a shared machine's load; medians after a warm-up iteration."""
+    gens = {s: variant_iterations(s, iterations, updates, num_envs, batch) for s in variants}
+    times = {s: [] for s in variants}
+    for rnd in range(iterations + 1):
+        order = variants[rnd % len(variants):] + variants[: rnd % len(variants)]
+        for s in order:
+            times[s].append(next(gens[s]))
+    for g in gens.values():
+        g.close()
+    frames = num_envs * DroneScenario().max_steps
+    rows = []
+    for s in variants:
+        collect_t, update_t = zip(*times[s][1:])  # drop the warm-up iteration
+        it = statistics.median([c + u for c, u in zip(collect_t, update_t)])
+        rows.append({
+            "safety": s,
+            "iteration_s": it,
+            "collect_s": statistics.median(collect_t),
+            "update_s": statistics.median(update_t),
+            "frames_per_s": frames / it,
+            "collect_frames_per_s": frames / statistics.median(collect_t),
+            "updates_per_s": updates / statistics.median(update_t),
+        })
+    return rows
 
 
 def main() -> None:
@@ -86,8 +103,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
-    iterations, updates = (2, 8) if args.quick else (5, 48)
-    rows = [run_variant(s, iterations, updates, 32, 1024) for s in ("none", "filter", "hocbf")]
+    iterations, updates = (2, 8) if args.quick else (8, 48)
+    rows = run_interleaved(["none", "filter", "hocbf"], iterations, updates, 32, 1024)
     base = rows[0]["iteration_s"]
     print("| safety | frames/s | collect frames/s | updates/s | wall time vs none |\n|---|---:|---:|---:|---:|")
     for r in rows:

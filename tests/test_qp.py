@@ -19,6 +19,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from safe_torchrl.safety import native
 from safe_torchrl.safety import qp as qpm
 from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
 
@@ -107,11 +108,18 @@ def _one_thread():
     torch.set_num_threads(old)
 
 
-@pytest.fixture(params=["enumerate", "active_set"])
+@pytest.fixture(params=["native", "enumerate", "active_set"])
 def path(request, monkeypatch):
-    """Run a test through both exact code paths (small-batch enumeration / dual active set)."""
+    """Run a test through every exact code path: the compiled CPU kernel, and the torch
+    implementation's small-batch enumeration and dual active set."""
+    if request.param == "native":
+        if not native.available():
+            pytest.skip(native.status())
+        yield request.param
+        return
     monkeypatch.setattr(qpm, "_ENUM_DIRECT_MAX", 1 << 30 if request.param == "enumerate" else 0)
-    return request.param
+    with native.disabled():
+        yield request.param
 
 
 # --------------------------------------------------------------------------
@@ -165,16 +173,23 @@ def test_float32_certificate_on_many_problems():
 
 
 def test_paths_agree():
-    """Enumeration and the dual active-set method give the same answers."""
+    """The compiled kernel, enumeration and the dual active-set method give the same answers."""
     Q, p, G, h = generic_problems(400, 3, 10, seed=5, tight=False)  # unique multipliers
-    a = solve_qp_full(Q, p, G, h)
+    answers = []
     old = qpm._ENUM_DIRECT_MAX
     try:
-        qpm._ENUM_DIRECT_MAX = 1 << 30
-        b = solve_qp_full(Q, p, G, h)
+        with native.disabled():
+            for limit in (0, 1 << 30):  # torch: dual active set, then enumeration
+                qpm._ENUM_DIRECT_MAX = limit
+                answers.append(solve_qp_full(Q, p, G, h))
     finally:
         qpm._ENUM_DIRECT_MAX = old
-    assert torch.allclose(a.z, b.z, atol=1e-10) and torch.allclose(a.lam, b.lam, atol=1e-7)
+    if native.available():
+        answers.append(solve_qp_full(Q, p, G, h))
+    a = answers[0]
+    for b in answers[1:]:
+        assert torch.allclose(a.z, b.z, atol=1e-10) and torch.allclose(a.lam, b.lam, atol=1e-7)
+        assert torch.equal(a.active, b.active) and torch.equal(a.ok, b.ok)
 
 
 # --------------------------------------------------------------------------

@@ -108,40 +108,43 @@ def hocbf_rows(
     if obstacle_position.shape[-2] > 0:
         r = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)  # [*B, N, M, d]
         delta = drone_radius + obstacle_radius.unsqueeze(-2) + margin  # [*B, 1, M]
-        dist2 = r.square().sum(-1)
+        dist2 = _dot(r, r)
         if max_obstacles is not None and max_obstacles < r.shape[-2]:
             idx = _nearest(dist2, max_obstacles)
             r, dist2 = _take(r, idx), dist2.gather(-1, idx)
             delta = delta.expand(*batch, n, delta.shape[-1]).gather(-1, idx)
         v = velocity.unsqueeze(-2)
-        bound = 2 * v.square().sum(-1) + 2 * k2 * (r * v).sum(-1) + k1 * (dist2 - delta.square())
+        bound = 2 * _dot(v, v) + 2 * k2 * _dot(r, v) + k1 * (dist2 - delta.square())
         G, bound = _slack_rows(r, dist2, delta, bound, sensing_radius)
         rows_G.append(G)
         rows_h.append(bound)
 
     # teammate rows
     if n > 1:
-        r = position.unsqueeze(-2) - position.unsqueeze(-3)  # [*B, N, N, d], r[i, j] = p_i − p_j
-        w = velocity.unsqueeze(-2) - velocity.unsqueeze(-3)
-        dist2 = r.square().sum(-1)
-        eye = torch.eye(n, dtype=torch.bool, device=device)
         if max_neighbours is None or max_neighbours >= n - 1:
-            # every teammate, in index order
-            others = torch.arange(n, device=device).expand(n, n)[~eye].reshape(n, n - 1)
-            idx = others.expand(*batch, n, n - 1)
+            # every teammate, in index order: the N(N−1) ordered pairs picked by two fixed index
+            # lists (cheaper than forming all N² differences and gathering)
+            me, other = _pairs(n, device)
+            r = (position.index_select(-2, me) - position.index_select(-2, other)).unflatten(-2, (n, n - 1))
+            w = (velocity.index_select(-2, me) - velocity.index_select(-2, other)).unflatten(-2, (n, n - 1))
+            dist2 = _dot(r, r)
         else:
             # the nearest ones (self excluded by an infinite distance)
+            r = position.unsqueeze(-2) - position.unsqueeze(-3)  # [*B, N, N, d], r[i, j] = p_i − p_j
+            w = velocity.unsqueeze(-2) - velocity.unsqueeze(-3)
+            dist2 = _dot(r, r)
+            eye = torch.eye(n, dtype=torch.bool, device=device)
             idx = _nearest(dist2.masked_fill(eye, float("inf")), max_neighbours)  # [*B, N, k]
-        r, w, dist2 = _take(r, idx), _take(w, idx), dist2.gather(-1, idx)
+            r, w, dist2 = _take(r, idx), _take(w, idx), dist2.gather(-1, idx)
         delta_t = 2 * drone_radius + margin
         h_team = dist2 - delta_t**2
         if team_mode == "reciprocal":
-            bound = 0.5 * (2 * w.square().sum(-1) + 2 * k2 * (r * w).sum(-1) + k1 * h_team)
+            bound = 0.5 * (2 * _dot(w, w) + 2 * k2 * _dot(r, w) + k1 * h_team)
         else:  # "velocity": drone i keeps ψ = 2rᵀv_i + ½·p_slow·h ≥ 0 with a first-order row in u_i
             p_slow, p_fast = team_poles
             v_i = velocity.unsqueeze(-2)
-            psi = 2 * (r * v_i).sum(-1) + 0.5 * p_slow * h_team
-            bound = 2 * (w * v_i).sum(-1) + p_slow * (r * w).sum(-1) + p_fast * psi
+            psi = 2 * _dot(r, v_i) + 0.5 * p_slow * h_team
+            bound = 2 * _dot(w, v_i) + p_slow * _dot(r, w) + p_fast * psi
         G, bound = _slack_rows(r, dist2, delta_t, bound, sensing_radius)
         rows_G.append(G)
         rows_h.append(bound)
@@ -149,7 +152,7 @@ def hocbf_rows(
     # speed row, no slack
     zeros = position.new_zeros(*batch, n, 1)
     rows_G.append(torch.cat([2 * velocity, zeros], dim=-1).unsqueeze(-2))
-    rows_h.append((k_v * (v_max**2 - velocity.square().sum(-1)).clamp_min(0)).unsqueeze(-1))
+    rows_h.append((k_v * (v_max**2 - _dot(velocity, velocity)).clamp_min(0)).unsqueeze(-1))
 
     # box rows, no slack
     eye_d = torch.eye(d, dtype=dtype, device=device)
@@ -165,6 +168,31 @@ def hocbf_rows(
         G = torch.cat([G, G.new_zeros(*G.shape[:-2], pad, d + 1)], dim=-2)
         h = torch.cat([h, h.new_ones(*h.shape[:-1], pad)], dim=-1)
     return G, h
+
+
+_PAIRS: dict = {}
+
+
+def _pairs(n: int, device) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(i, j) for every ordered pair i ≠ j, i-major (j in index order), as two index vectors."""
+    key = (n, str(device))
+    if key not in _PAIRS:
+        me = torch.arange(n, device=device).repeat_interleave(n - 1)
+        other = torch.tensor([j for i in range(n) for j in range(n) if j != i], dtype=torch.long, device=device)
+        _PAIRS[key] = (me, other)
+    return _PAIRS[key]
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Σ_k a_k b_k over the last (coordinate) axis, broadcasting.
+
+    Written out per coordinate: on CPU a reduction over a trailing axis of length 2–3 costs
+    ~10× the few element-wise ops it stands for.
+    """
+    out = a[..., 0] * b[..., 0]
+    for k in range(1, max(a.shape[-1], b.shape[-1])):
+        out = out + a[..., k] * b[..., k]
+    return out
 
 
 def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -50,7 +50,15 @@ Method (backend ``"exact"``)
    original coordinates, and certified with :func:`kkt_residual`.  ``ok`` is
    the certificate ``kkt_residual <= tol`` (:func:`default_tol`: 1e-9 for
    float64 outputs, 1.2e-5 for float32).
-5. **Precision.**  float32 (and lower) inputs are solved in float64 and the
+5. **Compiled CPU kernel.**  On CPU the whole of steps 1–4 runs per element in
+   C (:mod:`safe_torchrl.safety.native`, ``qp_native.c``: the same dual active
+   set, with the active rows' QR recomputed instead of rank-one updates, the
+   same refinement and certificate), split over ``torch.get_num_threads()``
+   threads; the torch implementation here is the GPU path, the fallback where
+   no C compiler exists, and the second opinion for every element the kernel
+   does not certify.  Both give the same answers to rounding (tests/test_qp*.py
+   run every accuracy test through both).
+6. **Precision.**  float32 (and lower) inputs are solved in float64 and the
    answer rounded; the certificate is evaluated on the rounded answer.  The
    solver is bound by per-call overhead, not arithmetic, so this is nearly
    free, and it keeps nearly-coplanar vertices exact, which float32
@@ -108,6 +116,8 @@ import warnings
 from typing import NamedTuple, Optional
 
 import torch
+
+from safe_torchrl.safety import native
 
 __all__ = ["QPSolution", "solve_qp", "solve_qp_full", "kkt_residual", "MAX_EXACT_N"]
 
@@ -1056,6 +1066,9 @@ class _ExactQPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, Q, p, G, h, opts):
         batch, n, m = opts["batch"], opts["n"], opts["m"]
+        ctx.native = Q.device.type == "cpu" and Q.dtype == torch.float64 and native.available()
+        if ctx.native:
+            return _native_forward(ctx, Q, p, G, h, opts)
         finite, diagonal = _value_flags(Q, p, G, h)
         if not finite:
             raise ValueError("QP inputs contain NaN or inf (in Q, p, G or h)")
@@ -1083,6 +1096,8 @@ class _ExactQPFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gz, glam, *_):
+        if ctx.native:
+            return _native_backward(ctx, gz, glam)
         rows, occ, Np, H, z, lam_s = ctx.saved_tensors
         W = ctx.W
         batch, n, m, b, Qshape, pshape, Gshape, hshape = ctx.meta
@@ -1109,6 +1124,69 @@ class _ExactQPFunction(torch.autograd.Function):
             ght = torch.zeros(m, b, dtype=dt, device=dev).scatter_add_(0, rows, bS)
             gh = _reduce(ght.T.reshape(batch + (m,)), hshape)
         return gQ, gp, gG, gh, None
+
+
+def _native_forward(ctx, Q, p, G, h, opts):
+    """The exact solve through the compiled kernel (:mod:`safe_torchrl.safety.native`).
+
+    Same method and certificate as :func:`_solve_exact`; elements the kernel does not certify
+    are solved again by the torch implementation (dual active set, then enumeration) and the
+    smaller certificate is kept, so the two paths give the same guarantees.
+    """
+    batch, n, m, out_dtype = opts["batch"], opts["n"], opts["m"], opts["out_dtype"]
+    b = math.prod(batch)
+    tol = opts["tol"] if opts["tol"] is not None else default_tol(out_dtype, Q.dtype)
+    iters = opts["max_iter"] or (4 * m + 4 * n + 8)
+    shared = math.prod(Q.shape[:-2]) == 1
+    Qc = Q.reshape(n, n) if shared else Q.expand(batch + (n, n)).reshape(b, n, n)
+    pc = p.expand(batch + (n,)).reshape(b, n)
+    Gc = G.expand(batch + (m, n)).reshape(b, m, n).contiguous()
+    hc = h.expand(batch + (m,)).reshape(b, m)
+    z, lam, rows, lam_s, res, found, active = native.forward(Qc, shared, pc, Gc, hc, iters,
+                                                            out_dtype != torch.float64)
+    retry = (~((res <= tol) & found)).nonzero().squeeze(-1)
+    if retry.numel():
+        Qr = Qc if shared else Qc[retry]
+        eye = torch.eye(n, dtype=Q.dtype)
+        diagonal = n == 1 or bool((Qr * (1 - eye)).abs().amax() == 0)
+        P = _Problem.build(Qr, pc[retry], Gc[retry], hc[retry], (retry.numel(),), n, m, diagonal)
+        act, z2, lam2, _, res2 = _solve_exact(P, tol, opts["max_iter"], out_dtype)
+        better = (~(res2 >= res[retry])).nonzero().squeeze(-1)  # keep the smaller certificate
+        if better.numel():
+            idx = retry[better]
+            rows2 = torch.where(act.occ > 0, act.rows, -1).T[better]
+            lam2 = lam2.T[better]
+            z = z.index_copy(0, idx, z2.T[better])
+            rows = rows.index_copy(0, idx, rows2)
+            lam_s = lam_s.index_copy(0, idx, lam2)
+            lam = lam.index_copy(0, idx, torch.zeros(idx.numel(), m, dtype=lam.dtype).scatter_add_(
+                1, rows2.clamp_min(0), lam2 * (rows2 >= 0)))
+            res = res.index_copy(0, idx, res2[better])
+            occ2 = (rows2 >= 0).to(lam.dtype)  # (empty slots add 0 to row 0)
+            active = active.index_copy(0, idx, torch.zeros(idx.numel(), m, dtype=lam.dtype).scatter_add_(
+                1, rows2.clamp_min(0), occ2) > 0)
+    if any(ctx.needs_input_grad[:4]):
+        ctx.save_for_backward(Qc, Gc, rows, z, lam_s)
+        ctx.shared = shared
+        ctx.set_materialize_grads(False)  # an unused output (often lam) sends None, not zeros
+    ctx.meta = (batch, n, m, b, Q.shape, p.shape, G.shape, h.shape)
+    outs = (z.reshape(batch + (n,)), lam.reshape(batch + (m,)), active.reshape(batch + (m,)),
+            res.reshape(batch), (res <= tol).reshape(batch))
+    ctx.mark_non_differentiable(*outs[2:])
+    return outs
+
+
+def _native_backward(ctx, gz, glam):
+    Qc, Gc, rows, z, lam_s = ctx.saved_tensors
+    batch, n, m, b, Qshape, pshape, Gshape, hshape = ctx.meta
+    gz = None if gz is None else gz.reshape(b, n)
+    glam = None if glam is None else glam.reshape(b, m)
+    need = ctx.needs_input_grad[:4]
+    gQ, gp, gG, gh = native.backward(Qc, ctx.shared, Gc, rows, z, lam_s, gz, glam, need)
+    out = []
+    for g, tail, shape in ((gQ, (n, n), Qshape), (gp, (n,), pshape), (gG, (m, n), Gshape), (gh, (m,), hshape)):
+        out.append(None if g is None else _reduce(g.reshape(batch + tail), shape))
+    return (*out, None)
 
 
 # --------------------------------------------------------------------------
