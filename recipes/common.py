@@ -131,6 +131,7 @@ def validate_config(cfg: DictConfig) -> None:
     for key in ("optim.lr_actor", "optim.lr_critic", "optim.max_grad_norm", "optim.tau"):
         need(float(OmegaConf.select(cfg, key)) > 0, key, "> 0")
     need(float(cfg.optim.intervention_coef) >= 0, "optim.intervention_coef", ">= 0")
+    need(float(cfg.optim.saturation_coef) >= 0, "optim.saturation_coef", ">= 0")
     need(0 < float(cfg.optim.gamma) < 1, "optim.gamma", "in (0, 1)")
     need(0 < float(cfg.optim.tau) <= 1, "optim.tau", "in (0, 1]")
     need(0 < float(cfg.exploration.anneal_fraction) <= 1, "exploration.anneal_fraction", "in (0, 1]")

@@ -56,7 +56,7 @@ def main(cfg: DictConfig) -> None:
                          share_params=cfg.model.share_params, device=cfg.device)
     loss = SafeDDPGLoss(actor, critic, delay_actor=True, delay_value=True,
                         intervention_coef=cfg.optim.intervention_coef if cfg.safety == "hocbf" else 0.0,
-                        u_scale=scenario.u_max)
+                        u_scale=scenario.u_max, saturation_coef=cfg.optim.saturation_coef)
     loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"),
                   done=("agents", "done"), terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)

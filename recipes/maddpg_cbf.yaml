@@ -56,6 +56,7 @@ optim:
   lr_critic: 1.0e-3
   max_grad_norm: 1.0
   intervention_coef: 0.0 # hocbf only: actor-loss penalty on ‖u_safe − u_nom‖²/u_max² (SafeDDPGLoss); 0.3 learnt slower
+  saturation_coef: 0.0   # actor-loss penalty on the pre-tanh output ‖a_pre‖² (keeps tanh out of saturation)
   gamma: 0.95            # paper
   tau: 0.01              # paper
 
