@@ -34,6 +34,7 @@ shield:                  # HOCBFSafetyLayer arguments
   slack_weight: 1.0e6
   team_mode: velocity    # velocity (ours) | reciprocal (the paper's split)
   backend: exact         # exact | qpth
+  escape_distance: null  # km; null = the paper's QP on the nominal as given; > 0 turns pushes into a barrier along it (layer docstring)
 
 model:
   hidden: [128, 64]      # paper: 128 x 64 for actor and critic

@@ -13,7 +13,7 @@ from tensordict.utils import NestedKey
 from safe_torchrl.safety.barriers import gains_from_poles, hocbf_rows
 from safe_torchrl.safety.qp import solve_qp_full
 
-__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DIAGNOSTICS"]
+__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DIAGNOSTICS", "escape"]
 
 #: Names of the shield's diagnostics, written under the layer's ``diagnostics_key``.
 DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
@@ -60,6 +60,18 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         team_mode: how a teammate pair shares the work (see :mod:`safe_torchrl.safety.barriers`):
             "velocity" (default; each drone bounds its own closing speed, first-order row in its own
             action) or "reciprocal" (the paper's split of the second-order condition).
+        escape_distance: ``None`` (default: the paper's QP on the nominal action as given) or a
+            distance ρ > 0 (km) within which a nominal action pushing *into* an obstacle or
+            teammate gets an equal push along it before the QP. A CBF-QP has equilibria on the
+            barrier boundary (Reis et al., 2021): with the target straight behind an obstacle the
+            projection removes the inward push and nothing is left, so the drone parks. The
+            escape turns the inward component c_k = max(0, −u·n_k) of the nominal into a tangential
+            one, u ← u + Σ_k w_k c_k t_k, with n_k the outward normal, t_k = n_k turned by +90°
+            (2-D; in 3-D the tangent e_z × n_k, or e_x × n_k near the poles) and w_k rising from 0
+            at distance ρ from the barrier to 1 on it. The drone slides round instead of parking;
+            head-on teammates turn the same way and pass. The QP (hence the safety guarantee) is
+            unchanged: only the action it projects is; ``intervention`` is still measured from
+            the nominal action as given.
 
     Examples:
         >>> import torch
@@ -95,6 +107,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         backend: str = "exact",
         slack_mode: str = "exact",
         team_mode: str = "velocity",
+        escape_distance: Optional[float] = None,
         differentiable: bool = True,
         solver_dtype: torch.dtype = torch.float64,
         action_key: NestedKey = ("agents", "nominal_action"),
@@ -121,7 +134,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             raise ValueError(f"backend must be 'exact' or 'qpth', got {backend!r}")
         if slack_mode not in ("exact", "soft"):
             raise ValueError(f"slack_mode must be 'exact' or 'soft', got {slack_mode!r}")
+        if escape_distance is not None and not (escape_distance > 0):
+            raise ValueError(f"escape_distance must be None or > 0, got {escape_distance}")
         self.slack_mode = slack_mode
+        self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
             drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
             k1=float(k1), k2=float(k2), k_v=float(k_v), max_neighbours=max_neighbours,
@@ -177,6 +193,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             position.to(sd), velocity.to(sd), obstacle_position.to(sd), obstacle_radius.to(sd), **self.row_kwargs
         )
         u_nom = nominal.to(sd)
+        if self.escape_distance is not None:
+            u_nom = escape(u_nom, position.to(sd), obstacle_position.to(sd), obstacle_radius.to(sd),
+                           self.row_kwargs["drone_radius"], self.row_kwargs["margin"], self.escape_distance)
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.differentiable):
             # Stage 1, the hard HOCBF QP in u alone: min ½‖u − u_nom‖² s.t. every row with ε = 0.
             eye = torch.eye(d, dtype=sd, device=nominal.device)
@@ -217,6 +236,46 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         for name, value in out.items():
             tensordict.set((*self.diagnostics_key, name), value)
         return tensordict
+
+
+def _tangent(n: torch.Tensor) -> torch.Tensor:
+    """A unit tangent of the sphere/circle with outward normal n [..., d] (d = 2 or 3)."""
+    if n.shape[-1] == 2:
+        return torch.stack([-n[..., 1], n[..., 0]], dim=-1)
+    axis = torch.zeros_like(n)
+    near_pole = n[..., 2:3].abs() > 0.9
+    axis[..., 2:3] = (~near_pole).to(n.dtype)
+    axis[..., 0:1] = near_pole.to(n.dtype)
+    t = torch.linalg.cross(axis, n, dim=-1)
+    return t / t.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, margin, distance):
+    """The nominal action with its push into nearby obstacles/teammates turned along them.
+
+    See ``escape_distance`` in :class:`HOCBFSafetyLayer`. Shapes as :meth:`HOCBFSafetyLayer.project`.
+    """
+    d = nominal.shape[-1]
+    if d not in (2, 3):
+        raise ValueError(f"escape needs 2-D or 3-D actions, got d={d}")
+    n = nominal.shape[-2]
+    out = nominal
+    # obstacles: r [*B, N, M, d]; teammates: r [*B, N, N, d] (self masked out below)
+    r_obs = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)
+    gap_obs = r_obs.norm(dim=-1) - (drone_radius + margin + obstacle_radius.unsqueeze(-2))
+    r_team = position.unsqueeze(-2) - position.unsqueeze(-3)
+    gap_team = r_team.norm(dim=-1) - (2 * drone_radius + margin)
+    eye = torch.eye(n, dtype=torch.bool, device=nominal.device)
+    for r, gap, mask in ((r_obs, gap_obs, None), (r_team, gap_team, eye)):
+        if r.shape[-2] == 0:
+            continue
+        normal = r / r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        weight = (1.0 - gap / distance).clamp(0.0, 1.0)
+        if mask is not None:
+            weight = weight.masked_fill(mask, 0.0)
+        inward = (-(nominal.unsqueeze(-2) * normal).sum(-1)).clamp_min(0.0)
+        out = out + ((weight * inward).unsqueeze(-1) * _tangent(normal)).sum(-2)
+    return out
 
 
 def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius) -> None:

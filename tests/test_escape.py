@@ -1,0 +1,74 @@
+"""The shield's optional deadlock escape (``HOCBFSafetyLayer(escape_distance=ρ)``).
+
+A CBF-QP parks a drone on the barrier when its target is straight behind an obstacle (or a
+teammate flies at it head-on): the projection removes the inward push and nothing is left. With
+the escape the same greedy controller gets home, in 2-D and 3-D, without a contact; without it
+the drone parks. Forward invariance with the escape on is in tests/test_forward_invariance.py.
+"""
+
+import pytest
+import torch
+
+from safe_torchrl.envs import DroneScenario
+from safe_torchrl.envs.simulator import DroneSimulator
+from safe_torchrl.safety import HOCBFSafetyLayer
+from safe_torchrl.safety.layer import escape
+
+
+def fly(dim, escape_distance, head_on, steps=400):
+    """A greedy PD controller (saturated at 3·u_max) through the layer; (final distance, clearance)."""
+    n = 2 if head_on else 1
+    sc = DroneScenario(n_drones=n, n_obstacles=1, dim=dim, max_steps=steps)
+    sim = DroneSimulator(sc, num_envs=2, seed=0)
+    sim.reset()
+    pos, tgt = torch.zeros(2, n, dim), torch.zeros(2, n, dim)
+    if head_on:  # two drones swapping places on one line, the obstacle far away
+        pos[:, 0, 0], tgt[:, 0, 0], pos[:, 1, 0], tgt[:, 1, 0] = -0.6, 0.6, 0.6, -0.6
+        sim.obstacle_position = torch.full((2, 1, dim), 5.0)
+    else:  # the obstacle exactly between the drone and its target
+        pos[:, 0, 0], tgt[:, 0, 0] = -0.8, 0.8
+        sim.obstacle_position = torch.zeros(2, 1, dim)
+    sim.position, sim.velocity, sim.target = pos, torch.zeros_like(pos), tgt
+    sim.obstacle_radius = torch.full((2, 1), 0.2)
+    layer = HOCBFSafetyLayer.from_scenario(sc, escape_distance=escape_distance)
+    clearance = float("inf")
+    for _ in range(steps):
+        u = 0.05 * (sim.target - sim.position) - 0.5 * sim.velocity
+        norm = u.norm(dim=-1, keepdim=True)
+        u = u / norm.clamp_min(1e-9) * norm.clamp_max(3 * sc.u_max)
+        sim.step(layer.project(u, sim.position, sim.velocity, sim.obstacle_position, sim.obstacle_radius)["action"])
+        gaps = [(sim.position - sim.obstacle_position).norm(dim=-1) - (sc.drone_radius + 0.2)]
+        if head_on:
+            gaps.append((sim.position[:, 0] - sim.position[:, 1]).norm(dim=-1) - 2 * sc.drone_radius)
+        clearance = min(clearance, min(float(g.min()) for g in gaps))
+    return float((sim.target - sim.position).norm(dim=-1).max()), clearance
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("head_on", [False, True])
+def test_escape_breaks_the_boundary_equilibrium(dim, head_on):
+    parked, clear_parked = fly(dim, None, head_on)
+    home, clear_home = fly(dim, 0.1, head_on)
+    assert parked > 0.5  # the paper's QP: stuck on the barrier
+    assert home < 0.01  # with the escape: at the target
+    assert clear_parked > 0 and clear_home > 0  # and neither ever touched anything
+
+
+def test_escape_changes_only_pushes_into_nearby_bodies():
+    p = torch.tensor([[[0.0, 0.0], [3.0, 3.0]]])
+    o = torch.tensor([[[0.5, 0.0]]])
+    r = torch.tensor([[0.2]])
+    kw = dict(drone_radius=0.1, margin=0.05, distance=0.1)
+    away = torch.tensor([[[-0.02, 0.0], [0.0, 0.02]]])  # drone 0 leaves the obstacle; drone 1 far from all
+    assert torch.equal(escape(away, p, o, r, **kw), away)
+    p_near = torch.tensor([[[0.14, 0.0], [3.0, 3.0]]])  # drone 0 on the obstacle's barrier (gap 0.01)
+    into = torch.tensor([[[0.02, 0.0], [0.0, 0.02]]])
+    out = escape(into, p_near, o, r, **kw)
+    assert torch.equal(out[0, 1], into[0, 1])
+    # normal (−1, 0), tangent (0, −1); weight 1 − 0.01/0.1 = 0.9; inward push 0.02
+    assert torch.allclose(out[0, 0], torch.tensor([0.02, -0.9 * 0.02]))
+
+
+def test_escape_distance_is_validated():
+    with pytest.raises(ValueError, match="escape_distance"):
+        HOCBFSafetyLayer.from_scenario(DroneScenario(), escape_distance=0.0)
