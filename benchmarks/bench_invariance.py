@@ -7,7 +7,8 @@ Safe starts, nominal actions random (2× the box) or adversarial (5× thrust at 
 obstacle / at the swarm's centre), 2-D and 3-D, 3 and 8 drones; the shield as a
 HOCBFSafetyTransform on MultiDroneEnv, stepped as written (ZOH, real bounds). Both ways of
 sharing a teammate pair's condition are measured side by side: ``velocity`` (the default) and
-``reciprocal`` (the paper's split).
+``reciprocal`` (the paper's split), and the default with the optional deadlock escape on
+(``velocity+escape``, ``escape_distance=0.1``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,12 @@ from test_forward_invariance import POLICIES, SCENES  # noqa: E402  (one definit
 from safe_torchrl.envs import MultiDroneEnv  # noqa: E402
 from safe_torchrl.safety import HOCBFSafetyTransform  # noqa: E402
 
+CONFIGS = {
+    "velocity": dict(team_mode="velocity"),
+    "velocity+escape": dict(team_mode="velocity", escape_distance=0.1),
+    "reciprocal": dict(team_mode="reciprocal"),
+}
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -40,18 +47,18 @@ def main() -> None:
     torch.set_num_threads(2)
     envs = 32 if args.quick else args.envs
     rows = []
-    print("| team split | scene | nominal | agent-steps | contacts (team/obstacle) | steps with slack | max slack |")
+    print("| shield | scene | nominal | agent-steps | contacts (team/obstacle) | steps with slack | max slack |")
     print("|---|---|---|---:|---:|---:|---:|")
-    for mode, (scene, policy) in itertools.product(("velocity", "reciprocal"), itertools.product(SCENES, POLICIES)):
+    for mode, (scene, policy) in itertools.product(CONFIGS, itertools.product(SCENES, POLICIES)):
         sc = SCENES[scene].replace(max_steps=args.steps)
         env = MultiDroneEnv(sc, num_envs=envs, seed=args.seed)
-        env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, team_mode=mode))
+        env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, **CONFIGS[mode]))
         start = time.perf_counter()
         with torch.no_grad():
             td = env.rollout(args.steps, POLICIES[policy](sc))
         info, slack = td["next", "agents", "info"], td["next", "agents", "shield", "slack"]
         row = {
-            "team_mode": mode, "scene": scene, "policy": policy, "agent_steps": slack.numel(),
+            "shield": mode, **CONFIGS[mode], "scene": scene, "policy": policy, "agent_steps": slack.numel(),
             "contacts_team": int(info["collision_team"].sum()), "contacts_obstacle": int(info["collision_obstacle"].sum()),
             "slack_share": float((slack > 0).float().mean()), "max_slack": float(slack.max()),
             "qp_not_ok": int((~td["next", "agents", "shield", "qp_ok"]).sum()), "seconds": time.perf_counter() - start,
@@ -60,8 +67,8 @@ def main() -> None:
         print(f"| {mode} | {scene} | {policy} | {row['agent_steps']:,} | {row['contacts_team']}/{row['contacts_obstacle']} | "
               f"{row['slack_share']:.3%} | {row['max_slack']:.1e} |", flush=True)
     summary = {}
-    for mode in ("velocity", "reciprocal"):
-        sel = [r for r in rows if r["team_mode"] == mode]
+    for mode in CONFIGS:
+        sel = [r for r in rows if r["shield"] == mode]
         summary[mode] = {
             "agent_steps": sum(r["agent_steps"] for r in sel),
             "contacts": sum(r["contacts_team"] + r["contacts_obstacle"] for r in sel),

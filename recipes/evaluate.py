@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from safe_torchrl.evaluation import evaluate
+from safe_torchrl.evaluation import evaluate, failure_modes
 
 from common import load_policy, make_env
 
@@ -38,6 +38,8 @@ def main(cfg: DictConfig) -> None:
         "algorithm": train_cfg.algorithm, "safety": train_cfg.safety, "init": train_cfg.env.init,
         "train_seed": train_cfg.seed, "eval_seed": cfg.seed, "checkpoint": str(cfg.checkpoint),
     }
+    if trajectories is not None:  # where the drones that did not get home ended (evaluation.failure_modes)
+        summary["failure_modes"] = failure_modes(trajectories, scenario)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "eval.json").write_text(json.dumps(summary, indent=2))
     if trajectories is not None:

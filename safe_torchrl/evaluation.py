@@ -46,7 +46,7 @@ from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 
-__all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "SHIELD_METRICS"]
+__all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "failure_modes", "SHIELD_METRICS"]
 
 #: Keys of the shield metrics; they are None when the rollout carries no shield diagnostics.
 SHIELD_METRICS = (
@@ -454,3 +454,42 @@ def evaluate(
     if record:
         metrics["trajectories"] = _trajectories(rollout, scenario, metrics["per_episode"]["success"])
     return metrics
+
+
+def failure_modes(trajectories: Dict[str, np.ndarray], scenario: DroneScenario, near: float = 0.05,
+                  short: float = 0.05) -> Dict[str, int]:
+    """Where each drone ended, from :func:`evaluate`'s recorded ``trajectories``.
+
+    Every drone of every episode is counted once, by its state at the last step, in the first
+    class that applies: ``home`` (within ζ of its target); ``obstacle_barrier`` (within ``near``
+    km (default: the barrier margin) of an obstacle's safety distance δ_k — the CBF-QP's boundary
+    equilibrium when its target is behind the obstacle); ``teammate_barrier`` (within ``near`` of a teammate's δ_t);
+    ``short`` (within ``short`` km of its target, in free space); ``other``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from safe_torchrl.envs import DroneScenario
+        >>> sc = DroneScenario(n_drones=3, n_obstacles=1)
+        >>> dist = np.array([[[0.9, 0.9, 0.9], [0.005, 0.04, 0.5]]])   # [E=1, T+1=2, N=3]
+        >>> h_obs = np.ones((1, 2, 3, 1)); h_obs[0, -1, 2, 0] = 0.001  # drone 2 on the obstacle's barrier
+        >>> h_team = np.ones((1, 2, 3, 3)); h_team[..., [0, 1, 2], [0, 1, 2]] = np.inf
+        >>> traj = {"target_distance": dist, "h_obstacle": h_obs, "h_team": h_team, "radii": np.array([[0.2]])}
+        >>> failure_modes(traj, sc)
+        {'home': 1, 'obstacle_barrier': 1, 'teammate_barrier': 0, 'short': 1, 'other': 0}
+    """
+    dist = np.asarray(trajectories["target_distance"])[:, -1]  # [E, N]
+    delta_k = scenario.drone_radius + np.asarray(trajectories["radii"]) + scenario.barrier_margin  # [E, M]
+    h_obs = np.asarray(trajectories["h_obstacle"])[:, -1]  # [E, N, M]
+    gap_obs = np.sqrt(np.maximum(h_obs + delta_k[:, None, :] ** 2, 0.0)) - delta_k[:, None, :]
+    gap_obs = gap_obs.min(-1) if gap_obs.shape[-1] else np.full(dist.shape, np.inf)
+    delta_t = scenario.team_safety_distance
+    h_team = np.asarray(trajectories["h_team"])[:, -1]  # [E, N, N], +inf on the diagonal
+    gap_team = np.sqrt(np.maximum(h_team + delta_t**2, 0.0)) - delta_t
+    gap_team = gap_team.min(-1) if gap_team.shape[-1] else np.full(dist.shape, np.inf)
+    home = dist <= scenario.target_tolerance
+    on_obstacle = ~home & (gap_obs <= near)
+    on_team = ~home & ~on_obstacle & (gap_team <= near)
+    is_short = ~home & ~on_obstacle & ~on_team & (dist <= short)
+    other = ~(home | on_obstacle | on_team | is_short)
+    return {"home": int(home.sum()), "obstacle_barrier": int(on_obstacle.sum()), "teammate_barrier": int(on_team.sum()),
+            "short": int(is_short.sum()), "other": int(other.sum())}

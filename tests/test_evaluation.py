@@ -283,3 +283,19 @@ def test_evaluate_bad_inputs():
         evaluate(pol, sc, episodes=2, env=object())
     with pytest.raises(TypeError, match="env_transform must return"):
         evaluate(pol, sc, episodes=2, env_transform=lambda e: None)
+
+
+def test_failure_modes_account_for_every_drone_and_agree_with_reached():
+    from safe_torchrl.evaluation import failure_modes
+
+    sc = DroneScenario()
+    towards = TensorDictModule(lambda p, v, t: (0.05 * (t - p) - 0.5 * v).clamp(-sc.u_max, sc.u_max),
+                               in_keys=[("agents", "position"), ("agents", "velocity"), ("agents", "target")],
+                               out_keys=[("agents", "action")])
+    m = evaluate(towards, sc, episodes=16, seed=3, record=True)
+    traj = m.pop("trajectories")
+    modes = failure_modes(traj, sc)
+    assert sum(modes.values()) == 16 * sc.n_drones
+    assert 0 < modes["home"] == int(traj["reached"][:, -1].sum())
+    strict = failure_modes(traj, sc, near=-np.inf, short=0.0)  # nothing counts as near: all failures are "other"
+    assert strict["home"] == modes["home"] and strict["other"] == 16 * sc.n_drones - modes["home"]
