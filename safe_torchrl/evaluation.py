@@ -461,10 +461,13 @@ def failure_modes(trajectories: Dict[str, np.ndarray], scenario: DroneScenario, 
     """Where each drone ended, from :func:`evaluate`'s recorded ``trajectories``.
 
     Every drone of every episode is counted once, by its state at the last step, in the first
-    class that applies: ``home`` (within ζ of its target); ``obstacle_barrier`` (within ``near``
-    km (default: the barrier margin) of an obstacle's safety distance δ_k — the CBF-QP's boundary
-    equilibrium when its target is behind the obstacle); ``teammate_barrier`` (within ``near`` of a teammate's δ_t);
-    ``short`` (within ``short`` km of its target, in free space); ``other``.
+    class that applies: ``home`` (within ζ of its target); ``wedged`` (within ``near`` km —
+    default: the barrier margin — of two or more safety distances at once, obstacles or
+    teammates: a concave corner, e.g. the gap between two obstacles whose safety discs overlap,
+    out of which only backing away leads); ``obstacle_barrier`` (within ``near`` of one
+    obstacle's safety distance δ_k — the CBF-QP's boundary equilibrium when its target is behind
+    the obstacle); ``teammate_barrier`` (within ``near`` of one teammate's δ_t); ``short``
+    (within ``short`` km of its target, in free space); ``other``.
 
     Examples:
         >>> import numpy as np
@@ -475,21 +478,21 @@ def failure_modes(trajectories: Dict[str, np.ndarray], scenario: DroneScenario, 
         >>> h_team = np.ones((1, 2, 3, 3)); h_team[..., [0, 1, 2], [0, 1, 2]] = np.inf
         >>> traj = {"target_distance": dist, "h_obstacle": h_obs, "h_team": h_team, "radii": np.array([[0.2]])}
         >>> failure_modes(traj, sc)
-        {'home': 1, 'obstacle_barrier': 1, 'teammate_barrier': 0, 'short': 1, 'other': 0}
+        {'home': 1, 'wedged': 0, 'obstacle_barrier': 1, 'teammate_barrier': 0, 'short': 1, 'other': 0}
     """
     dist = np.asarray(trajectories["target_distance"])[:, -1]  # [E, N]
     delta_k = scenario.drone_radius + np.asarray(trajectories["radii"]) + scenario.barrier_margin  # [E, M]
     h_obs = np.asarray(trajectories["h_obstacle"])[:, -1]  # [E, N, M]
-    gap_obs = np.sqrt(np.maximum(h_obs + delta_k[:, None, :] ** 2, 0.0)) - delta_k[:, None, :]
-    gap_obs = gap_obs.min(-1) if gap_obs.shape[-1] else np.full(dist.shape, np.inf)
+    gaps_obs = np.sqrt(np.maximum(h_obs + delta_k[:, None, :] ** 2, 0.0)) - delta_k[:, None, :]  # [E, N, M]
     delta_t = scenario.team_safety_distance
     h_team = np.asarray(trajectories["h_team"])[:, -1]  # [E, N, N], +inf on the diagonal
-    gap_team = np.sqrt(np.maximum(h_team + delta_t**2, 0.0)) - delta_t
-    gap_team = gap_team.min(-1) if gap_team.shape[-1] else np.full(dist.shape, np.inf)
+    gaps_team = np.sqrt(np.maximum(h_team + delta_t**2, 0.0)) - delta_t
+    near_obs, near_team = (gaps_obs <= near).sum(-1), (gaps_team <= near).sum(-1)
     home = dist <= scenario.target_tolerance
-    on_obstacle = ~home & (gap_obs <= near)
-    on_team = ~home & ~on_obstacle & (gap_team <= near)
-    is_short = ~home & ~on_obstacle & ~on_team & (dist <= short)
-    other = ~(home | on_obstacle | on_team | is_short)
-    return {"home": int(home.sum()), "obstacle_barrier": int(on_obstacle.sum()), "teammate_barrier": int(on_team.sum()),
-            "short": int(is_short.sum()), "other": int(other.sum())}
+    wedged = ~home & (near_obs + near_team >= 2)
+    on_obstacle = ~home & ~wedged & (near_obs >= 1)
+    on_team = ~home & ~wedged & ~on_obstacle & (near_team >= 1)
+    is_short = ~home & ~wedged & ~on_obstacle & ~on_team & (dist <= short)
+    other = ~(home | wedged | on_obstacle | on_team | is_short)
+    return {"home": int(home.sum()), "wedged": int(wedged.sum()), "obstacle_barrier": int(on_obstacle.sum()),
+            "teammate_barrier": int(on_team.sum()), "short": int(is_short.sum()), "other": int(other.sum())}
