@@ -103,20 +103,27 @@ def main() -> None:
         settings.append((2, "ray", 1, 32))
     except ImportError:
         print("ray not installed: skipping the Ray backend (pip install -e '.[distributed]')")
-    # 32 scenes is the recipe's default (each step is per-call-overhead bound); 512 scenes make each
-    # worker's step compute-bound, the setting where processes can add throughput on 2 cores
-    settings += [(1, "local", 1, 512), (2, "local", 1, 512)]
+    # 32 scenes is the recipe's default (each step is per-call-overhead bound); 512 and 2048 scenes
+    # make each worker's step compute-bound, the setting where processes can add throughput on 2 cores
+    settings += [(1, "local", 1, 512), (2, "local", 1, 512), (1, "local", 1, 2048), (2, "local", 1, 2048)]
     rows = []
     for w, b, th, ne in settings:
-        rows.append(collection(w, b, th, max(2, batches // (4 if ne > 32 else 1)), ne))
+        rows.append(collection(w, b, th, max(3, batches // (ne // 128 if ne > 32 else 1)), ne))
         print(f"collected: envs={ne} workers={w} backend={b} threads={th}: {rows[-1]['frames_per_s']:.0f} frames/s",
               flush=True)
+    # the compute-bound pair again, interleaved: on a shared machine one pair is one sample of the load
+    repeats = []
+    for _ in range(1 if args.quick else 3):
+        one, two = (collection(w, "local", 1, 3, 2048)["frames_per_s"] for w in (1, 2))
+        repeats.append(two / one)
+        print(f"repeat, 2048 scenes: 2 workers / 1 = {repeats[-1]:.2f}", flush=True)
     for r in rows:
         base = next(x for x in rows if x["num_envs"] == r["num_envs"] and x["workers"] == 1 and x["threads"] == 1)
         r["vs_one_worker_one_thread"] = r["frames_per_s"] / base["frames_per_s"]
     base = rows[0]["frames_per_s"]
     mp2 = next(r for r in rows if r["workers"] == 2 and r["backend"] == "local" and r["num_envs"] == 32)["frames_per_s"]
     big = [r for r in rows if r["num_envs"] == 512]
+    huge = [r for r in rows if r["num_envs"] == 2048]
     frames = 3200 if args.quick else 6400
     walls = {name: sweep(name, frames) for name in ("basic", "joblib")}
     result = {
@@ -124,6 +131,10 @@ def main() -> None:
         "cpu_count": os.cpu_count(), "quick": args.quick, "load_average": load0, "collection": rows,
         "two_workers_vs_one": mp2 / base,
         "two_workers_vs_one_512_envs": big[1]["frames_per_s"] / big[0]["frames_per_s"],
+        "two_workers_vs_one_2048_envs": huge[1]["frames_per_s"] / huge[0]["frames_per_s"],
+        "two_workers_vs_one_2048_envs_repeats": repeats,
+        "two_workers_vs_one_2048_envs_median": statistics.median([huge[1]["frames_per_s"] / huge[0]["frames_per_s"]]
+                                                                 + repeats),
         "ray_vs_multiprocess": (next((r["frames_per_s"] for r in rows if r["backend"] == "ray"), float("nan")) / mp2),
         "sweep": {"runs": 4, "frames_per_run": frames, "sequential_s": walls["basic"], "joblib_2_jobs_s": walls["joblib"],
                   "speedup": walls["basic"] / walls["joblib"]},
@@ -135,6 +146,9 @@ def main() -> None:
         print(f"| {name} | {r['num_envs']} | {r['workers']} | {r['threads']} | {r['frames_per_s']:,.0f} "
               f"| {r['vs_one_worker_one_thread']:.2f}× |")
     s = result["sweep"]
+    print(f"\n2 workers / 1 at 2048 scenes, every pair: "
+          f"{', '.join(f'{x:.2f}' for x in [result['two_workers_vs_one_2048_envs']] + repeats)}× "
+          f"(median {result['two_workers_vs_one_2048_envs_median']:.2f}×)")
     print(f"\nsweep of {s['runs']} runs × {frames} frames: sequential {s['sequential_s']:.0f} s, "
           f"joblib 2 jobs {s['joblib_2_jobs_s']:.0f} s ({s['speedup']:.2f}×)")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
