@@ -163,3 +163,14 @@ def test_fresh_cache_parallel_builds_and_opt_out(tmp_path):
     assert off.returncode == 0 and off.stdout.startswith("torch (native kernel disabled)")
     broken = _python(code, {"SAFE_TORCHRL_CACHE": str(tmp_path / "other"), "CC": "/nonexistent/cc"})
     assert broken.returncode == 0 and broken.stdout.startswith("torch (native kernel unavailable")
+
+
+@needs_kernel
+def test_many_rows_go_to_the_torch_implementation(monkeypatch):
+    Q, p, G, h = generic_problems(16, 2, 12, seed=1, tight=False)
+    ref = solve_qp_full(Q, p, G, h)
+    called = []
+    monkeypatch.setattr(native, "forward", lambda *a: called.append(1))  # must not be reached
+    monkeypatch.setattr(native, "MAX_ROWS", 8)
+    sol = solve_qp_full(Q, p, G, h)
+    assert not called and bool(sol.ok.all()) and torch.allclose(sol.z, ref.z, atol=1e-10)

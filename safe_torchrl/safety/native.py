@@ -34,7 +34,11 @@ from typing import Optional
 
 import torch
 
-__all__ = ["available", "status", "disabled", "forward", "backward"]
+__all__ = ["available", "status", "disabled", "forward", "backward", "MAX_ROWS"]
+
+#: The kernel keeps an element's rows in stack scratch (~50 bytes a row); QPs with more rows than
+#: this go to the torch implementation.
+MAX_ROWS = 4096
 
 _SOURCE = Path(__file__).with_name("qp_native.c")
 _lock = threading.Lock()

@@ -1066,7 +1066,8 @@ class _ExactQPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, Q, p, G, h, opts):
         batch, n, m = opts["batch"], opts["n"], opts["m"]
-        ctx.native = Q.device.type == "cpu" and Q.dtype == torch.float64 and native.available()
+        ctx.native = (Q.device.type == "cpu" and Q.dtype == torch.float64 and m <= native.MAX_ROWS
+                      and native.available())
         if ctx.native:
             return _native_forward(ctx, Q, p, G, h, opts)
         finite, diagonal = _value_flags(Q, p, G, h)
