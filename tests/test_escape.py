@@ -72,3 +72,13 @@ def test_escape_changes_only_pushes_into_nearby_bodies():
 def test_escape_distance_is_validated():
     with pytest.raises(ValueError, match="escape_distance"):
         HOCBFSafetyLayer.from_scenario(DroneScenario(), escape_distance=0.0)
+
+
+def test_escape_gradients_are_finite_including_the_self_pair():
+    g = torch.Generator().manual_seed(0)
+    p = torch.randn(4, 3, 2, dtype=torch.float64, generator=g).requires_grad_()
+    u = torch.randn(4, 3, 2, dtype=torch.float64, generator=g).requires_grad_()
+    o = torch.randn(4, 2, 2, dtype=torch.float64, generator=g)
+    out = escape(u, p, o, torch.full((4, 2), 0.2, dtype=torch.float64), 0.1, 0.05, 5.0)
+    out.sum().backward()
+    assert torch.isfinite(p.grad).all() and torch.isfinite(u.grad).all()

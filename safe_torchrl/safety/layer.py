@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from safe_torchrl.safety.barriers import gains_from_poles, hocbf_rows
+from safe_torchrl.safety.barriers import _dot, gains_from_poles, hocbf_rows
 from safe_torchrl.safety.qp import solve_qp_full
 
 __all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DIAGNOSTICS", "escape"]
@@ -189,13 +189,13 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         if not self.differentiable:
             nominal, position, velocity = nominal.detach(), position.detach(), velocity.detach()
         d = nominal.shape[-1]
-        G, h = hocbf_rows(
-            position.to(sd), velocity.to(sd), obstacle_position.to(sd), obstacle_radius.to(sd), **self.row_kwargs
-        )
+        state = [x.to(sd) for x in (position, velocity, obstacle_position, obstacle_radius)]
+        G, h = hocbf_rows(*state, **self.row_kwargs)
         u_nom = nominal.to(sd)
         if self.escape_distance is not None:
-            u_nom = escape(u_nom, position.to(sd), obstacle_position.to(sd), obstacle_radius.to(sd),
-                           self.row_kwargs["drone_radius"], self.row_kwargs["margin"], self.escape_distance)
+            p, _, o, radius = state
+            u_nom = escape(u_nom, p, o, radius, self.row_kwargs["drone_radius"], self.row_kwargs["margin"],
+                           self.escape_distance)
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.differentiable):
             # Stage 1, the hard HOCBF QP in u alone: min ½‖u − u_nom‖² s.t. every row with ε = 0.
             eye = torch.eye(d, dtype=sd, device=nominal.device)
@@ -260,20 +260,22 @@ def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, 
         raise ValueError(f"escape needs 2-D or 3-D actions, got d={d}")
     n = nominal.shape[-2]
     out = nominal
-    # obstacles: r [*B, N, M, d]; teammates: r [*B, N, N, d] (self masked out below)
-    r_obs = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)
-    gap_obs = r_obs.norm(dim=-1) - (drone_radius + margin + obstacle_radius.unsqueeze(-2))
-    r_team = position.unsqueeze(-2) - position.unsqueeze(-3)
-    gap_team = r_team.norm(dim=-1) - (2 * drone_radius + margin)
-    eye = torch.eye(n, dtype=torch.bool, device=nominal.device)
-    for r, gap, mask in ((r_obs, gap_obs, None), (r_team, gap_team, eye)):
+    # obstacles: r [*B, N, M, d], safety distance per obstacle; teammates: r [*B, N, N, d], self masked
+    bodies = (
+        (position.unsqueeze(-2) - obstacle_position.unsqueeze(-3), drone_radius + margin + obstacle_radius.unsqueeze(-2),
+         None),
+        (position.unsqueeze(-2) - position.unsqueeze(-3), 2 * drone_radius + margin,
+         torch.eye(n, dtype=torch.bool, device=nominal.device)),
+    )
+    for r, delta, self_pairs in bodies:
         if r.shape[-2] == 0:
             continue
-        normal = r / r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        weight = (1.0 - gap / distance).clamp(0.0, 1.0)
-        if mask is not None:
-            weight = weight.masked_fill(mask, 0.0)
-        inward = (-(nominal.unsqueeze(-2) * normal).sum(-1)).clamp_min(0.0)
+        dist = r.norm(dim=-1)  # (not the square root of a dot: its gradient at the self pair's 0 is NaN)
+        normal = r / dist.unsqueeze(-1).clamp_min(1e-12)
+        weight = (1.0 - (dist - delta) / distance).clamp(0.0, 1.0)
+        if self_pairs is not None:
+            weight = weight.masked_fill(self_pairs, 0.0)
+        inward = (-_dot(nominal.unsqueeze(-2), normal)).clamp_min(0.0)
         out = out + ((weight * inward).unsqueeze(-1) * _tangent(normal)).sum(-2)
     return out
 
