@@ -89,9 +89,13 @@ def _build() -> ctypes.CDLL:
     return ctypes.CDLL(str(so))
 
 
+def _switched_off() -> bool:
+    return bool(_disabled_depth) or os.environ.get("SAFE_TORCHRL_NATIVE", "1") == "0"
+
+
 def _load() -> Optional[ctypes.CDLL]:
     global _lib, _reason, _tried
-    if _disabled_depth or os.environ.get("SAFE_TORCHRL_NATIVE", "1") == "0":
+    if _switched_off():
         return None
     if _tried:
         return _lib
@@ -119,7 +123,7 @@ def available() -> bool:
 
 def status() -> str:
     """Which implementation the exact backend uses on CPU, and why."""
-    if _disabled_depth or os.environ.get("SAFE_TORCHRL_NATIVE", "1") == "0":
+    if _switched_off():
         return "torch (native kernel disabled)"
     if _load() is not None:
         return "native (compiled qp_native.c)"

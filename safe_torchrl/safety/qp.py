@@ -1082,8 +1082,7 @@ class _ExactQPFunction(torch.autograd.Function):
             ctx.W = P.W
             ctx.save_for_backward(act.rows, act.occ, Np, act.H, z, lam_s)
         ctx.meta = (batch, n, m, b, Q.shape, p.shape, G.shape, h.shape)
-        lam = torch.zeros(m, b, dtype=P.dtype, device=z.device).scatter_add_(0, act.rows, lam_s)
-        active = torch.zeros(m, b, dtype=P.dtype, device=z.device).scatter_add_(0, act.rows, act.occ) > 0
+        lam, active = _on_rows(act, lam_s, m)
         outs = (
             z.T.reshape(batch + (n,)),
             lam.T.reshape(batch + (m,)),
@@ -1127,6 +1126,12 @@ class _ExactQPFunction(torch.autograd.Function):
         return gQ, gp, gG, gh, None
 
 
+def _on_rows(act: _ActiveSet, lam_s: torch.Tensor, m: int):
+    """Dense multipliers λ [m, b] and active flags [m, b] from the slots of ``act`` (batch-last)."""
+    zeros = lam_s.new_zeros(m, lam_s.shape[-1])
+    return zeros.scatter_add(0, act.rows, lam_s), zeros.scatter_add(0, act.rows, act.occ) > 0
+
+
 def _native_forward(ctx, Q, p, G, h, opts):
     """The exact solve through the compiled kernel (:mod:`safe_torchrl.safety.native`).
 
@@ -1147,25 +1152,20 @@ def _native_forward(ctx, Q, p, G, h, opts):
                                                             out_dtype != torch.float64)
     retry = (~((res <= tol) & found)).nonzero().squeeze(-1)
     if retry.numel():
-        Qr = Qc if shared else Qc[retry]
-        eye = torch.eye(n, dtype=Q.dtype)
-        diagonal = n == 1 or bool((Qr * (1 - eye)).abs().amax() == 0)
-        P = _Problem.build(Qr, pc[retry], Gc[retry], hc[retry], (retry.numel(),), n, m, diagonal)
+        Qr, pr, Gr, hr = (Qc if shared else Qc[retry]), pc[retry], Gc[retry], hc[retry]
+        _, diagonal = _value_flags(Qr, pr, Gr, hr)
+        P = _Problem.build(Qr, pr, Gr, hr, (retry.numel(),), n, m, diagonal)
         act, z2, lam2, _, res2 = _solve_exact(P, tol, opts["max_iter"], out_dtype)
         better = (~(res2 >= res[retry])).nonzero().squeeze(-1)  # keep the smaller certificate
         if better.numel():
             idx = retry[better]
-            rows2 = torch.where(act.occ > 0, act.rows, -1).T[better]
-            lam2 = lam2.T[better]
+            lam2_dense, active2 = _on_rows(act, lam2, m)
             z = z.index_copy(0, idx, z2.T[better])
-            rows = rows.index_copy(0, idx, rows2)
-            lam_s = lam_s.index_copy(0, idx, lam2)
-            lam = lam.index_copy(0, idx, torch.zeros(idx.numel(), m, dtype=lam.dtype).scatter_add_(
-                1, rows2.clamp_min(0), lam2 * (rows2 >= 0)))
+            rows = rows.index_copy(0, idx, torch.where(act.occ > 0, act.rows, -1).T[better])
+            lam_s = lam_s.index_copy(0, idx, lam2.T[better])
+            lam = lam.index_copy(0, idx, lam2_dense.T[better])
+            active = active.index_copy(0, idx, active2.T[better])
             res = res.index_copy(0, idx, res2[better])
-            occ2 = (rows2 >= 0).to(lam.dtype)  # (empty slots add 0 to row 0)
-            active = active.index_copy(0, idx, torch.zeros(idx.numel(), m, dtype=lam.dtype).scatter_add_(
-                1, rows2.clamp_min(0), occ2) > 0)
     if any(ctx.needs_input_grad[:4]):
         ctx.save_for_backward(Qc, Gc, rows, z, lam_s)
         ctx.shared = shared

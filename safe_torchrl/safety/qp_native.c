@@ -276,25 +276,69 @@ INLINE void slot_rows(int n, int k, const double *Li, const double *G, const int
     }
 }
 
-/*
- * Forward. Q: [n, n] when q_stride == 0 (one Q for the batch) or [b, n, n]; p [b, n],
- * G [b, m, n], h [b, m], all row-major float64. Outputs: z [b, n], lam [b, m] (dense),
- * rows [b, n] (row held by each active slot, −1 when empty), lam_s [b, n] (slot multipliers),
- * active [b, m] (0/1: the row is in the final active set), res [b] (certificate, on the answer rounded to float32 when round32), found [b] (the method
- * ended at an optimal active set). Returns 0, 1 (NaN/inf input) or 2 (Q not positive definite;
- * *bad is the element).
- */
+/* Elements [e0, e1) of a batch for n variables; on failure *bad is the element it stopped at. */
+typedef int (*range_fn)(int n, const void *args, int64_t e0, int64_t e1, int64_t *bad);
+
+typedef struct {
+    range_fn fn;
+    int n;
+    const void *args;
+    int64_t e0, e1, bad;
+    int rc;
+} job_t;
+
+static void *run_job(void *arg)
+{
+    job_t *j = (job_t *)arg;
+    j->rc = j->fn(j->n, j->args, j->e0, j->e1, &j->bad);
+    return NULL;
+}
+
+/* fn over [0, b), split into up to `threads` POSIX threads (elements are independent; each
+ * thread gets at least MIN_PER_THREAD of them). Returns the first share's non-zero code, with
+ * that share's *bad; 0 and *bad = −1 when every share succeeded. */
+static int split_batch(range_fn fn, int n, const void *args, int64_t b, int threads, int64_t *bad)
+{
+    if (threads > MAX_THREADS)
+        threads = MAX_THREADS;
+    if ((int64_t)threads * MIN_PER_THREAD > b)
+        threads = (int)(b / MIN_PER_THREAD);
+    if (threads < 2)
+        threads = 1;
+    job_t jobs[MAX_THREADS];
+    pthread_t tid[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    for (int t = 0; t < threads; ++t) {
+        jobs[t] = (job_t){fn, n, args, b * t / threads, b * (t + 1) / threads, -1, 0};
+        started[t] = t > 0 && pthread_create(&tid[t], NULL, run_job, &jobs[t]) == 0;
+    }
+    run_job(&jobs[0]);
+    for (int t = 1; t < threads; ++t) {
+        if (started[t])
+            pthread_join(tid[t], NULL);
+        else
+            run_job(&jobs[t]); /* could not start a thread: do its share here */
+    }
+    *bad = -1;
+    for (int t = 0; t < threads; ++t)
+        if (jobs[t].rc) {
+            *bad = jobs[t].bad;
+            return jobs[t].rc;
+        }
+    return 0;
+}
+
 typedef struct {
     int64_t b;
     int m, max_iter, round32;
     const double *Q, *p, *G, *h;
     int64_t q_stride;
     double *z, *lam, *lam_s, *res;
-    int64_t *rows, bad;
+    int64_t *rows;
     uint8_t *found, *active;
 } fwd_args;
 
-INLINE int forward_range(const int n, fwd_args *A, int64_t e0, int64_t e1)
+INLINE int forward_range(const int n, const fwd_args *A, int64_t e0, int64_t e1, int64_t *bad)
 {
     const int m = A->m, max_iter = A->max_iter, round32 = A->round32;
     const int64_t q_stride = A->q_stride;
@@ -311,7 +355,7 @@ INLINE int forward_range(const int n, fwd_args *A, int64_t e0, int64_t e1)
         int64_t *re = rows + e * n;
         if (Qe != Qprev) {
             if (factor(n, Qe, Qs, L, Li)) { /* L⁻¹: whitening the m rows needs no division */
-                A->bad = e;
+                *bad = e;
                 return 2;
             }
             Qprev = Qe;
@@ -488,40 +532,25 @@ INLINE int forward_range(const int n, fwd_args *A, int64_t e0, int64_t e1)
     return 0;
 }
 
-static int forward_n(int n, fwd_args *A, int64_t e0, int64_t e1)
+static int forward_n(int n, const void *args, int64_t e0, int64_t e1, int64_t *bad)
 {
+    const fwd_args *A = (const fwd_args *)args;
     switch (n) {
-    case 1: return forward_range(1, A, e0, e1);
-    case 2: return forward_range(2, A, e0, e1);
-    case 3: return forward_range(3, A, e0, e1);
-    default: return forward_range(4, A, e0, e1);
+    case 1: return forward_range(1, A, e0, e1, bad);
+    case 2: return forward_range(2, A, e0, e1, bad);
+    case 3: return forward_range(3, A, e0, e1, bad);
+    default: return forward_range(4, A, e0, e1, bad);
     }
-}
-
-typedef struct {
-    int n;
-    fwd_args *A;
-    int64_t e0, e1;
-    int rc;
-    fwd_args local;
-} fwd_job;
-
-static void *forward_thread(void *arg)
-{
-    fwd_job *j = (fwd_job *)arg;
-    j->local = *j->A;
-    j->rc = forward_n(j->n, &j->local, j->e0, j->e1);
-    return NULL;
 }
 
 /*
  * Forward. Q: [n, n] when q_stride == 0 (one Q for the batch) or [b, n, n]; p [b, n],
  * G [b, m, n], h [b, m], all row-major float64. Outputs: z [b, n], lam [b, m] (dense),
  * rows [b, n] (row held by each active slot, −1 when empty), lam_s [b, n] (slot multipliers),
- * active [b, m] (0/1: the row is in the final active set), res [b] (certificate, on the answer rounded to float32 when round32), found [b] (the method
- * ended at an optimal active set). The batch is split over `threads` POSIX threads (elements
- * are independent). Returns 0, 1 (NaN/inf input), 2 (Q not positive definite; *bad is the
- * element) or 3 (n out of range).
+ * active [b, m] (0/1: the row is in the final active set), res [b] (certificate, on the answer
+ * rounded to float32 when round32), found [b] (the method ended at an optimal active set).
+ * The batch is split over `threads` POSIX threads. Returns 0, 1 (NaN/inf input), 2 (Q not
+ * positive definite; *bad is the element) or 3 (n out of range).
  */
 int sqp_forward(int64_t b, int n, int m, const double *Q, int64_t q_stride, const double *p,
                 const double *G, const double *h, int max_iter, int round32, double *z,
@@ -533,38 +562,8 @@ int sqp_forward(int64_t b, int n, int m, const double *Q, int64_t q_stride, cons
     if (!all_finite(q_stride ? b * n * n : n * n, Q) || !all_finite(b * n, p) ||
         !all_finite(b * m * n, G) || !all_finite(b * m, h))
         return 1;
-    fwd_args A = {b, m, max_iter, round32, Q, p, G, h, q_stride, z, lam, lam_s, res, rows, -1, found, active};
-    if (threads > MAX_THREADS)
-        threads = MAX_THREADS;
-    if (threads < 2 || b < 2 * MIN_PER_THREAD) {
-        int rc = forward_n(n, &A, 0, b);
-        *bad = A.bad;
-        return rc;
-    }
-    if (b / threads < MIN_PER_THREAD)
-        threads = (int)(b / MIN_PER_THREAD);
-    fwd_job jobs[MAX_THREADS] = {{0}};
-    pthread_t tid[MAX_THREADS];
-    int started[MAX_THREADS];
-    for (int t = 0; t < threads; ++t) {
-        jobs[t] = (fwd_job){n, &A, b * t / threads, b * (t + 1) / threads, 0, A};
-        started[t] = t > 0 && pthread_create(&tid[t], NULL, forward_thread, &jobs[t]) == 0;
-    }
-    forward_thread(&jobs[0]);
-    for (int t = 1; t < threads; ++t) {
-        if (started[t])
-            pthread_join(tid[t], NULL);
-        else
-            forward_thread(&jobs[t]); /* could not start a thread: do its share here */
-    }
-    int rc = 0;
-    *bad = -1;
-    for (int t = 0; t < threads && !rc; ++t)
-        if (jobs[t].rc) {
-            rc = jobs[t].rc;
-            *bad = jobs[t].local.bad;
-        }
-    return rc;
+    const fwd_args A = {b, m, max_iter, round32, Q, p, G, h, q_stride, z, lam, lam_s, res, rows, found, active};
+    return split_batch(forward_n, n, &A, b, threads, bad);
 }
 
 typedef struct {
@@ -575,7 +574,7 @@ typedef struct {
     double *gQ, *gp, *gG, *gh;
 } bwd_args;
 
-INLINE int backward_range(const int n, const bwd_args *A, int64_t e0, int64_t e1)
+INLINE int backward_range(const int n, const bwd_args *A, int64_t e0, int64_t e1, int64_t *bad)
 {
     const int m = A->m;
     const double *gz = A->gz, *glam = A->glam;
@@ -587,8 +586,10 @@ INLINE int backward_range(const int n, const bwd_args *A, int64_t e0, int64_t e1
         const double *lse = A->lam_s + e * n;
         const int64_t *re = A->rows + e * n;
         if (Qe != Qprev) {
-            if (factor(n, Qe, Qs, L, Li))
+            if (factor(n, Qe, Qs, L, Li)) {
+                *bad = e;
                 return 2;
+            }
             Qprev = Qe;
         }
         int k = 0;
@@ -630,28 +631,15 @@ INLINE int backward_range(const int n, const bwd_args *A, int64_t e0, int64_t e1
     return 0;
 }
 
-static int backward_n(int n, const bwd_args *A, int64_t e0, int64_t e1)
+static int backward_n(int n, const void *args, int64_t e0, int64_t e1, int64_t *bad)
 {
+    const bwd_args *A = (const bwd_args *)args;
     switch (n) {
-    case 1: return backward_range(1, A, e0, e1);
-    case 2: return backward_range(2, A, e0, e1);
-    case 3: return backward_range(3, A, e0, e1);
-    default: return backward_range(4, A, e0, e1);
+    case 1: return backward_range(1, A, e0, e1, bad);
+    case 2: return backward_range(2, A, e0, e1, bad);
+    case 3: return backward_range(3, A, e0, e1, bad);
+    default: return backward_range(4, A, e0, e1, bad);
     }
-}
-
-typedef struct {
-    int n;
-    const bwd_args *A;
-    int64_t e0, e1;
-    int rc;
-} bwd_job;
-
-static void *backward_thread(void *arg)
-{
-    bwd_job *j = (bwd_job *)arg;
-    j->rc = backward_n(j->n, j->A, j->e0, j->e1);
-    return NULL;
 }
 
 /*
@@ -666,30 +654,7 @@ int sqp_backward(int64_t b, int n, int m, const double *Q, int64_t q_stride, con
 {
     if (n < 1 || n > NMAX)
         return 3;
-    bwd_args A = {m, Q, G, z, lam_s, gz, glam, q_stride, rows, gQ, gp, gG, gh};
-    if (threads > MAX_THREADS)
-        threads = MAX_THREADS;
-    if (threads < 2 || b < 2 * MIN_PER_THREAD)
-        return backward_n(n, &A, 0, b);
-    if (b / threads < MIN_PER_THREAD)
-        threads = (int)(b / MIN_PER_THREAD);
-    bwd_job jobs[MAX_THREADS] = {{0}};
-    pthread_t tid[MAX_THREADS];
-    int started[MAX_THREADS];
-    for (int t = 0; t < threads; ++t) {
-        jobs[t] = (bwd_job){n, &A, b * t / threads, b * (t + 1) / threads, 0};
-        started[t] = t > 0 && pthread_create(&tid[t], NULL, backward_thread, &jobs[t]) == 0;
-    }
-    backward_thread(&jobs[0]);
-    int rc = 0;
-    for (int t = 1; t < threads; ++t) {
-        if (started[t])
-            pthread_join(tid[t], NULL);
-        else
-            backward_thread(&jobs[t]);
-    }
-    for (int t = 0; t < threads; ++t)
-        if (jobs[t].rc)
-            rc = jobs[t].rc;
-    return rc;
+    const bwd_args A = {m, Q, G, z, lam_s, gz, glam, q_stride, rows, gQ, gp, gG, gh};
+    int64_t bad;
+    return split_batch(backward_n, n, &A, b, threads, &bad);
 }
