@@ -108,7 +108,7 @@ def main() -> None:
     settings += [(1, "local", 1, 512), (2, "local", 1, 512), (1, "local", 1, 2048), (2, "local", 1, 2048)]
     rows = []
     for w, b, th, ne in settings:
-        rows.append(collection(w, b, th, max(3, batches // (ne // 128 if ne > 32 else 1)), ne))
+        rows.append(collection(w, b, th, batches if ne == 32 else 3, ne))  # big batches: 3 of them
         print(f"collected: envs={ne} workers={w} backend={b} threads={th}: {rows[-1]['frames_per_s']:.0f} frames/s",
               flush=True)
     # the compute-bound pair again, interleaved: on a shared machine one pair is one sample of the load

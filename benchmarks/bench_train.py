@@ -51,20 +51,22 @@ def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames_per_batch * (iterations + 1),
                           reset_at_each_iter=True, auto_register_policy_transforms=False)
     t0 = time.perf_counter()
-    for data in collector:
-        t1 = time.perf_counter()
-        buffer.extend(data.reshape(-1))
-        for _ in range(updates):
-            out = loss(buffer.sample())
-            opt.zero_grad()
-            (out["loss_actor"] + out["loss_value"]).backward()
-            opt.step()
-            updater.step()
-        noise.step()
-        t2 = time.perf_counter()
-        yield t1 - t0, t2 - t1
-        t0 = time.perf_counter()
-    collector.shutdown()
+    try:
+        for data in collector:
+            t1 = time.perf_counter()
+            buffer.extend(data.reshape(-1))
+            for _ in range(updates):
+                out = loss(buffer.sample())
+                opt.zero_grad()
+                (out["loss_actor"] + out["loss_value"]).backward()
+                opt.step()
+                updater.step()
+            noise.step()
+            t2 = time.perf_counter()
+            yield t1 - t0, t2 - t1
+            t0 = time.perf_counter()
+    finally:  # also when the caller closes the generator early
+        collector.shutdown()
 
 
 def run_interleaved(variants, iterations: int, updates: int, num_envs: int, batch: int) -> list:
