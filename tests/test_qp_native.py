@@ -174,3 +174,22 @@ def test_many_rows_go_to_the_torch_implementation(monkeypatch):
     monkeypatch.setattr(native, "MAX_ROWS", 8)
     sol = solve_qp_full(Q, p, G, h)
     assert not called and bool(sol.ok.all()) and torch.allclose(sol.z, ref.z, atol=1e-10)
+
+
+@needs_kernel
+def test_strided_views_are_read_correctly_forward_and_backward():
+    """The kernel reads raw memory: a Q that is a strided view must give what a copy gives."""
+    Q, p, G, h = generic_problems(50, 3, 6, seed=0, tight=False)
+    big = torch.zeros(6, 6, dtype=F64)
+    big[::2, ::2] = Q[0]
+
+    def run(view: bool):
+        src = big.clone().requires_grad_()
+        q = src[::2, ::2] if view else src[::2, ::2].contiguous()
+        Gt = G.transpose(-1, -2).contiguous().transpose(-1, -2)  # non-contiguous G
+        sol = solve_qp_full(q, p, Gt, h)
+        sol.z.sum().backward()
+        return sol.z, src.grad
+
+    (za, ga), (zb, gb) = run(True), run(False)
+    assert torch.equal(za, zb) and torch.equal(ga, gb)

@@ -155,7 +155,7 @@ def forward(Q: torch.Tensor, shared: bool, p: torch.Tensor, G: torch.Tensor, h: 
     lib = _load()
     b, n = p.shape
     m = h.shape[1]
-    Q, p, G, h = (t.contiguous() for t in (Q, p, G, h))
+    Q, p, G, h = (t.contiguous() for t in (Q, p, G, h))  # the kernel reads raw row-major memory
     f64 = dict(dtype=torch.float64)
     z, lam_s, lam = torch.empty(b, n, **f64), torch.empty(b, n, **f64), torch.empty(b, m, **f64)
     rows = torch.empty(b, n, dtype=torch.int64)
@@ -180,6 +180,8 @@ def backward(Q: torch.Tensor, shared: bool, G: torch.Tensor, rows: torch.Tensor,
     lib = _load()
     b, m, n = G.shape
     f64 = dict(dtype=torch.float64)
+    # the kernel reads raw row-major memory: views (a strided Q, say) are copied first
+    Q, G, rows, z, lam_s = (t.contiguous() for t in (Q, G, rows, z, lam_s))
     gz = None if gz is None else gz.to(torch.float64).contiguous()
     glam = None if glam is None else glam.to(torch.float64).contiguous()
     gQ = torch.empty(b, n, n, **f64) if need[0] else None

@@ -1146,7 +1146,7 @@ def _native_forward(ctx, Q, p, G, h, opts):
     shared = math.prod(Q.shape[:-2]) == 1
     Qc = Q.reshape(n, n) if shared else Q.expand(batch + (n, n)).reshape(b, n, n)
     pc = p.expand(batch + (n,)).reshape(b, n)
-    Gc = G.expand(batch + (m, n)).reshape(b, m, n).contiguous()
+    Gc = G.expand(batch + (m, n)).reshape(b, m, n)
     hc = h.expand(batch + (m,)).reshape(b, m)
     z, lam, rows, lam_s, res, found, active = native.forward(Qc, shared, pc, Gc, hc, iters,
                                                             out_dtype != torch.float64)
