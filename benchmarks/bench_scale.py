@@ -6,9 +6,11 @@
 Collection: the recipe's make_collector with the MADDPG-CBF exploration policy (the HOCBF QP runs
 in the policy, so collection is CPU-bound) on the default scene, 32 envs × 100 steps per batch:
 one process with 1 and with 2 torch threads, MultiSyncCollector with 1 and 2 worker processes
-(1 thread each), and the Ray backend with 2 remote collectors on a local Ray instance. Frames/s
-is the median over batches after a warm-up batch; the policy weights are re-sent every batch, as
-in training.
+(1 thread each), MultiAsyncCollector with 2 (``collector.sync=false``: each worker keeps
+collecting while the main process handles the other's batch), and the Ray backend with 2 remote
+collectors on a local Ray instance. Frames/s is all frames over all time after the warm-up
+(one batch; two for the asynchronous collector, one per worker); the policy weights are re-sent
+every batch, as in training.
 
 Sweep: the same 4 tiny training runs (+experiment=paper_sweep, 6400 frames each) on hydra's
 basic launcher (one after the other) and on the joblib launcher with 2 jobs.
@@ -41,13 +43,13 @@ from safe_torchrl.envs import DroneScenario  # noqa: E402
 from safe_torchrl.models import make_actor, make_exploration_policy  # noqa: E402
 
 
-def collection(workers: int, backend: str, threads: int, batches: int, num_envs: int = 32) -> dict:
+def collection(workers: int, backend: str, threads: int, batches: int, num_envs: int = 32, sync: bool = True) -> dict:
     torch.set_num_threads(threads)
     sc = DroneScenario(observation="extended")
     fpb = num_envs * sc.max_steps
     cfg = OmegaConf.create({"seed": 0, "device": "cpu", "safety": "hocbf", "env": {"num_envs": num_envs},
                             "collector": {"frames_per_batch": fpb, "num_workers": workers, "backend": backend,
-                                          "ray_address": None}, "shield": {"poles": [0.2, 0.2]}})
+                                          "ray_address": None, "sync": sync}, "shield": {"poles": [0.2, 0.2]}})
     torch.manual_seed(0)
     actor, _ = make_actor(sc, "hocbf")
     policy, _ = make_exploration_policy(actor, sc)
@@ -66,9 +68,37 @@ def collection(workers: int, backend: str, threads: int, batches: int, num_envs:
             import ray
 
             ray.shutdown()
-    rates = [n / dt for dt, n in times[1:]]
-    return {"workers": workers, "backend": backend, "threads": threads, "num_envs": num_envs, "batches": len(rates),
-            "frames_per_s": statistics.median(rates), "frames_per_s_all": rates}
+    timed = times[1 if sync else workers:]  # after the warm-up: one batch, or one per asynchronous worker
+    return {"workers": workers, "backend": backend, "threads": threads, "num_envs": num_envs, "sync": sync,
+            "batches": len(timed), "frames_per_s": sum(n for _, n in timed) / sum(dt for dt, _ in timed),
+            "frames_per_s_each_batch": [n / dt for dt, n in timed]}
+
+
+def _spin(args) -> float:
+    """Pure-Python arithmetic (no memory traffic, no torch), timed after a barrier."""
+    n, barrier = args
+    if barrier is not None:
+        barrier.wait()
+    t, x = time.perf_counter(), 0
+    for i in range(n):
+        x += i * i % 7
+    return time.perf_counter() - t
+
+
+def machine_ceiling(n: int = 20_000_000) -> float:
+    """Throughput of 2 processes over 1 for work that shares nothing: what 2 workers can reach here.
+
+    On a dedicated 2-core machine this is 2.0; on this shared VM it moves with the host's load.
+    """
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        one = pool.map(_spin, [(n, None)])[0]
+    with ctx.Manager() as manager, ctx.Pool(2) as pool:
+        barrier = manager.Barrier(2)
+        two = pool.map(_spin, [(n, barrier)] * 2)
+    return 2 * one / max(two)
 
 
 def sweep(launcher: str, frames: int) -> float:
@@ -96,45 +126,59 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     batches = 3 if args.quick else 8
     load0 = os.getloadavg()
-    settings = [(1, "local", 1, 32), (1, "local", 2, 32), (2, "local", 1, 32)]
+    # (workers, backend, threads, scenes, sync)
+    settings = [(1, "local", 1, 32, True), (1, "local", 2, 32, True), (2, "local", 1, 32, True),
+                (2, "local", 1, 32, False)]
     try:
         import ray  # noqa: F401
 
-        settings.append((2, "ray", 1, 32))
+        settings.append((2, "ray", 1, 32, True))
     except ImportError:
         print("ray not installed: skipping the Ray backend (pip install -e '.[distributed]')")
     # 32 scenes is the recipe's default (each step is per-call-overhead bound); 512 and 2048 scenes
     # make each worker's step compute-bound, the setting where processes can add throughput on 2 cores
-    settings += [(1, "local", 1, 512), (2, "local", 1, 512), (1, "local", 1, 2048), (2, "local", 1, 2048)]
+    settings += [(1, "local", 1, 512, True), (2, "local", 1, 512, True), (2, "local", 1, 512, False)]
     rows = []
-    for w, b, th, ne in settings:
-        rows.append(collection(w, b, th, batches if ne == 32 else 3, ne))  # big batches: 3 of them
-        print(f"collected: envs={ne} workers={w} backend={b} threads={th}: {rows[-1]['frames_per_s']:.0f} frames/s",
-              flush=True)
-    # the compute-bound pair again, interleaved: on a shared machine one pair is one sample of the load
-    repeats = []
-    for _ in range(1 if args.quick else 3):
-        one, two = (collection(w, "local", 1, 3, 2048)["frames_per_s"] for w in (1, 2))
-        repeats.append(two / one)
-        print(f"repeat, 2048 scenes: 2 workers / 1 = {repeats[-1]:.2f}", flush=True)
+    for w, b, th, ne, sync in settings:
+        rows.append(collection(w, b, th, batches if ne == 32 else 4, ne, sync))  # big batches: 4 of them
+        print(f"collected: envs={ne} workers={w} backend={b} threads={th} sync={sync}: "
+              f"{rows[-1]['frames_per_s']:.0f} frames/s", flush=True)
+    # 2048 scenes, the most compute-bound: 1 process, 2 sync and 2 async workers, interleaved
+    # rounds (on a shared machine one round is one sample of the load), each beside the ceiling
+    # this machine gives two processes that share nothing; the table shows the first round
+    huge_rounds, ceilings = [], []
+    for _ in range(1 if args.quick else 4):
+        ceilings.append(machine_ceiling())
+        huge_rounds.append([collection(w, "local", 1, 4, 2048, sync) for w, sync in ((1, True), (2, True), (2, False))])
+        one, two, two_async = (r["frames_per_s"] for r in huge_rounds[-1])
+        print(f"2048 scenes: 2 workers / 1 = {two / one:.2f} (sync), {two_async / one:.2f} (async); "
+              f"2 processes sharing nothing: {ceilings[-1]:.2f}", flush=True)
+    rows += huge_rounds[0]
     for r in rows:
         base = next(x for x in rows if x["num_envs"] == r["num_envs"] and x["workers"] == 1 and x["threads"] == 1)
         r["vs_one_worker_one_thread"] = r["frames_per_s"] / base["frames_per_s"]
     base = rows[0]["frames_per_s"]
-    mp2 = next(r for r in rows if r["workers"] == 2 and r["backend"] == "local" and r["num_envs"] == 32)["frames_per_s"]
-    big = [r for r in rows if r["num_envs"] == 512]
-    huge = [r for r in rows if r["num_envs"] == 2048]
+    pick = lambda ne, sync: next(r for r in rows if r["workers"] == 2 and r["backend"] == "local"  # noqa: E731
+                                 and r["num_envs"] == ne and r["sync"] == sync)["frames_per_s"]
+    mp2 = pick(32, True)
+    one512 = next(r for r in rows if r["num_envs"] == 512 and r["workers"] == 1)["frames_per_s"]
+    sync_ratios = [two["frames_per_s"] / one["frames_per_s"] for one, two, _ in huge_rounds]
+    async_ratios = [two["frames_per_s"] / one["frames_per_s"] for one, _, two in huge_rounds]
     frames = 3200 if args.quick else 6400
     walls = {name: sweep(name, frames) for name in ("basic", "joblib")}
     result = {
         "date": time.strftime("%Y-%m-%d %H:%M"), "torch": torch.__version__, "cpu": platform.processor(),
         "cpu_count": os.cpu_count(), "quick": args.quick, "load_average": load0, "collection": rows,
         "two_workers_vs_one": mp2 / base,
-        "two_workers_vs_one_512_envs": big[1]["frames_per_s"] / big[0]["frames_per_s"],
-        "two_workers_vs_one_2048_envs": huge[1]["frames_per_s"] / huge[0]["frames_per_s"],
-        "two_workers_vs_one_2048_envs_repeats": repeats,
-        "two_workers_vs_one_2048_envs_median": statistics.median([huge[1]["frames_per_s"] / huge[0]["frames_per_s"]]
-                                                                 + repeats),
+        "two_async_workers_vs_one": pick(32, False) / base,
+        "two_workers_vs_one_512_envs": pick(512, True) / one512,
+        "two_async_workers_vs_one_512_envs": pick(512, False) / one512,
+        "two_workers_vs_one_2048_envs_rounds": sync_ratios,
+        "two_workers_vs_one_2048_envs_median": statistics.median(sync_ratios),
+        "two_async_workers_vs_one_2048_envs_rounds": async_ratios,
+        "two_async_workers_vs_one_2048_envs_median": statistics.median(async_ratios),
+        "machine_two_process_ceiling_rounds": ceilings,
+        "machine_two_process_ceiling_median": statistics.median(ceilings),
         "ray_vs_multiprocess": (next((r["frames_per_s"] for r in rows if r["backend"] == "ray"), float("nan")) / mp2),
         "sweep": {"runs": 4, "frames_per_run": frames, "sequential_s": walls["basic"], "joblib_2_jobs_s": walls["joblib"],
                   "speedup": walls["basic"] / walls["joblib"]},
@@ -142,13 +186,16 @@ def main() -> None:
     }
     print("\n| collector | scenes | workers | threads/worker | frames/s | vs 1 worker, 1 thread |\n|---|---|---|---|---|---|")
     for r in rows:
-        name = {"local": "Collector" if r["workers"] == 1 else "MultiSyncCollector", "ray": "RayCollector"}[r["backend"]]
+        name = {"local": "Collector" if r["workers"] == 1 else "MultiSyncCollector" if r["sync"]
+                else "MultiAsyncCollector", "ray": "RayCollector"}[r["backend"]]
         print(f"| {name} | {r['num_envs']} | {r['workers']} | {r['threads']} | {r['frames_per_s']:,.0f} "
               f"| {r['vs_one_worker_one_thread']:.2f}× |")
     s = result["sweep"]
-    print(f"\n2 workers / 1 at 2048 scenes, every pair: "
-          f"{', '.join(f'{x:.2f}' for x in [result['two_workers_vs_one_2048_envs']] + repeats)}× "
-          f"(median {result['two_workers_vs_one_2048_envs_median']:.2f}×)")
+    for name, ratios in (("MultiSyncCollector", sync_ratios), ("MultiAsyncCollector", async_ratios)):
+        print(f"2 workers / 1 at 2048 scenes, {name}, every round: {', '.join(f'{x:.2f}' for x in ratios)}× "
+              f"(median {statistics.median(ratios):.2f}×)")
+    print(f"2 processes sharing nothing (pure-Python arithmetic), same rounds: "
+          f"{', '.join(f'{x:.2f}' for x in ceilings)}× (median {statistics.median(ceilings):.2f}×)")
     print(f"\nsweep of {s['runs']} runs × {frames} frames: sequential {s['sequential_s']:.0f} s, "
           f"joblib 2 jobs {s['joblib_2_jobs_s']:.0f} s ({s['speedup']:.2f}×)")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -62,10 +62,15 @@ def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frame
     With K workers each collects ``env.num_envs / K`` parallel scenes (its own seed) per batch, so a
     batch has the same [env.num_envs, max_steps] shape as in one process; the policy's weights
     (and buffers, e.g. the annealed exploration σ) are sent to the workers after every update.
+    ``collector.sync=false`` (local backend) uses TorchRL's MultiAsyncCollector instead: each
+    worker keeps collecting while the learner updates, and every batch is one worker's
+    [env.num_envs / K, max_steps] (``frames_per_batch / K`` frames); off-policy DDPG does not
+    mind that a batch may come from weights one update old.
     ``seed_offset`` moves the workers' scene streams (a resumed multi-worker run must not replay
     the scenes of its start; a one-process run restores its env generator exactly instead).
     """
-    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
+    from torchrl.weight_update import SharedMemWeightSyncScheme
 
     k = cfg.collector.num_workers
     common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=total_frames,
@@ -75,7 +80,14 @@ def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frame
     env_fns = [env_factory(cfg, scenario, cfg.env.num_envs // k, cfg.seed + 7919 * (i + 1) + seed_offset)
                for i in range(k)]
     if cfg.collector.backend == "local":
-        return MultiSyncCollector(env_fns, policy, cat_results=0, num_threads=1, num_sub_threads=1, **common)
+        # atomic: a worker copies each new set of weights between two policy calls, so no call reads
+        # half an optimiser step (the asynchronous workers act while the learner updates)
+        common.update(num_threads=1, num_sub_threads=1,
+                      weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+        if not cfg.collector.get("sync", True):
+            common["frames_per_batch"] //= k
+            return MultiAsyncCollector(env_fns, policy, **common)
+        return MultiSyncCollector(env_fns, policy, cat_results=0, **common)
     from torchrl.collectors.distributed import RayCollector
 
     ray_init = {"address": cfg.collector.ray_address} if cfg.collector.ray_address else {"num_cpus": k}
@@ -125,6 +137,14 @@ def validate_config(cfg: DictConfig) -> None:
          f"a positive int dividing env.num_envs={cfg.env.num_envs}")
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",
          f"a multiple of env.num_envs={cfg.env.num_envs}")
+    sync = cfg.collector.get("sync", True)
+    need(sync in (True, False), "collector.sync", "true or false")
+    if not sync:
+        need(cfg.collector.backend == "local", "collector.sync",
+             "true with collector.backend=ray (the asynchronous collector is the local multi-process one)")
+        # every batch is one worker's share: the updates per batch are shared out the same way
+        need(cfg.optim.updates_per_batch % cfg.collector.num_workers == 0, "optim.updates_per_batch",
+             f"a multiple of collector.num_workers={cfg.collector.num_workers} with collector.sync=false")
     need(cfg.collector.total_frames >= cfg.collector.frames_per_batch, "collector.total_frames",
          f">= collector.frames_per_batch={cfg.collector.frames_per_batch}")
     need(cfg.buffer.batch_size <= cfg.buffer.size, "buffer.batch_size", f"<= buffer.size={cfg.buffer.size}")

@@ -82,8 +82,11 @@ def main(cfg: DictConfig) -> None:
     logger = RunLogger(cfg, run_dir, wandb_id=state["wandb_id"])
     state["wandb_id"] = logger.wandb_id
 
+    fpb = cfg.collector.frames_per_batch
+    # frames per collected batch: all of an iteration, or (collector.sync=false) one worker's share
+    batch_frames = fpb if cfg.collector.get("sync", True) else fpb // cfg.collector.num_workers
     remaining = cfg.collector.total_frames - state["frames"]
-    if remaining < cfg.collector.frames_per_batch:
+    if remaining < batch_frames:
         print(f"nothing to do: {state['frames']} of {cfg.collector.total_frames} frames already trained")
         return
     collector = make_collector(cfg, scenario, policy, remaining, seed_offset=104729 * state["iteration"],
@@ -121,8 +124,10 @@ def main(cfg: DictConfig) -> None:
     for data in collector:
         data = data.reshape(-1, data.shape[-1])  # [scenes, steps] (the Ray backend stacks its collectors)
         frames = data.numel()
+        done_before = state["iteration"]
         state["frames"] += frames
-        state["iteration"] += 1
+        state["iteration"] = state["frames"] // fpb  # iterations are counted in frames_per_batch
+        due = lambda every: state["iteration"] // every > done_before // every  # noqa: E731
         state["train_episodes"] += data.shape[0]
 
         # extend the buffer: every transition, with the safe and the nominal action and the state
@@ -130,7 +135,7 @@ def main(cfg: DictConfig) -> None:
 
         # update
         actor_losses, critic_losses, penalties = [], [], []
-        for _ in range(cfg.optim.updates_per_batch):
+        for _ in range(cfg.optim.updates_per_batch * frames // fpb):  # the same updates per frame either way
             batch = buffer.sample()
             out = loss(batch)
             opt_critic.zero_grad()
@@ -147,7 +152,8 @@ def main(cfg: DictConfig) -> None:
             critic_losses.append(float(out["loss_value"].detach()))
             penalties.append(float(out["loss_intervention"]))
         collector.update_policy_weights_()
-        noise.step()
+        for _ in range(state["iteration"] - done_before):
+            noise.step()
 
         # log
         info = data["next", "agents", "info"]
@@ -175,8 +181,8 @@ def main(cfg: DictConfig) -> None:
         }
 
         # evaluate
-        final = state["frames"] + cfg.collector.frames_per_batch > cfg.collector.total_frames
-        if state["iteration"] % cfg.eval.interval == 0 or final or stop["signal"] is not None:
+        final = state["frames"] + frames > cfg.collector.total_frames
+        if due(cfg.eval.interval) or final or stop["signal"] is not None:
             last_eval = evaluate(actor, scenario, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                                  env=make_env(cfg, scenario, cfg.eval.episodes, cfg.eval.seed))
             metrics.update({f"eval/{k}": v for k, v in last_eval.items()
@@ -189,7 +195,7 @@ def main(cfg: DictConfig) -> None:
                         succ="-" if last_eval is None else f"{last_eval['success_rate']:.2f}")
 
         # checkpoint
-        if state["iteration"] % cfg.checkpoint.interval == 0 or final or stop["signal"] is not None:
+        if due(cfg.checkpoint.interval) or final or stop["signal"] is not None:
             save_checkpoint()
             if cfg.checkpoint.keep:
                 shutil.copyfile(ckpt_path, ckpt_path.with_name(f"iter_{state['iteration']:05d}.pt"))

@@ -44,6 +44,7 @@ collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
   total_frames: 960000
   num_workers: 1         # >1: TorchRL's MultiSyncCollector, env.num_envs split over worker processes
+  sync: true             # false (local, num_workers > 1): MultiAsyncCollector, workers keep collecting while the learner updates
   backend: local         # local | ray (TorchRL's RayCollector over num_workers remote collectors)
   ray_address: null      # ray backend: null starts a local Ray instance; "ray://host:10001" joins a cluster
 

@@ -18,11 +18,12 @@ from common import make_collector  # noqa: E402
 SC = DroneScenario(max_steps=10, observation="extended")
 
 
-def _cfg(workers, backend="local", safety="hocbf"):
+def _cfg(workers, backend="local", safety="hocbf", sync=True):
     return OmegaConf.create({
         "seed": 0, "device": "cpu", "safety": safety,
         "env": {"num_envs": 4},
-        "collector": {"frames_per_batch": 40, "num_workers": workers, "backend": backend, "ray_address": None},
+        "collector": {"frames_per_batch": 40, "num_workers": workers, "backend": backend, "ray_address": None,
+                      "sync": sync},
         "shield": {"poles": [0.2, 0.2]},
     })
 
@@ -71,3 +72,34 @@ def test_ray_backend_on_a_local_ray_instance():
         _check_weights_reach_the_workers(_cfg(2, backend="ray"))
     finally:
         ray.shutdown()
+
+
+def test_asynchronous_workers_deliver_their_share_and_pick_up_new_weights():
+    # collector.sync=false: each batch is one worker's [num_envs / K, steps] share of complete
+    # episodes; a batch begun before a weight update may still carry the old weights, but a few
+    # batches later every worker acts exactly as this process's deterministic actor does.
+    torch.manual_seed(0)
+    actor, _ = make_actor(SC, "hocbf")
+    policy, noise = make_exploration_policy(actor, SC, sigma_init=1.0, sigma_end=1.0)
+    collector = make_collector(_cfg(2, sync=False), SC, policy, total_frames=400,
+                               exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+    try:
+        it = iter(collector)
+        first = next(it)
+        with torch.no_grad():
+            for p in actor.parameters():
+                p.mul_(3.0)  # larger, saturated nominal actions: the shield acts
+        noise.sigma.fill_(0.0)
+        collector.update_policy_weights_()
+        shapes, matches, frames = [first.batch_size], [], first.numel()
+        for data in it:
+            shapes.append(data.batch_size)
+            frames += data.numel()
+            with torch.no_grad():
+                ref = actor(data.select(*actor.in_keys).clone())
+            matches.append(torch.allclose(data[KEYS["action"]], ref[KEYS["action"]], atol=1e-6))  # float32 noise
+            collector.update_policy_weights_()
+        assert set(shapes) == {torch.Size([2, 10])} and frames == 400
+        assert all(matches[4:]) and len(matches[4:]) >= 10, str(matches)
+    finally:
+        collector.shutdown()

@@ -106,6 +106,31 @@ def test_two_collector_workers_train_and_evaluate(tmp_path):
     assert summary["frames"] == 160 and summary["completed"] and summary["train_collisions_per_drone"] == 0.0
 
 
+def test_asynchronous_workers_train_with_the_same_updates_per_frame(tmp_path):
+    # collector.sync=false: 4 batches of one worker's 40 frames, one update each (2 per 80 frames,
+    # as in one process); iterations, evaluations and checkpoints still count frames_per_batch
+    run(tmp_path, "collector.num_workers=2", "collector.sync=false")
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["frames"] == 160 and summary["completed"] and summary["train_collisions_per_drone"] == 0.0
+    ckpt = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["state"]["iteration"] == 2
+    assert ckpt["opt_actor"]["state"][0]["step"] == 4  # 4 batches × 1 update
+    rows = (tmp_path / "csv").rglob("*.csv")
+    evals = [r for r in rows if "success_rate" in r.name]
+    assert evals and len(evals[0].read_text().strip().splitlines()) == 2  # evaluated at 80 and 160 frames
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["collector.sync=maybe"], "collector.sync"),
+    (["collector.sync=false", "collector.num_workers=2", "collector.backend=ray"], "collector.sync"),
+    (["collector.sync=false", "collector.num_workers=2", "optim.updates_per_batch=3"], "optim.updates_per_batch"),
+])
+def test_bad_asynchronous_collector_config_fails_at_start(tmp_path, overrides, message):
+    proc = run(tmp_path, *overrides, check=False)
+    assert proc.returncode != 0 and message in proc.stderr + proc.stdout
+    assert not (tmp_path / "checkpoints").exists()
+
+
 def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path):
     train = tmp_path / "train"
     run(train)
