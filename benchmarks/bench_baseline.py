@@ -1,0 +1,87 @@
+"""The learned policy beside a greedy reference under the same shield, on the same test scenes.
+
+    python benchmarks/bench_baseline.py        # writes benchmarks/results/bench_baseline.json
+
+Policies, each followed by the HOCBF layer of the default recipe (100 deterministic test
+episodes, the recipe's evaluation seed 1000): GoToTargetController (every drone flies straight at
+its own target, blind to obstacles and teammates), the same with the shield's deadlock escape,
+and the shipped MADDPG-CBF policy (results/checkpoints/maddpg_cbf_safe_seed0.pt) as trained and
+with the escape added at test time. For each: success with its Wilson 95 % interval, collisions,
+slack share, and where the drones that did not arrive ended (failure_modes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from tensordict.nn import TensorDictSequential
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+from common import load_policy  # noqa: E402
+from safe_torchrl.baselines import GoToTargetController  # noqa: E402
+from safe_torchrl.evaluation import evaluate, failure_modes  # noqa: E402
+from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "checkpoints" / "maddpg_cbf_safe_seed0.pt"))
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--escape", type=float, default=0.1, help="escape_distance of the '+ escape' rows, km")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_baseline.json"))
+    args = ap.parse_args()
+
+    actor, scenario, cfg, _ = load_policy(args.checkpoint)
+    layer = actor[-1]
+    if not isinstance(layer, HOCBFSafetyLayer):
+        raise SystemExit(f"{args.checkpoint} was not trained with safety=hocbf (its actor ends in {type(layer).__name__})")
+    shield = {k: v for k, v in layer.row_kwargs.items() if k in ("drone_radius", "margin", "u_max", "v_max")}
+    poles = tuple(cfg.shield.poles)
+
+    def shielded(nominal, escape):
+        return TensorDictSequential(nominal, HOCBFSafetyLayer(**shield, poles=poles, team_mode=cfg.shield.team_mode,
+                                                              slack_weight=cfg.shield.slack_weight,
+                                                              escape_distance=escape))
+
+    greedy = GoToTargetController.from_scenario(scenario)
+    policies = {
+        "greedy + shield": shielded(greedy, None),
+        "greedy + shield + escape": shielded(greedy, args.escape),
+        "MADDPG-CBF (shipped)": actor,
+        "MADDPG-CBF (shipped) + escape at test": shielded(actor[:-1], args.escape),
+    }
+    rows = {}
+    for name, policy in policies.items():
+        m = evaluate(policy, scenario, episodes=args.episodes, seed=args.seed, record=True)
+        traj = m.pop("trajectories")
+        m.pop("per_episode")
+        rows[name] = {"success_rate": m["success_rate"], "success_ci_low": m["success_ci_low"],
+                      "success_ci_high": m["success_ci_high"], "collisions_per_drone": m["collisions_per_drone"],
+                      "slack_share": m["slack_share"], "failure_modes": failure_modes(traj, scenario)}
+        print(f"{name}: success {m['success_rate']:.2f}", flush=True)
+
+    classes = list(next(iter(rows.values()))["failure_modes"])
+    print(f"\n{args.episodes} test episodes (seed {args.seed}), {scenario.n_drones} drones each; drones by where they ended:\n")
+    print("| policy | success [95 % CI] | collisions / drone | slack share | " + " | ".join(classes) + " |")
+    print("|---|---|---:|---:|" + "---:|" * len(classes))
+    for name, r in rows.items():
+        print(f"| {name} | {r['success_rate']:.2f} [{r['success_ci_low']:.2f}, {r['success_ci_high']:.2f}] | "
+              f"{r['collisions_per_drone']:.3g} | {r['slack_share']:.4%} | "
+              + " | ".join(str(r["failure_modes"][c]) for c in classes) + " |")
+    out = {"date": time.strftime("%Y-%m-%d %H:%M"), "checkpoint": str(Path(args.checkpoint).relative_to(ROOT))
+           if Path(args.checkpoint).resolve().is_relative_to(ROOT) else args.checkpoint,
+           "episodes": args.episodes, "seed": args.seed, "escape_distance": args.escape, "policies": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2))
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""A hand-written reference policy: each drone flies straight at its own target.
+
+What a learned policy has to beat. Under the same HOCBF shield, it shows how much of the task a
+purely greedy, uncoordinated controller already solves, and which failures are left (drones
+parked on a barrier with their target behind it, pairs blocking each other): those are the ones
+that need planning, i.e. what the learner has to discover.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+__all__ = ["GoToTargetController"]
+
+
+class GoToTargetController(TensorDictModuleBase):
+    """Velocity-field controller toward each drone's own target, within the acceleration box.
+
+    The desired velocity points at the target with speed min(v_max, √(2·a·d)), d the distance and
+    a = ``braking`` · u_max, the speed from which braking at a stops the drone at the target; the
+    action tracks it, u = clamp((v_des − v) / ``tau``, ±u_max) per axis. It knows nothing of
+    obstacles or teammates: put an :class:`~safe_torchrl.safety.HOCBFSafetyLayer` after it (its
+    default ``out_key`` is the layer's input) for a safe, greedy reference policy.
+
+    Args:
+        u_max, v_max: the scene's bounds (see :class:`~safe_torchrl.envs.DroneScenario`).
+        braking: share of u_max planned for braking, in (0, 1] (margin for the box and the shield).
+        tau: velocity-tracking time constant, s (> 0).
+        in_keys: position, velocity, target keys. out_key: where the action goes.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictSequential
+        >>> from safe_torchrl.envs import DroneScenario
+        >>> from safe_torchrl.evaluation import evaluate
+        >>> from safe_torchrl.safety import HOCBFSafetyLayer
+        >>> sc = DroneScenario(n_obstacles=0, n_drones=1)
+        >>> greedy = GoToTargetController.from_scenario(sc, out_key=("agents", "action"))
+        >>> evaluate(greedy, sc, episodes=16, seed=0)["success_rate"]  # alone in free space: always home
+        1.0
+        >>> shielded = TensorDictSequential(GoToTargetController.from_scenario(DroneScenario()),
+        ...                                 HOCBFSafetyLayer.from_scenario(DroneScenario()))
+    """
+
+    def __init__(
+        self,
+        u_max: float,
+        v_max: float,
+        braking: float = 0.5,
+        tau: float = 1.0,
+        in_keys: Sequence[NestedKey] = (("agents", "position"), ("agents", "velocity"), ("agents", "target")),
+        out_key: NestedKey = ("agents", "nominal_action"),
+    ) -> None:
+        super().__init__()
+        if not (u_max > 0 and v_max > 0):
+            raise ValueError(f"u_max and v_max must be > 0, got {u_max}, {v_max}")
+        if not (0 < braking <= 1):
+            raise ValueError(f"braking must be in (0, 1], got {braking}")
+        if not (tau > 0):
+            raise ValueError(f"tau must be > 0, got {tau}")
+        self.u_max, self.v_max, self.braking, self.tau = float(u_max), float(v_max), float(braking), float(tau)
+        self.in_keys = list(in_keys)
+        self.out_keys = [out_key]
+
+    @classmethod
+    def from_scenario(cls, scenario, **kwargs) -> "GoToTargetController":
+        return cls(scenario.u_max, scenario.v_max, **kwargs)
+
+    def action(self, position: torch.Tensor, velocity: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        offset = target - position
+        distance = offset.norm(dim=-1, keepdim=True)
+        speed = torch.minimum((2 * self.braking * self.u_max * distance).sqrt(), distance.new_tensor(self.v_max))
+        desired = offset / distance.clamp_min(1e-12) * speed
+        return ((desired - velocity) / self.tau).clamp(-self.u_max, self.u_max)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], self.action(*(tensordict.get(k) for k in self.in_keys)))
+        return tensordict
