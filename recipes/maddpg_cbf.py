@@ -35,6 +35,11 @@ from safe_torchrl.objectives import SafeDDPGLoss
 from common import RunLogger, base_env, make_collector, make_env, make_scenario, shield_kwargs, validate_config
 
 
+def crossed(before: int, after: int, every: int) -> bool:
+    """Whether a multiple of ``every`` lies in (before, after]: an iteration count just passed it."""
+    return after // every > before // every
+
+
 @hydra.main(config_path=".", config_name="maddpg_cbf", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     validate_config(cfg)
@@ -127,7 +132,6 @@ def main(cfg: DictConfig) -> None:
         done_before = state["iteration"]
         state["frames"] += frames
         state["iteration"] = state["frames"] // fpb  # iterations are counted in frames_per_batch
-        due = lambda every: state["iteration"] // every > done_before // every  # noqa: E731
         state["train_episodes"] += data.shape[0]
 
         # extend the buffer: every transition, with the safe and the nominal action and the state
@@ -182,7 +186,7 @@ def main(cfg: DictConfig) -> None:
 
         # evaluate
         final = state["frames"] + frames > cfg.collector.total_frames
-        if due(cfg.eval.interval) or final or stop["signal"] is not None:
+        if crossed(done_before, state["iteration"], cfg.eval.interval) or final or stop["signal"] is not None:
             last_eval = evaluate(actor, scenario, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                                  env=make_env(cfg, scenario, cfg.eval.episodes, cfg.eval.seed))
             metrics.update({f"eval/{k}": v for k, v in last_eval.items()
@@ -195,7 +199,7 @@ def main(cfg: DictConfig) -> None:
                         succ="-" if last_eval is None else f"{last_eval['success_rate']:.2f}")
 
         # checkpoint
-        if due(cfg.checkpoint.interval) or final or stop["signal"] is not None:
+        if crossed(done_before, state["iteration"], cfg.checkpoint.interval) or final or stop["signal"] is not None:
             save_checkpoint()
             if cfg.checkpoint.keep:
                 shutil.copyfile(ckpt_path, ckpt_path.with_name(f"iter_{state['iteration']:05d}.pt"))
