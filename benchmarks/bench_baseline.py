@@ -23,10 +23,37 @@ from tensordict.nn import TensorDictSequential
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
-from common import load_policy  # noqa: E402
+from common import load_policy, shield_kwargs  # noqa: E402
 from safe_torchrl.baselines import GoToTargetController  # noqa: E402
 from safe_torchrl.evaluation import evaluate, failure_modes  # noqa: E402
 from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
+
+
+def compare(policies: dict, scenario, episodes: int, seed: int) -> dict:
+    """Evaluate every policy on the same test scenes; print and return success, collisions, slack, failure classes."""
+    rows = {}
+    for name, policy in policies.items():
+        m = evaluate(policy, scenario, episodes=episodes, seed=seed, record=True)
+        rows[name] = {k: m[k] for k in ("success_rate", "success_ci_low", "success_ci_high",
+                                         "collisions_per_drone", "slack_share")}
+        rows[name]["failure_modes"] = failure_modes(m["trajectories"], scenario)
+        print(f"{name}: success {m['success_rate']:.2f}", flush=True)
+    classes = list(next(iter(rows.values()))["failure_modes"])
+    print(f"\n{episodes} test episodes (seed {seed}), {scenario.n_drones} drones each; drones by where they ended:\n")
+    print("| policy | success [95 % CI] | collisions / drone | slack share | " + " | ".join(classes) + " |")
+    print("|---|---|---:|---:|" + "---:|" * len(classes))
+    for name, r in rows.items():
+        print(f"| {name} | {r['success_rate']:.2f} [{r['success_ci_low']:.2f}, {r['success_ci_high']:.2f}] | "
+              f"{r['collisions_per_drone']:.3g} | {r['slack_share']:.4%} | "
+              + " | ".join(str(r["failure_modes"][c]) for c in classes) + " |")
+    return rows
+
+
+def write(rows: dict, path, **meta) -> None:
+    out = {"date": time.strftime("%Y-%m-%d %H:%M"), **meta, "policies": rows}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(out, indent=2))
+    print(f"\nwrote {path}")
 
 
 def main() -> None:
@@ -39,16 +66,12 @@ def main() -> None:
     args = ap.parse_args()
 
     actor, scenario, cfg, _ = load_policy(args.checkpoint)
-    layer = actor[-1]
-    if not isinstance(layer, HOCBFSafetyLayer):
-        raise SystemExit(f"{args.checkpoint} was not trained with safety=hocbf (its actor ends in {type(layer).__name__})")
-    shield = {k: v for k, v in layer.row_kwargs.items() if k in ("drone_radius", "margin", "u_max", "v_max")}
-    poles = tuple(cfg.shield.poles)
+    if not isinstance(actor[-1], HOCBFSafetyLayer):
+        raise SystemExit(f"{args.checkpoint} was not trained with safety=hocbf (its actor ends in {type(actor[-1]).__name__})")
 
-    def shielded(nominal, escape):
-        return TensorDictSequential(nominal, HOCBFSafetyLayer(**shield, poles=poles, team_mode=cfg.shield.team_mode,
-                                                              slack_weight=cfg.shield.slack_weight,
-                                                              escape_distance=escape))
+    def shielded(nominal, escape):  # the run's own shield, the escape as given
+        kwargs = {**shield_kwargs(cfg), "escape_distance": escape}
+        return TensorDictSequential(nominal, HOCBFSafetyLayer.from_scenario(scenario, **kwargs))
 
     greedy = GoToTargetController.from_scenario(scenario)
     policies = {
@@ -57,30 +80,10 @@ def main() -> None:
         "MADDPG-CBF (shipped)": actor,
         "MADDPG-CBF (shipped) + escape at test": shielded(actor[:-1], args.escape),
     }
-    rows = {}
-    for name, policy in policies.items():
-        m = evaluate(policy, scenario, episodes=args.episodes, seed=args.seed, record=True)
-        traj = m.pop("trajectories")
-        m.pop("per_episode")
-        rows[name] = {"success_rate": m["success_rate"], "success_ci_low": m["success_ci_low"],
-                      "success_ci_high": m["success_ci_high"], "collisions_per_drone": m["collisions_per_drone"],
-                      "slack_share": m["slack_share"], "failure_modes": failure_modes(traj, scenario)}
-        print(f"{name}: success {m['success_rate']:.2f}", flush=True)
-
-    classes = list(next(iter(rows.values()))["failure_modes"])
-    print(f"\n{args.episodes} test episodes (seed {args.seed}), {scenario.n_drones} drones each; drones by where they ended:\n")
-    print("| policy | success [95 % CI] | collisions / drone | slack share | " + " | ".join(classes) + " |")
-    print("|---|---|---:|---:|" + "---:|" * len(classes))
-    for name, r in rows.items():
-        print(f"| {name} | {r['success_rate']:.2f} [{r['success_ci_low']:.2f}, {r['success_ci_high']:.2f}] | "
-              f"{r['collisions_per_drone']:.3g} | {r['slack_share']:.4%} | "
-              + " | ".join(str(r["failure_modes"][c]) for c in classes) + " |")
-    out = {"date": time.strftime("%Y-%m-%d %H:%M"), "checkpoint": str(Path(args.checkpoint).relative_to(ROOT))
-           if Path(args.checkpoint).resolve().is_relative_to(ROOT) else args.checkpoint,
-           "episodes": args.episodes, "seed": args.seed, "escape_distance": args.escape, "policies": rows}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"\nwrote {args.out}")
+    rows = compare(policies, scenario, args.episodes, args.seed)
+    write(rows, args.out, checkpoint=str(Path(args.checkpoint).resolve().relative_to(ROOT))
+          if Path(args.checkpoint).resolve().is_relative_to(ROOT) else args.checkpoint,
+          episodes=args.episodes, seed=args.seed, escape_distance=args.escape)
 
 
 if __name__ == "__main__":

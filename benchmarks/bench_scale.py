@@ -158,8 +158,11 @@ def main() -> None:
         base = next(x for x in rows if x["num_envs"] == r["num_envs"] and x["workers"] == 1 and x["threads"] == 1)
         r["vs_one_worker_one_thread"] = r["frames_per_s"] / base["frames_per_s"]
     base = rows[0]["frames_per_s"]
-    pick = lambda ne, sync: next(r for r in rows if r["workers"] == 2 and r["backend"] == "local"  # noqa: E731
-                                 and r["num_envs"] == ne and r["sync"] == sync)["frames_per_s"]
+
+    def pick(ne: int, sync: bool) -> float:  # frames/s of the local 2-worker row
+        return next(r for r in rows if r["workers"] == 2 and r["backend"] == "local"
+                    and r["num_envs"] == ne and r["sync"] == sync)["frames_per_s"]
+
     mp2 = pick(32, True)
     one512 = next(r for r in rows if r["num_envs"] == 512 and r["workers"] == 1)["frames_per_s"]
     sync_ratios = [two["frames_per_s"] / one["frames_per_s"] for one, two, _ in huge_rounds]

@@ -14,9 +14,8 @@ rows show what is left once that is solved: the drones that block each other.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import time
+import sys
 from pathlib import Path
 
 import torch
@@ -24,12 +23,13 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
-from safe_torchrl.baselines import GoToTargetController
-from safe_torchrl.envs import DroneScenario
-from safe_torchrl.evaluation import evaluate, failure_modes
-from safe_torchrl.safety import HOCBFSafetyLayer
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_baseline import compare, write  # noqa: E402  (one evaluation table for both scripts)
+from safe_torchrl.baselines import GoToTargetController  # noqa: E402
+from safe_torchrl.envs import DroneScenario  # noqa: E402
+from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
 
 
 class GeodesicGoToTarget(TensorDictModuleBase):
@@ -105,32 +105,14 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "probe_deadlocks.json"))
     args = ap.parse_args()
     sc = DroneScenario(observation="extended")
-    rows = {}
+    policies = {}
     for name, nominal in (("greedy", GoToTargetController.from_scenario(sc)),
                           ("geodesic", GeodesicGoToTarget(sc, args.clearance))):
         for escape in (None, args.escape):
             label = name + ("" if escape is None else f" + escape {escape}")
-            policy = TensorDictSequential(nominal, HOCBFSafetyLayer.from_scenario(sc, escape_distance=escape))
-            t = time.perf_counter()
-            m = evaluate(policy, sc, episodes=args.episodes, seed=args.seed, record=True)
-            traj = m.pop("trajectories")
-            rows[label] = {k: m[k] for k in ("success_rate", "success_ci_low", "success_ci_high",
-                                             "collisions_per_drone", "slack_share")}
-            rows[label]["failure_modes"] = failure_modes(traj, sc)
-            print(f"{label}: success {m['success_rate']:.2f} ({time.perf_counter() - t:.0f} s)", flush=True)
-    classes = list(next(iter(rows.values()))["failure_modes"])
-    print("\n| nominal policy (then the shield) | success [95 % CI] | collisions / drone | slack share | "
-          + " | ".join(classes) + " |")
-    print("|---|---|---:|---:|" + "---:|" * len(classes))
-    for label, r in rows.items():
-        print(f"| {label} | {r['success_rate']:.2f} [{r['success_ci_low']:.2f}, {r['success_ci_high']:.2f}] | "
-              f"{r['collisions_per_drone']:.3g} | {r['slack_share']:.4%} | "
-              + " | ".join(str(r["failure_modes"][c]) for c in classes) + " |")
-    out = {"date": time.strftime("%Y-%m-%d %H:%M"), "episodes": args.episodes, "seed": args.seed,
-           "clearance": args.clearance, "escape_distance": args.escape, "policies": rows}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"\nwrote {args.out}")
+            policies[label] = TensorDictSequential(nominal, HOCBFSafetyLayer.from_scenario(sc, escape_distance=escape))
+    rows = compare(policies, sc, args.episodes, args.seed)
+    write(rows, args.out, episodes=args.episodes, seed=args.seed, clearance=args.clearance, escape_distance=args.escape)
 
 
 if __name__ == "__main__":

@@ -55,6 +55,11 @@ def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: i
     return partial(build_env, scenario, num_envs, seed, cfg.device, shield)
 
 
+def batch_frames(cfg: DictConfig) -> int:
+    """Frames in one collected batch: ``frames_per_batch``, or with ``collector.sync=false`` one worker's share."""
+    return cfg.collector.frames_per_batch // (1 if cfg.collector.sync else cfg.collector.num_workers)
+
+
 def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frames: int, seed_offset: int = 0,
                    **kwargs):
     """TorchRL's collector for ``cfg.collector``: one process, K worker processes, or K Ray actors.
@@ -84,8 +89,8 @@ def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frame
         # half an optimiser step (the asynchronous workers act while the learner updates)
         common.update(num_threads=1, num_sub_threads=1,
                       weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
-        if not cfg.collector.get("sync", True):
-            common["frames_per_batch"] //= k
+        if not cfg.collector.sync:
+            common["frames_per_batch"] = batch_frames(cfg)
             return MultiAsyncCollector(env_fns, policy, **common)
         return MultiSyncCollector(env_fns, policy, cat_results=0, **common)
     from torchrl.collectors.distributed import RayCollector
@@ -137,9 +142,8 @@ def validate_config(cfg: DictConfig) -> None:
          f"a positive int dividing env.num_envs={cfg.env.num_envs}")
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",
          f"a multiple of env.num_envs={cfg.env.num_envs}")
-    sync = cfg.collector.get("sync", True)
-    need(sync in (True, False), "collector.sync", "true or false")
-    if not sync:
+    need(cfg.collector.sync in (True, False), "collector.sync", "true or false")
+    if not cfg.collector.sync:
         need(cfg.collector.backend == "local", "collector.sync",
              "true with collector.backend=ray (the asynchronous collector is the local multi-process one)")
         # every batch is one worker's share: the updates per batch are shared out the same way

@@ -32,7 +32,7 @@ from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
 from safe_torchrl.objectives import SafeDDPGLoss
 
-from common import RunLogger, base_env, make_collector, make_env, make_scenario, shield_kwargs, validate_config
+from common import RunLogger, base_env, batch_frames, make_collector, make_env, make_scenario, shield_kwargs, validate_config
 
 
 def crossed(before: int, after: int, every: int) -> bool:
@@ -88,10 +88,8 @@ def main(cfg: DictConfig) -> None:
     state["wandb_id"] = logger.wandb_id
 
     fpb = cfg.collector.frames_per_batch
-    # frames per collected batch: all of an iteration, or (collector.sync=false) one worker's share
-    batch_frames = fpb if cfg.collector.get("sync", True) else fpb // cfg.collector.num_workers
     remaining = cfg.collector.total_frames - state["frames"]
-    if remaining < batch_frames:
+    if remaining < batch_frames(cfg):
         print(f"nothing to do: {state['frames']} of {cfg.collector.total_frames} frames already trained")
         return
     collector = make_collector(cfg, scenario, policy, remaining, seed_offset=104729 * state["iteration"],
