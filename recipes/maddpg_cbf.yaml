@@ -26,7 +26,7 @@ env:                     # any DroneScenario field; see safe_torchrl/envs/scenar
   init: safe             # safe (SI) | unsafe (UI)
   reward_weights: [1.0, 1.0, 1.0, 1.0, 1.0]
   team_bonus: 5.0
-  observation: extended  # paper | extended (adds obstacle offsets and teammate velocities)
+  observation: extended  # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it)
   num_envs: 32           # parallel scenes in the batched env
 
 shield:                  # HOCBFSafetyLayer arguments

@@ -8,6 +8,10 @@ The actor is a chain of TensorDict modules talking through named keys (group ``"
 so the nominal and the executed actions are both in the data, exploration noise acts on the
 nominal action *before* the shield (every executed action is shielded), and in ``safety="hocbf"``
 MADDPG's losses see — and backpropagate through — the safe action (paper eq. 36–38).
+
+With ``observation="heading"`` the network acts in each drone's heading frame (as it sees the
+scene): ``tanh → ("agents", "frame_action") ─ FrameToWorld ─▶ ("agents", "nominal_action")``,
+and the critic reads each drone's safe action turned into that drone's frame (WorldToFrame).
 """
 
 from __future__ import annotations
@@ -15,15 +19,19 @@ from __future__ import annotations
 from typing import Optional, Sequence, Tuple
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
+from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
-__all__ = ["SAFETY_MODES", "make_actor", "make_exploration_policy", "make_critic", "KEYS"]
+__all__ = ["SAFETY_MODES", "make_actor", "make_exploration_policy", "make_critic", "KEYS", "FrameToWorld",
+           "WorldToFrame"]
 
 SAFETY_MODES = ("hocbf", "filter", "none")
 
@@ -33,6 +41,55 @@ KEYS = {
     "action": ("agents", "action"),
     "value": ("agents", "state_action_value"),
 }
+
+
+_FRAME_KEYS = [("agents", "position"), ("agents", "target")]
+
+
+class FrameToWorld(TensorDictModuleBase):
+    """An action in each drone's heading frame → world coordinates, inside the box ±u_max.
+
+    u = Rᵀ a, then scaled by 1 / max(1, ‖u‖_∞ / u_max): a heading-frame box corner turned by 45°
+    would leave the world box, and scaling (unlike clipping) keeps the direction and the gradient.
+    R is :func:`~safe_torchrl.envs.heading_frame` of ``("agents", "position")`` and
+    ``("agents", "target")``, so nothing beyond the state keys the shield reads is needed.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "frame_action"): torch.tensor([[0.02, 0.0]]),
+        ...                  ("agents", "position"): torch.zeros(1, 2),
+        ...                  ("agents", "target"): torch.tensor([[0.0, 1.0]])}, [])
+        >>> FrameToWorld(u_max=0.02)(td)["agents", "nominal_action"]
+        tensor([[0.0000, 0.0200]])
+    """
+
+    def __init__(self, u_max: float, in_key: NestedKey = ("agents", "frame_action"),
+                 out_key: NestedKey = KEYS["nominal_action"], frame_keys: Sequence[NestedKey] = _FRAME_KEYS) -> None:
+        super().__init__()
+        self.u_max = float(u_max)
+        self.in_keys, self.out_keys = [in_key, *frame_keys], [out_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action, position, target = (tensordict.get(k) for k in self.in_keys)
+        world = from_frame(heading_frame(position, target).to(action.dtype), action)
+        excess = world.abs().amax(-1, keepdim=True) / self.u_max
+        tensordict.set(self.out_keys[0], world / excess.clamp_min(1.0))
+        return tensordict
+
+
+class WorldToFrame(TensorDictModuleBase):
+    """A world-frame action → each drone's heading frame (what a heading-frame critic reads)."""
+
+    def __init__(self, in_key: NestedKey = KEYS["action"], out_key: NestedKey = ("agents", "action_in_frame"),
+                 frame_keys: Sequence[NestedKey] = _FRAME_KEYS) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = [in_key, *frame_keys], [out_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action, position, target = (tensordict.get(k) for k in self.in_keys)
+        tensordict.set(self.out_keys[0], to_frame(heading_frame(position, target).to(action.dtype), action))
+        return tensordict
 
 
 def _identity(x: torch.Tensor) -> torch.Tensor:
@@ -70,14 +127,17 @@ def make_actor(
         in_keys=[KEYS["observation"]],
         out_keys=[("agents", "action_param")],
     )
+    heading = sc.observation == "heading"
     squash = TanhModule(
-        in_keys=[("agents", "action_param")], out_keys=[KEYS["nominal_action"]], low=-sc.u_max, high=sc.u_max
+        in_keys=[("agents", "action_param")], out_keys=[("agents", "frame_action") if heading else KEYS["nominal_action"]],
+        low=-sc.u_max, high=sc.u_max,
     )
+    nominal = [net, squash, FrameToWorld(sc.u_max)] if heading else [net, squash]
     if safety == "hocbf":
         last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
     else:
         last = TensorDictModule(_identity, in_keys=[KEYS["nominal_action"]], out_keys=[KEYS["action"]])
-    return TensorDictSequential(net, squash, last), last
+    return TensorDictSequential(*nominal, last), last
 
 
 def make_exploration_policy(
@@ -99,8 +159,8 @@ def make_exploration_policy(
         spec=spec, sigma_init=sigma_init, sigma_end=sigma_end, annealing_num_steps=annealing_num_steps,
         std=sc.u_max, action_key=KEYS["nominal_action"], safe=False, device=device,
     )
-    net, squash, last = actor.module
-    return TensorDictSequential(net, squash, noise, last), noise
+    *nominal, last = actor.module
+    return TensorDictSequential(*nominal, noise, last), noise
 
 
 def make_critic(
@@ -111,11 +171,13 @@ def make_critic(
     device: torch.device | str = "cpu",
 ) -> TensorDictSequential:
     """Q(o, a) per drone. ``centralized=True`` (MADDPG): every drone's critic sees all drones'
-    observations and actions; ``False`` (IDDPG): only its own."""
+    observations and actions; ``False`` (IDDPG): only its own. With ``observation="heading"`` each
+    drone's action enters in its own heading frame, like its observation."""
     sc = scenario
+    heading = sc.observation == "heading"
     cat = TensorDictModule(
         _concat,
-        in_keys=[KEYS["observation"], KEYS["action"]],
+        in_keys=[KEYS["observation"], ("agents", "action_in_frame") if heading else KEYS["action"]],
         out_keys=[("agents", "observation_action")],
     )
     q = TensorDictModule(
@@ -127,4 +189,4 @@ def make_critic(
         in_keys=[("agents", "observation_action")],
         out_keys=[KEYS["value"]],
     )
-    return TensorDictSequential(cat, q)
+    return TensorDictSequential(WorldToFrame(), cat, q) if heading else TensorDictSequential(cat, q)

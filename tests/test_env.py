@@ -19,13 +19,15 @@ from safe_torchrl.envs import dynamics
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("n_drones,n_obstacles", [(1, 0), (3, 2), (6, 4)])
-@pytest.mark.parametrize("observation", ["paper", "extended"])
+@pytest.mark.parametrize("observation", ["paper", "extended", "heading"])
 def test_check_env_specs(dim, n_drones, n_obstacles, observation):
     sc = DroneScenario(n_drones=n_drones, n_obstacles=n_obstacles, dim=dim, observation=observation)
     env = MultiDroneEnv(sc, num_envs=4, seed=0)
     check_env_specs(env)
     td = env.reset()
-    assert td["agents", "observation"].shape == (4, n_drones, observation_size(n_drones, n_obstacles, dim, observation == "extended"))
+    assert td["agents", "observation"].shape == (4, n_drones, sc.observation_size)
+    assert sc.observation_size == observation_size(n_drones, n_obstacles, dim, observation == "extended",
+                                                   observation == "heading")
     assert td["obstacles", "radius"].shape == (4, n_obstacles)
 
 

@@ -2,6 +2,7 @@
 
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.envs.sampling import SceneSamplingError, sample_scene
+from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.observation import DroneObservationEncoder, encode_observation, observation_size
 from safe_torchrl.envs.simulator import DroneSimulator
 from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
@@ -13,6 +14,9 @@ __all__ = [
     "DroneObservationEncoder",
     "encode_observation",
     "observation_size",
+    "heading_frame",
+    "to_frame",
+    "from_frame",
     "DroneSimulator",
     "MultiDroneEnv",
     "MultiDroneParallelEnv",

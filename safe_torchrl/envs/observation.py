@@ -20,6 +20,22 @@ obs   ‖o_k − p_i‖ / D for every obstacle k   M               eq. 23
 the own target offset at fine resolution, clamp((t_i − p_i) / (10ζ), −1, 1) (d; 0.1 km is
 1.0, so the last 10 m are not lost in a 2 km normalisation), obstacle offsets (o_k − p_i) / L
 (dM) and teammates' velocities v_j / v_max (d(N−1)).
+
+``heading=True`` (``observation="heading"``; not in the paper) is a different, rotation-
+equivariant layout: every vector is expressed in the drone's heading frame R_i
+(:mod:`safe_torchrl.envs.frames`, first axis towards its own target), and the actor acts in the
+same frame (:class:`safe_torchrl.models.FrameToWorld`), so what it learns about one geometry
+holds for every rotation of it:
+
+====  ========================================================  =============
+part  content                                                   size
+====  ========================================================  =============
+goal  ‖t_i − p_i‖ / D, min(‖t_i − p_i‖ / (10ζ), 1)               2
+own   R_i v_i / v_max, R_i (p_i − centre) / L                   2d
+obs   R_i (o_k − p_i) / L, ‖o_k − p_i‖ / D per obstacle         M(d+1)
+team  R_i (p_j − p_i) / L, ‖p_j − p_i‖ / D, R_i v_j / v_max,    (N−1)(3d+1)
+      R_i (t_j − p_i) / L per teammate (rolled order)
+====  ========================================================  =============
 """
 
 from __future__ import annotations
@@ -33,12 +49,15 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from safe_torchrl.envs.dynamics import geometry, rolled
+from safe_torchrl.envs.frames import heading_frame, to_frame
 
 __all__ = ["observation_size", "encode_observation", "DroneObservationEncoder"]
 
 
-def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool = False) -> int:
+def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool = False, heading: bool = False) -> int:
     """Length of one drone's observation vector (see the module docstring for the layout)."""
+    if heading:
+        return 2 + 2 * dim + n_obstacles * (dim + 1) + (n_drones - 1) * (3 * dim + 1)
     size = 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
     if extended:
         size += dim * n_drones + dim + dim * n_obstacles + dim * (n_drones - 1)
@@ -55,6 +74,7 @@ def encode_observation(
     extended: bool = False,
     geo: Optional[Dict[str, torch.Tensor]] = None,
     target_tolerance: float = 0.01,
+    heading: bool = False,
 ) -> torch.Tensor:
     """Observation of every drone: [..., N, observation_size]. Inputs as in DESIGN.md §6.
 
@@ -63,6 +83,8 @@ def encode_observation(
     """
     if geo is None:
         geo = geometry(position, target, obstacle_position)
+    if heading:
+        return _heading_observation(position, velocity, target, geo, world_size, v_max, target_tolerance)
     n, d = position.shape[-2], position.shape[-1]
     batch = position.shape[:-2]
     diag = world_size * math.sqrt(d)
@@ -87,6 +109,30 @@ def encode_observation(
     return torch.cat(parts, dim=-1)
 
 
+def _heading_observation(position, velocity, target, geo, world_size, v_max, target_tolerance):
+    n, d = position.shape[-2], position.shape[-1]
+    batch = position.shape[:-2]
+    diag = world_size * math.sqrt(d)
+    frame = heading_frame(position, target)  # [..., N, d, d]
+    per_entity = lambda x: x.movedim(0, -1)  # noqa: E731  coordinate-major [d, ..., N, K] -> [..., N, K, d]
+    goal = geo["target_distance"][..., :1]  # [..., N, 1]
+    obstacle_offset = to_frame(frame, per_entity(geo["obstacle_offset"])) / world_size  # [..., N, M, d]
+    team_offset = to_frame(frame, -per_entity(geo["team_offset"])) / world_size  # p_j − p_i, [..., N, N−1, d]
+    team_velocity = to_frame(frame, rolled(velocity)[..., 1:, :]) / v_max
+    team_target = to_frame(frame, per_entity(geo["target_offset"])[..., 1:, :]) / world_size
+    team = torch.cat([team_offset, (geo["team_distance"] / diag).unsqueeze(-1), team_velocity, team_target], -1)
+    obstacles = torch.cat([obstacle_offset, (geo["obstacle_distance"] / diag).unsqueeze(-1)], -1)
+    parts = [
+        goal / diag,
+        (goal / (10 * target_tolerance)).clamp(max=1.0),
+        to_frame(frame, velocity) / v_max,
+        to_frame(frame, position - 0.5 * world_size) / world_size,
+        obstacles.reshape(*batch, n, obstacles.shape[-2] * (d + 1)),  # explicit sizes: M or N−1 may be 0
+        team.reshape(*batch, n, (n - 1) * (3 * d + 1)),
+    ]
+    return torch.cat(parts, dim=-1)
+
+
 class DroneObservationEncoder(TensorDictModuleBase):
     """Writes each drone's observation (eq. 20–24) from the physical state keys.
 
@@ -96,6 +142,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
     Args:
         world_size, v_max: normalisation constants (see :class:`DroneScenario`).
         extended: append target and obstacle offsets and teammate velocities.
+        heading: the heading-frame layout instead (see the module docstring; ``extended`` is then ignored).
         target_tolerance: ζ, sets the fine-resolution scale of the extended own-target offset.
         in_keys: position, velocity, target, obstacle position keys.
         out_key: where the observation goes.
@@ -120,6 +167,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         v_max: float,
         extended: bool = False,
         target_tolerance: float = 0.01,
+        heading: bool = False,
         in_keys: Sequence[NestedKey] = (
             ("agents", "position"),
             ("agents", "velocity"),
@@ -130,18 +178,18 @@ class DroneObservationEncoder(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.world_size, self.v_max, self.extended = float(world_size), float(v_max), bool(extended)
-        self.target_tolerance = float(target_tolerance)
+        self.target_tolerance, self.heading = float(target_tolerance), bool(heading)
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "DroneObservationEncoder":
         return cls(scenario.world_size, scenario.v_max, scenario.observation == "extended",
-                   scenario.target_tolerance, **kwargs)
+                   scenario.target_tolerance, scenario.observation == "heading", **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         p, v, t, o = (tensordict.get(k) for k in self.in_keys)
         obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.extended,
-                                 target_tolerance=self.target_tolerance)
+                                 target_tolerance=self.target_tolerance, heading=self.heading)
         tensordict.set(self.out_keys[0], obs)
         return tensordict

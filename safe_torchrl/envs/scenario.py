@@ -16,7 +16,7 @@ from typing import Tuple
 __all__ = ["DroneScenario"]
 
 _INITS = ("safe", "unsafe")
-_OBSERVATIONS = ("paper", "extended")
+_OBSERVATIONS = ("paper", "extended", "heading")
 
 
 @dataclass(frozen=True)
@@ -42,8 +42,10 @@ class DroneScenario:
         reward_weights: β1..β5 of eq. 31 (distance, reach, team collision, team bonus,
             obstacle collision); all 1 in the paper.
         team_bonus: value of r_team (eq. 29) when every target is covered.
-        observation: "paper" (eq. 20–24) or "extended" (adds obstacle offsets and teammate
-            velocities, which the paper's observation lacks).
+        observation: "paper" (eq. 20–24), "extended" (adds obstacle offsets and teammate
+            velocities, which the paper's observation lacks) or "heading" (everything in each
+            drone's heading frame, for a rotation-equivariant actor; see
+            :mod:`safe_torchrl.envs.observation`).
         max_sampling_rounds: bound on rejection-sampling rounds before an impossible scene
             raises instead of hanging.
 
@@ -158,7 +160,8 @@ class DroneScenario:
         """Length of one drone's observation; see :mod:`safe_torchrl.envs.observation`."""
         from safe_torchrl.envs.observation import observation_size
 
-        return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation == "extended")
+        return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation == "extended",
+                                self.observation == "heading")
 
     def replace(self, **changes) -> "DroneScenario":
         """A copy with some fields changed (validated again)."""
