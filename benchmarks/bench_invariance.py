@@ -8,7 +8,9 @@ obstacle / at the swarm's centre), 2-D and 3-D, 3 and 8 drones; the shield as a
 HOCBFSafetyTransform on MultiDroneEnv, stepped as written (ZOH, real bounds). Both ways of
 sharing a teammate pair's condition are measured side by side: ``velocity`` (the default) and
 ``reciprocal`` (the paper's split), and the default with the optional deadlock escape on
-(``velocity+escape``, ``escape_distance=0.1``).
+(``velocity+escape``, ``escape_distance=0.1``), and the default with faster barrier poles
+(0.3 and 0.4 /s instead of 0.2: the drones may close in on a barrier faster, so the discrete
+step's overshoot grows).
 """
 
 from __future__ import annotations
@@ -33,6 +35,10 @@ CONFIGS = {
     "velocity": dict(team_mode="velocity"),
     "velocity+escape": dict(team_mode="velocity", escape_distance=0.1),
     "reciprocal": dict(team_mode="reciprocal"),
+    # faster barrier poles (the recipe's shield.poles): drones may close in on a barrier faster
+    "velocity, poles 0.3": dict(team_mode="velocity", poles=(0.3, 0.3)),
+    "velocity+escape, poles 0.3": dict(team_mode="velocity", escape_distance=0.1, poles=(0.3, 0.3)),
+    "velocity, poles 0.4": dict(team_mode="velocity", poles=(0.4, 0.4)),
 }
 
 

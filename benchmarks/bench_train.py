@@ -5,7 +5,9 @@
 
 Each variant runs the recipe's own components (MultiDroneEnv, the actor/critic builders,
 DDPGLoss, SoftUpdate, TensorDictReplayBuffer, Collector) for a few iterations with the
-default config's shapes: 32 envs, 3200 frames and 48 updates of batch 1024 per iteration.
+default config's shapes: 32 envs, 3200 frames and 48 updates of batch 1024 per iteration, and
+the scene, networks and shield of ``recipes/maddpg_cbf.yaml`` (``--first-defaults``: the
+extended observation, 128 × 64 networks and the layer's own shield defaults it had before).
 The variants' iterations are interleaved (one of each in turn) so that all three see the same
 load on a shared machine. Reports frames/s and updates/s (medians over iterations after a
 warm-up) and the ratio of each variant's wall time to ``none``'s for the same frames.
@@ -17,30 +19,44 @@ import argparse
 import json
 import platform
 import statistics
+import sys
 import time
 import warnings
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-from safe_torchrl.envs import DroneScenario, MultiDroneEnv
-from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
-from safe_torchrl.safety import HOCBFSafetyTransform
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+from common import make_scenario, shield_kwargs  # noqa: E402
+
+from safe_torchrl.envs import DroneScenario, MultiDroneEnv  # noqa: E402
+from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy  # noqa: E402
+from safe_torchrl.safety import HOCBFSafetyTransform  # noqa: E402
 
 
-def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int, batch: int):
+def setup(first_defaults: bool):
+    """(scenario, network sizes, shield keywords) of the recipe's defaults, or of its first ones."""
+    if first_defaults:
+        return DroneScenario(observation="extended"), (128, 64), {}
+    cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "recipes" / "maddpg_cbf.yaml")
+    return make_scenario(cfg), tuple(cfg.model.hidden), shield_kwargs(cfg)
+
+
+def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int, batch: int,
+                       first_defaults: bool = False):
     """Yields (collect seconds, update seconds) of each training iteration of one variant."""
     torch.manual_seed(0)
-    sc = DroneScenario(observation="extended")
+    sc, hidden, shield = setup(first_defaults)
     env = MultiDroneEnv(sc, num_envs=num_envs, seed=0)
     if safety == "filter":
-        env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc))
-    actor, _ = make_actor(sc, safety)
+        env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, **shield))
+    actor, _ = make_actor(sc, safety, hidden, layer_kwargs=shield)
     policy, noise = make_exploration_policy(actor, sc)
-    loss = DDPGLoss(actor, make_critic(sc), delay_actor=True, delay_value=True)
+    loss = DDPGLoss(actor, make_critic(sc, hidden=hidden), delay_actor=True, delay_value=True)
     loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"), done=("agents", "done"),
                   terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
@@ -69,10 +85,11 @@ def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int
         collector.shutdown()
 
 
-def run_interleaved(variants, iterations: int, updates: int, num_envs: int, batch: int) -> list:
+def run_interleaved(variants, iterations: int, updates: int, num_envs: int, batch: int,
+                    first_defaults: bool = False) -> list:
     """Every variant's iterations, taken in turn (the order rotating each round), so that all are
     timed over the same stretch of a shared machine's load; medians after a warm-up iteration."""
-    gens = {s: variant_iterations(s, iterations, updates, num_envs, batch) for s in variants}
+    gens = {s: variant_iterations(s, iterations, updates, num_envs, batch, first_defaults) for s in variants}
     times = {s: [] for s in variants}
     for rnd in range(iterations + 1):
         order = variants[rnd % len(variants):] + variants[: rnd % len(variants)]
@@ -101,12 +118,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--first-defaults", action="store_true",
+                        help="time the recipe's first defaults (extended observation, 128 x 64, shield poles 0.2)")
     parser.add_argument("--out", default="benchmarks/results/bench_train.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
     iterations, updates = (2, 8) if args.quick else (8, 48)
-    rows = run_interleaved(["none", "filter", "hocbf"], iterations, updates, 32, 1024)
+    rows = run_interleaved(["none", "filter", "hocbf"], iterations, updates, 32, 1024, args.first_defaults)
     base = rows[0]["iteration_s"]
     print("| safety | frames/s | collect frames/s | updates/s | wall time vs none |\n|---|---:|---:|---:|---:|")
     for r in rows:
@@ -115,7 +134,8 @@ def main() -> None:
               f"{r['updates_per_s']:.1f} | {r['wall_vs_none']:.2f}× |")
     result = {"benchmark": "bench_train", "torch": torch.__version__, "threads": args.threads,
               "cpu": platform.processor() or platform.machine(), "iterations": iterations,
-              "updates_per_iteration": updates, "quick": args.quick, "rows": rows}
+              "updates_per_iteration": updates, "quick": args.quick, "first_defaults": args.first_defaults,
+              "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

@@ -26,18 +26,18 @@ env:                     # any DroneScenario field; see safe_torchrl/envs/scenar
   init: safe             # safe (SI) | unsafe (UI)
   reward_weights: [1.0, 1.0, 1.0, 1.0, 1.0]
   team_bonus: 5.0
-  observation: extended  # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it)
+  observation: heading   # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it)
   num_envs: 32           # parallel scenes in the batched env
 
 shield:                  # HOCBFSafetyLayer arguments
-  poles: [0.2, 0.2]
+  poles: [0.4, 0.4]      # real poles of the HOCBF (1/s); 0.2 (the first default) made drones crawl near barriers
   slack_weight: 1.0e6
   team_mode: velocity    # velocity (ours) | reciprocal (the paper's split)
   backend: exact         # exact | qpth
-  escape_distance: null  # km; null = the paper's QP on the nominal as given; > 0 turns pushes into a barrier along it (layer docstring)
+  escape_distance: 0.1   # km; null = the paper's QP on the nominal as given; > 0 turns pushes into a barrier along it (layer docstring)
 
 model:
-  hidden: [128, 64]      # paper: 128 x 64 for actor and critic
+  hidden: [256, 128]     # paper: 128 x 64 for actor and critic (README: what we tried)
   share_params: false
 
 collector:

@@ -32,3 +32,12 @@ hydra:
       seed: 0,1,2
       safety: hocbf,none,filter
       algorithm: maddpg,iddpg
+# The recipe's defaults when these results were produced (results/summary.json), pinned so that
+# this command still reproduces them after the defaults moved on.
+env:
+  observation: extended
+shield:
+  poles: [0.2, 0.2]
+  escape_distance: null
+model:
+  hidden: [128, 64]

@@ -5,6 +5,7 @@
 resume: auto
 threads: 1
 env:
+  observation: extended          # pinned: the defaults when the results were produced
   dim: 3
 collector:
   total_frames: 480000
@@ -13,3 +14,10 @@ logger:
 hydra:
   run:
     dir: runs/scene_3d/${algorithm}_${safety}_${env.init}_s${seed}
+# The recipe's defaults when these results were produced (results/summary.json), pinned so that
+# this command still reproduces them after the defaults moved on.
+shield:
+  poles: [0.2, 0.2]
+  escape_distance: null
+model:
+  hidden: [128, 64]

@@ -7,6 +7,7 @@
 resume: auto
 threads: 1
 env:
+  observation: extended          # pinned: the defaults when the results were produced
   n_drones: 6
   n_obstacles: 4
   world_size: 3.0
@@ -19,3 +20,10 @@ logger:
 hydra:
   run:
     dir: runs/scene_large/${algorithm}_${safety}_${env.init}_s${seed}
+# The recipe's defaults when these results were produced (results/summary.json), pinned so that
+# this command still reproduces them after the defaults moved on.
+shield:
+  poles: [0.2, 0.2]
+  escape_distance: null
+model:
+  hidden: [128, 64]
