@@ -11,9 +11,10 @@ from torchrl.envs.utils import check_env_specs
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv, MultiDroneParallelEnv
 
 SCENES = [DroneScenario(), DroneScenario(n_drones=4, n_obstacles=3, dim=3)]
+HEADING = [sc.replace(observation="heading") for sc in SCENES]
 
 
-@pytest.mark.parametrize("sc", SCENES, ids=["2d", "3d"])
+@pytest.mark.parametrize("sc", SCENES + HEADING, ids=["2d", "3d", "2d-heading", "3d-heading"])
 def test_parallel_api(sc):
     parallel_api_test(MultiDroneParallelEnv(sc, seed=0), num_cycles=150)
 
