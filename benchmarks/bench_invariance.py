@@ -39,6 +39,7 @@ CONFIGS = {
     "velocity, poles 0.3": dict(team_mode="velocity", poles=(0.3, 0.3)),
     "velocity+escape, poles 0.3": dict(team_mode="velocity", escape_distance=0.1, poles=(0.3, 0.3)),
     "velocity, poles 0.4": dict(team_mode="velocity", poles=(0.4, 0.4)),
+    "velocity+escape, poles 0.4 (the recipe's shield)": dict(team_mode="velocity", escape_distance=0.1, poles=(0.4, 0.4)),
 }
 
 
