@@ -57,11 +57,11 @@ class FrameToWorld(TensorDictModuleBase):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> td = TensorDict({("agents", "frame_action"): torch.tensor([[0.02, 0.0]]),
+        >>> td = TensorDict({("agents", "frame_action"): torch.tensor([[0.02, 0.0]]),  # full thrust at the target
         ...                  ("agents", "position"): torch.zeros(1, 2),
-        ...                  ("agents", "target"): torch.tensor([[0.0, 1.0]])}, [])
+        ...                  ("agents", "target"): torch.tensor([[1.0, 1.0]])}, [])
         >>> FrameToWorld(u_max=0.02)(td)["agents", "nominal_action"]
-        tensor([[0.0000, 0.0200]])
+        tensor([[0.0141, 0.0141]])
     """
 
     def __init__(self, u_max: float, in_key: NestedKey = ("agents", "frame_action"),
