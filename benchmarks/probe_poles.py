@@ -1,0 +1,58 @@
+"""A trained policy and the greedy reference behind the same shield with faster barrier poles.
+
+    python benchmarks/probe_poles.py       # writes benchmarks/results/probe_poles.json
+
+Re-evaluates a saved policy's *nominal* action (everything before its safety layer) behind
+HOCBFSafetyLayers that differ from the run's own only in their poles, beside
+GoToTargetController behind the same shields (no escape, as in bench_baseline's first row), on
+the recipe's 100 test scenes. The default checkpoint is the heading-frame policy trained with
+poles 0.2 (results/checkpoints/heading_poles02_seed0.pt): it is how the slow approach behind
+poles 0.2 was found, before any run was trained with faster ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tensordict.nn import TensorDictSequential
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_baseline import compare, write  # noqa: E402
+from common import load_policy, shield_kwargs  # noqa: E402
+from safe_torchrl.baselines import GoToTargetController  # noqa: E402
+from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "checkpoints" / "heading_poles02_seed0.pt"))
+    ap.add_argument("--poles", type=float, nargs="+", default=[0.2, 0.3, 0.4], help="both poles, 1/s")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "probe_poles.json"))
+    args = ap.parse_args()
+
+    actor, scenario, cfg, _ = load_policy(args.checkpoint)
+    if not isinstance(actor[-1], HOCBFSafetyLayer):
+        raise SystemExit(f"{args.checkpoint} was not trained with safety=hocbf (its actor ends in {type(actor[-1]).__name__})")
+    greedy = GoToTargetController.from_scenario(scenario)
+    policies = {}
+    for pole in args.poles:
+        kwargs = {**shield_kwargs(cfg), "poles": (pole, pole)}
+        policies[f"greedy, poles {pole}"] = TensorDictSequential(
+            greedy, HOCBFSafetyLayer.from_scenario(scenario, **{**kwargs, "escape_distance": None}))
+        policies[f"trained policy, poles {pole}"] = TensorDictSequential(
+            actor[:-1], HOCBFSafetyLayer.from_scenario(scenario, **kwargs))
+    rows = compare(policies, scenario, args.episodes, args.seed)
+    write(rows, args.out, checkpoint=str(Path(args.checkpoint).resolve().relative_to(ROOT))
+          if Path(args.checkpoint).resolve().is_relative_to(ROOT) else args.checkpoint,
+          episodes=args.episodes, seed=args.seed, poles=args.poles)
+
+
+if __name__ == "__main__":
+    main()
