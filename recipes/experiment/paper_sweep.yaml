@@ -9,6 +9,8 @@
 # On a SLURM cluster: add `launcher=slurm` (recipes/launcher/slurm.yaml).
 defaults:
   - /launcher: local        # joblib, 2 jobs (recipes/launcher/local.yaml)
+  - first_defaults          # the defaults these results were produced with (first_defaults.yaml)
+  - _self_
 
 resume: auto
 threads: 1                       # one core per run, two runs side by side
@@ -32,12 +34,3 @@ hydra:
       seed: 0,1,2
       safety: hocbf,none,filter
       algorithm: maddpg,iddpg
-# The recipe's defaults when these results were produced (results/summary.json), pinned so that
-# this command still reproduces them after the defaults moved on.
-env:
-  observation: extended
-shield:
-  poles: [0.2, 0.2]
-  escape_distance: null
-model:
-  hidden: [128, 64]

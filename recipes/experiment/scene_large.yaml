@@ -4,10 +4,13 @@
 # the farthest target stays reachable (4.24 km / 0.1 km/s + 10 s < 75 s).
 #   python recipes/maddpg_cbf.py +experiment=scene_large
 #   python recipes/summarize.py sweep_dir=runs/scene_large prefix=large_
+defaults:
+  - first_defaults          # the defaults these results were produced with (first_defaults.yaml)
+  - _self_
+
 resume: auto
 threads: 1
 env:
-  observation: extended          # pinned: the defaults when the results were produced
   n_drones: 6
   n_obstacles: 4
   world_size: 3.0
@@ -20,10 +23,3 @@ logger:
 hydra:
   run:
     dir: runs/scene_large/${algorithm}_${safety}_${env.init}_s${seed}
-# The recipe's defaults when these results were produced (results/summary.json), pinned so that
-# this command still reproduces them after the defaults moved on.
-shield:
-  poles: [0.2, 0.2]
-  escape_distance: null
-model:
-  hidden: [128, 64]
