@@ -49,6 +49,20 @@ def compare(policies: dict, scenario, episodes: int, seed: int) -> dict:
     return rows
 
 
+def load_hocbf_policy(path):
+    """(actor, scenario, training config) of a checkpoint whose actor ends in the safety layer."""
+    actor, scenario, cfg, _ = load_policy(path)
+    if not isinstance(actor[-1], HOCBFSafetyLayer):
+        raise SystemExit(f"{path} was not trained with safety=hocbf (its actor ends in {type(actor[-1]).__name__})")
+    return actor, scenario, cfg
+
+
+def checkpoint_label(path) -> str:
+    """The checkpoint's path relative to the repository when it is inside it (as JSON metadata)."""
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(ROOT)) if resolved.is_relative_to(ROOT) else str(path)
+
+
 def write(rows: dict, path, **meta) -> None:
     out = {"date": time.strftime("%Y-%m-%d %H:%M"), **meta, "policies": rows}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -65,9 +79,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_baseline.json"))
     args = ap.parse_args()
 
-    actor, scenario, cfg, _ = load_policy(args.checkpoint)
-    if not isinstance(actor[-1], HOCBFSafetyLayer):
-        raise SystemExit(f"{args.checkpoint} was not trained with safety=hocbf (its actor ends in {type(actor[-1]).__name__})")
+    actor, scenario, cfg = load_hocbf_policy(args.checkpoint)
 
     def shielded(nominal, escape):  # the run's own shield, the escape as given
         kwargs = {**shield_kwargs(cfg), "escape_distance": escape}
@@ -81,9 +93,8 @@ def main() -> None:
         "MADDPG-CBF (shipped) + escape at test": shielded(actor[:-1], args.escape),
     }
     rows = compare(policies, scenario, args.episodes, args.seed)
-    write(rows, args.out, checkpoint=str(Path(args.checkpoint).resolve().relative_to(ROOT))
-          if Path(args.checkpoint).resolve().is_relative_to(ROOT) else args.checkpoint,
-          episodes=args.episodes, seed=args.seed, escape_distance=args.escape)
+    write(rows, args.out, checkpoint=checkpoint_label(args.checkpoint), episodes=args.episodes, seed=args.seed,
+          escape_distance=args.escape)
 
 
 if __name__ == "__main__":

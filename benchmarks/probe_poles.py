@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_baseline import compare, write  # noqa: E402
-from common import load_policy, shield_kwargs  # noqa: E402
+from bench_baseline import checkpoint_label, compare, load_hocbf_policy, write  # noqa: E402
+from common import shield_kwargs  # noqa: E402
 from safe_torchrl.baselines import GoToTargetController  # noqa: E402
 from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
 
@@ -37,9 +37,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "probe_poles.json"))
     args = ap.parse_args()
 
-    actor, scenario, cfg, _ = load_policy(args.checkpoint)
-    if not isinstance(actor[-1], HOCBFSafetyLayer):
-        raise SystemExit(f"{args.checkpoint} was not trained with safety=hocbf (its actor ends in {type(actor[-1]).__name__})")
+    actor, scenario, cfg = load_hocbf_policy(args.checkpoint)
     greedy = GoToTargetController.from_scenario(scenario)
     policies = {}
     for pole in args.poles:
@@ -49,9 +47,8 @@ def main() -> None:
         policies[f"trained policy, poles {pole}"] = TensorDictSequential(
             actor[:-1], HOCBFSafetyLayer.from_scenario(scenario, **kwargs))
     rows = compare(policies, scenario, args.episodes, args.seed)
-    write(rows, args.out, checkpoint=str(Path(args.checkpoint).resolve().relative_to(ROOT))
-          if Path(args.checkpoint).resolve().is_relative_to(ROOT) else args.checkpoint,
-          episodes=args.episodes, seed=args.seed, poles=args.poles)
+    write(rows, args.out, checkpoint=checkpoint_label(args.checkpoint), episodes=args.episodes, seed=args.seed,
+          poles=args.poles)
 
 
 if __name__ == "__main__":
