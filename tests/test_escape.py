@@ -82,3 +82,83 @@ def test_escape_gradients_are_finite_including_the_self_pair():
     out = escape(u, p, o, torch.full((4, 2), 0.2, dtype=torch.float64), 0.1, 0.05, 5.0)
     out.sum().backward()
     assert torch.isfinite(p.grad).all() and torch.isfinite(u.grad).all()
+
+
+def fly_at_wall(dim, steps=400, **escape_kwargs):
+    """Greedy PD through the layer at a wall of two overlapping safety discs, the target straight
+    behind its middle; (final distance, smallest clearance to an obstacle's surface)."""
+    sc = DroneScenario(n_drones=1, n_obstacles=2, dim=dim, max_steps=steps)
+    sim = DroneSimulator(sc, num_envs=1, seed=0)
+    sim.reset()
+    pos, tgt, obs = torch.zeros(1, 1, dim), torch.zeros(1, 1, dim), torch.zeros(1, 2, dim)
+    pos[..., 0], tgt[..., 0] = -0.8, 0.8
+    obs[0, 0, 1], obs[0, 1, 1] = 0.3, -0.3  # centres 0.6 apart: the 0.35 safety discs overlap by 0.1
+    sim.position, sim.velocity, sim.target, sim.obstacle_position = pos, torch.zeros_like(pos), tgt, obs
+    sim.obstacle_radius = torch.full((1, 2), 0.2)
+    layer = HOCBFSafetyLayer.from_scenario(sc, poles=(0.4, 0.4), **escape_kwargs)
+    clearance = float("inf")
+    for _ in range(steps):
+        u = 0.05 * (sim.target - sim.position) - 0.5 * sim.velocity
+        norm = u.norm(dim=-1, keepdim=True)
+        u = u / norm.clamp_min(1e-9) * norm.clamp_max(3 * sc.u_max)
+        sim.step(layer.project(u, sim.position, sim.velocity, sim.obstacle_position, sim.obstacle_radius)["action"])
+        gap = (sim.position.unsqueeze(-2) - obs.unsqueeze(-3)).norm(dim=-1) - (sc.drone_radius + 0.2)
+        clearance = min(clearance, float(gap.min()))
+    return float((sim.target - sim.position).norm(dim=-1).max()), clearance
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_merged_sliding_escape_leaves_the_pocket_between_two_obstacles(dim):
+    # per disc, each escape turns the drone into the other disc: it stays in the pocket between them
+    for kwargs in (dict(), dict(escape_mode="slide"), dict(escape_merge=True)):
+        parked, clear = fly_at_wall(dim, escape_distance=0.1, **kwargs)
+        assert parked > 0.5, kwargs
+        assert clear > 0
+    # the pair as one capsule, its inward push replaced: round the wall's end and home
+    home, clear = fly_at_wall(dim, escape_distance=0.1, escape_mode="slide", escape_merge=True)
+    assert home < 0.01
+    assert clear > 0
+
+
+def test_slide_replaces_the_inward_push():
+    o, r = torch.tensor([[[0.5, 0.0]]]), torch.tensor([[0.2]])
+    kw = dict(drone_radius=0.1, margin=0.05, distance=0.1)
+    p = torch.tensor([[[0.15, 0.0]]])  # on the barrier: weight 1; normal (−1, 0), tangent (0, −1)
+    into = torch.tensor([[[0.02, 0.005]]])
+    out = escape(into, p, o, r, mode="slide", **kw)
+    assert torch.allclose(out, torch.tensor([[[0.0, 0.005 - 0.02]]]))  # no inward part left
+    away = torch.tensor([[[-0.02, 0.005]]])
+    assert torch.equal(escape(away, p, o, r, mode="slide", **kw), away)
+
+
+def test_merge_acts_only_on_pairs_closer_than_the_escape_zones():
+    g = torch.Generator().manual_seed(1)
+    p = 2 * torch.rand(64, 3, 2, generator=g, dtype=torch.float64)
+    u = 0.02 * torch.randn(64, 3, 2, generator=g, dtype=torch.float64)
+    r = torch.full((64, 2), 0.2, dtype=torch.float64)
+    kw = dict(drone_radius=0.1, margin=0.05, distance=0.1, mode="slide")
+    far = torch.tensor([[0.5, 1.0], [1.41, 1.0]], dtype=torch.float64).expand(64, 2, 2)  # safety discs 0.21 apart
+    assert torch.equal(escape(u, p, far, r, merge=True, **kw), escape(u, p, far, r, **kw))
+    near = torch.tensor([[0.5, 1.0], [1.39, 1.0]], dtype=torch.float64).expand(64, 2, 2)  # 0.19 apart: one body
+    assert not torch.equal(escape(u, p, near, r, merge=True, **kw), escape(u, p, near, r, **kw))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_merged_escape_gradients_match_finite_differences(dim):
+    g = torch.Generator().manual_seed(2)
+    o = torch.zeros(2, 2, dim, dtype=torch.float64)
+    o[:, 0, 1], o[:, 1, 1] = 0.3, -0.3
+    p = torch.tensor([-0.33, 0.05] + [0.02] * (dim - 2), dtype=torch.float64).expand(2, 1, dim).clone()
+    p[1, 0, 1] = 0.4  # near the capsule's end
+    u = (0.02 * torch.randn(2, 1, dim, generator=g, dtype=torch.float64)).abs()  # pushing +x, into the wall
+    r = torch.full((2, 2), 0.2, dtype=torch.float64)
+
+    def f(u, p):
+        return escape(u, p, o, r, 0.1, 0.05, 0.1, mode="slide", merge=True)
+
+    assert torch.autograd.gradcheck(f, (u.requires_grad_(), p.requires_grad_()))
+
+
+def test_escape_mode_is_validated():
+    with pytest.raises(ValueError, match="escape_mode"):
+        HOCBFSafetyLayer.from_scenario(DroneScenario(), escape_distance=0.1, escape_mode="push")

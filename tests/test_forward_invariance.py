@@ -52,21 +52,25 @@ SCENES = {
 
 # with the deadlock escape on too (tests/test_escape.py), for the policies that press into barriers,
 # where it acts: it changes only the action the QP projects
-CASES = [(policy, None) for policy in POLICIES] + [("nearest_obstacle", 0.1), ("swarm_centre", 0.1)]
+# (and as a capsule round close obstacle pairs, its inward push replaced)
+ESCAPES = {"none": {}, "disc": dict(escape_distance=0.1),
+           "capsule_slide": dict(escape_distance=0.1, escape_mode="slide", escape_merge=True)}
+CASES = ([(policy, "none") for policy in POLICIES] + [("nearest_obstacle", "disc"), ("swarm_centre", "disc")]
+         + [("nearest_obstacle", "capsule_slide")])
 
 
-@pytest.mark.parametrize("policy,escape_distance", CASES)
+@pytest.mark.parametrize("policy,escape", CASES)
 @pytest.mark.parametrize("scene", list(SCENES))
-def test_no_contact_from_safe_starts(scene, policy, escape_distance):
+def test_no_contact_from_safe_starts(scene, policy, escape):
     sc = SCENES[scene].replace(max_steps=150)
-    shield = HOCBFSafetyTransform.from_scenario(sc, escape_distance=escape_distance)
+    shield = HOCBFSafetyTransform.from_scenario(sc, **ESCAPES[escape])
     env = MultiDroneEnv(sc, num_envs=48, seed=1).append_transform(shield)
     td = env.rollout(sc.max_steps, POLICIES[policy](sc))
     info = td["next", "agents", "info"]
     team, obstacle = int(info["collision_team"].sum()), int(info["collision_obstacle"].sum())
     slack = td["next", "agents", "shield", "slack"]
     share = float((slack > 0).float().mean())
-    print(f"\n[{scene}/{policy}/escape={escape_distance}] agent-steps={slack.numel()} contacts team={team} obstacle={obstacle} "
+    print(f"\n[{scene}/{policy}/escape={escape}] agent-steps={slack.numel()} contacts team={team} obstacle={obstacle} "
           f"slack>0 share={share:.4%} max slack={float(slack.max()):.2e} "
           f"mean intervention={float(td['next', 'agents', 'shield', 'intervention'].mean()):.2e}")
     assert team == 0 and obstacle == 0

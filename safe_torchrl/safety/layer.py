@@ -72,6 +72,15 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             head-on teammates turn the same way and pass. The QP (hence the safety guarantee) is
             unchanged: only the action it projects is; ``intervention`` is still measured from
             the nominal action as given.
+        escape_mode: ``"add"`` (default, as above: the inward push stays and the QP removes it) or
+            ``"slide"``: u ← u + Σ_k w_k c_k (n_k + t_k), the inward push *replaced* by the
+            tangential one, so on the barrier nothing of it is left for the QP to cancel.
+        escape_merge: with ``True``, two obstacles whose escape zones overlap (safety discs less
+            than 2ρ apart) escape as one capsule, the segment between their centres swept by their
+            safety radii: its normal and tangent come from the segment's nearest point, and the two
+            discs' own escape terms are off. Disc by disc, each tangent leads into the other disc
+            and the drone stays in the pocket between them (``tests/test_escape.py``); round the
+            capsule it slides to the pair's end. Teammates always escape as discs.
 
     Examples:
         >>> import torch
@@ -108,6 +117,8 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         slack_mode: str = "exact",
         team_mode: str = "velocity",
         escape_distance: Optional[float] = None,
+        escape_mode: str = "add",
+        escape_merge: bool = False,
         differentiable: bool = True,
         solver_dtype: torch.dtype = torch.float64,
         action_key: NestedKey = ("agents", "nominal_action"),
@@ -136,7 +147,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             raise ValueError(f"slack_mode must be 'exact' or 'soft', got {slack_mode!r}")
         if escape_distance is not None and not (escape_distance > 0):
             raise ValueError(f"escape_distance must be None or > 0, got {escape_distance}")
+        if escape_mode not in ("add", "slide"):
+            raise ValueError(f"escape_mode must be 'add' or 'slide', got {escape_mode!r}")
         self.slack_mode = slack_mode
+        self.escape_mode, self.escape_merge = escape_mode, bool(escape_merge)
         self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
             drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
@@ -195,7 +209,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         if self.escape_distance is not None:
             p, _, o, radius = state
             u_nom = escape(u_nom, p, o, radius, self.row_kwargs["drone_radius"], self.row_kwargs["margin"],
-                           self.escape_distance)
+                           self.escape_distance, self.escape_mode, self.escape_merge)
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.differentiable):
             # Stage 1, the hard HOCBF QP in u alone: min ½‖u − u_nom‖² s.t. every row with ε = 0.
             eye = torch.eye(d, dtype=sd, device=nominal.device)
@@ -250,34 +264,66 @@ def _tangent(n: torch.Tensor) -> torch.Tensor:
     return t / t.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
-def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, margin, distance):
+def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, margin, distance,
+           mode: str = "add", merge: bool = False):
     """The nominal action with its push into nearby obstacles/teammates turned along them.
 
-    See ``escape_distance`` in :class:`HOCBFSafetyLayer`. Shapes as :meth:`HOCBFSafetyLayer.project`.
+    See ``escape_distance``, ``escape_mode`` and ``escape_merge`` in :class:`HOCBFSafetyLayer`.
+    Shapes as :meth:`HOCBFSafetyLayer.project`.
     """
     d = nominal.shape[-1]
     if d not in (2, 3):
         raise ValueError(f"escape needs 2-D or 3-D actions, got d={d}")
-    n = nominal.shape[-2]
-    out = nominal
-    # obstacles: r [*B, N, M, d], safety distance per obstacle; teammates: r [*B, N, N, d], self masked
-    bodies = (
-        (position.unsqueeze(-2) - obstacle_position.unsqueeze(-3), drone_radius + margin + obstacle_radius.unsqueeze(-2),
-         None),
+    n, m = nominal.shape[-2], obstacle_position.shape[-2]
+    delta_o = drone_radius + margin + obstacle_radius  # [*B, M]
+    r_obs = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)  # [*B, N, M, d]
+    obs_on = torch.ones(r_obs.shape[:-1], dtype=torch.bool, device=nominal.device)
+    bodies = []
+    if merge and m >= 2:
+        capsule, in_pair = _obstacle_capsules(position, obstacle_position, delta_o, 2 * distance)
+        bodies.append(capsule)
+        obs_on = ~in_pair.unsqueeze(-2).expand(obs_on.shape)  # a merged disc escapes as its capsule only
+    bodies += [
+        (r_obs, delta_o.unsqueeze(-2), obs_on),
         (position.unsqueeze(-2) - position.unsqueeze(-3), 2 * drone_radius + margin,
-         torch.eye(n, dtype=torch.bool, device=nominal.device)),
-    )
-    for r, delta, self_pairs in bodies:
+         ~torch.eye(n, dtype=torch.bool, device=nominal.device)),
+    ]
+    out = nominal
+    u = nominal.unsqueeze(-2)
+    for r, delta, on in bodies:
         if r.shape[-2] == 0:
             continue
         dist = r.norm(dim=-1)  # (not the square root of a dot: its gradient at the self pair's 0 is NaN)
         normal = r / dist.unsqueeze(-1).clamp_min(1e-12)
-        weight = (1.0 - (dist - delta) / distance).clamp(0.0, 1.0)
-        if self_pairs is not None:
-            weight = weight.masked_fill(self_pairs, 0.0)
-        inward = (-_dot(nominal.unsqueeze(-2), normal)).clamp_min(0.0)
-        out = out + ((weight * inward).unsqueeze(-1) * _tangent(normal)).sum(-2)
+        weight = (1.0 - (dist - delta) / distance).clamp(0.0, 1.0) * on.to(nominal.dtype)
+        inward = (-_dot(u, normal)).clamp_min(0.0)
+        turn = _tangent(normal) + normal if mode == "slide" else _tangent(normal)
+        out = out + ((weight * inward).unsqueeze(-1) * turn).sum(-2)
     return out
+
+
+def _obstacle_capsules(position, obstacle_position, delta_o, gap):
+    """Obstacle pairs closer than ``gap`` (between safety discs) as capsules, for the escape.
+
+    Returns ((r, delta, on), in_pair): r [*B, N, P, d] from each pair's nearest segment point to
+    each drone, delta [*B, N, P] the capsule's radius there (linear between the two discs'),
+    on [*B, N, P] the close pairs, and in_pair [*B, M] the obstacles that belong to one.
+    """
+    m = obstacle_position.shape[-2]
+    i, j = torch.triu_indices(m, m, 1, device=obstacle_position.device)
+    a, b = obstacle_position[..., i, :], obstacle_position[..., j, :]  # [*B, P, d]
+    da, db = delta_o[..., i], delta_o[..., j]
+    close = (b - a).norm(dim=-1) - da - db < gap  # [*B, P]
+    seg = (b - a).unsqueeze(-3)
+    p = position.unsqueeze(-2)  # [*B, N, 1, d]
+    t = (_dot(p - a.unsqueeze(-3), seg) / _dot(seg, seg).clamp_min(1e-12)).clamp(0.0, 1.0)  # [*B, N, P]
+    r = p - (a.unsqueeze(-3) + t.unsqueeze(-1) * seg)
+    delta = da.unsqueeze(-2) + t * (db - da).unsqueeze(-2)
+    pairs = torch.zeros(m, i.numel(), dtype=obstacle_position.dtype, device=obstacle_position.device)
+    pairs[i, torch.arange(i.numel())] = 1.0
+    pairs[j, torch.arange(i.numel())] = 1.0
+    in_pair = (close.to(pairs.dtype) @ pairs.T) > 0  # [*B, M]
+    return (r, delta, close.unsqueeze(-2).expand(t.shape)), in_pair
 
 
 def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius) -> None:
