@@ -37,6 +37,7 @@ shield:                  # HOCBFSafetyLayer arguments
   escape_distance: 0.1   # km; null = the paper's QP on the nominal as given; > 0 turns pushes into a barrier along it (layer docstring)
   escape_mode: add       # add (a tangential push equal to the inward one is added) | slide (the inward push is replaced by it)
   escape_merge: false    # true: obstacle pairs whose escape zones overlap escape as one capsule (no pocket between them)
+  gradient_leak: 0.0     # λ: the actor's gradient through the QP is J + λI (a drone held at a vertex of its safe set has J = 0); the action itself is unchanged
 
 model:
   hidden: [256, 128]     # paper: 128 x 64 for actor and critic (README: what we tried)

@@ -162,3 +162,24 @@ def test_merged_escape_gradients_match_finite_differences(dim):
 def test_escape_mode_is_validated():
     with pytest.raises(ValueError, match="escape_mode"):
         HOCBFSafetyLayer.from_scenario(DroneScenario(), escape_distance=0.1, escape_mode="push")
+
+
+def test_gradient_leak_changes_only_the_backward_pass():
+    sc = DroneScenario(n_drones=1, n_obstacles=2)
+    p = torch.tensor([[[-0.3 * 0.8, 0.0]]], dtype=torch.float64)  # in the pocket of a two-disc wall
+    o = torch.tensor([[[0.0, 0.3], [0.0, -0.3]]], dtype=torch.float64)
+    p[..., 0] = -((0.35 ** 2 - 0.3 ** 2) ** 0.5)  # on both barriers at once
+    v, r = torch.zeros_like(p), torch.full((1, 2), 0.2, dtype=torch.float64)
+    outs = {}
+    for leak in (0.0, 0.25):
+        u = torch.tensor([[[0.02, 0.001]]], dtype=torch.float64, requires_grad=True)  # into the wall
+        layer = HOCBFSafetyLayer.from_scenario(sc, poles=(0.4, 0.4), gradient_leak=leak)
+        safe = layer.project(u, p, v, o, r)["action"]
+        (g,) = torch.autograd.grad(safe.sum(), u)
+        outs[leak] = safe.detach(), g
+    assert torch.equal(outs[0.0][0], outs[0.25][0])  # the same safe action ...
+    assert outs[0.0][0].abs().max() < 1e-9  # held at the vertex
+    assert outs[0.0][1].abs().max() < 1e-9  # where the QP passes no gradient
+    assert torch.allclose(outs[0.25][1], outs[0.0][1] + 0.25)  # ... and J + λI with the leak
+    with pytest.raises(ValueError, match="gradient_leak"):
+        HOCBFSafetyLayer.from_scenario(sc, gradient_leak=-1.0)

@@ -81,6 +81,12 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             discs' own escape terms are off. Disc by disc, each tangent leads into the other disc
             and the drone stays in the pocket between them (``tests/test_escape.py``); round the
             capsule it slides to the pair's end. Teammates always escape as discs.
+        gradient_leak: λ ≥ 0 (default 0). The safe action's value is unchanged, but its gradient
+            to the nominal action becomes J + λI, J the QP's Jacobian. Where two barriers hold a
+            drone at a vertex of its safe set (the pocket between two obstacles, an obstacle and a
+            teammate), J = 0 for a whole cone of nominal actions, so the actor loss cannot tell
+            the actor to turn: with λ > 0 the critic's gradient at the safe action still reaches
+            it. Only the backward pass changes; safety does not depend on λ.
 
     Examples:
         >>> import torch
@@ -119,6 +125,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         escape_distance: Optional[float] = None,
         escape_mode: str = "add",
         escape_merge: bool = False,
+        gradient_leak: float = 0.0,
         differentiable: bool = True,
         solver_dtype: torch.dtype = torch.float64,
         action_key: NestedKey = ("agents", "nominal_action"),
@@ -151,6 +158,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             raise ValueError(f"escape_mode must be 'add' or 'slide', got {escape_mode!r}")
         self.slack_mode = slack_mode
         self.escape_mode, self.escape_merge = escape_mode, bool(escape_merge)
+        if not (gradient_leak >= 0):
+            raise ValueError(f"gradient_leak must be >= 0, got {gradient_leak}")
+        self.gradient_leak = float(gradient_leak)
         self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
             drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
@@ -232,6 +242,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
                 active = active.index_put(idx, soft.active)
                 ok = ok.index_put(idx, soft.ok)
         safe = u.to(dtype)
+        if self.gradient_leak and self.differentiable and nominal.requires_grad:
+            # value unchanged; backward J + λI, so a drone held at a vertex (J = 0) still learns
+            safe = safe + self.gradient_leak * (nominal - nominal.detach())
         barrier = G[..., -1] != 0  # rows that carry the slack column
         return {
             "action": safe,
