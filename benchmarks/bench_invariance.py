@@ -10,7 +10,8 @@ sharing a teammate pair's condition are measured side by side: ``velocity`` (the
 ``reciprocal`` (the paper's split), and the default with the optional deadlock escape on
 (``velocity+escape``, ``escape_distance=0.1``), and the default with faster barrier poles
 (0.3 and 0.4 /s instead of 0.2: the drones may close in on a barrier faster, so the discrete
-step's overshoot grows).
+step's overshoot grows), and at 0.4 the escape that slides round close obstacle pairs as capsules
+(``escape_mode="slide", escape_merge=True``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ CONFIGS = {
     "velocity+escape, poles 0.3": dict(team_mode="velocity", escape_distance=0.1, poles=(0.3, 0.3)),
     "velocity, poles 0.4": dict(team_mode="velocity", poles=(0.4, 0.4)),
     "velocity+escape, poles 0.4 (the recipe's shield)": dict(team_mode="velocity", escape_distance=0.1, poles=(0.4, 0.4)),
+    # the escape's other forms: inward push replaced, close obstacle pairs as one capsule
+    "velocity+capsule slide, poles 0.4": dict(team_mode="velocity", escape_distance=0.1, escape_mode="slide",
+                                              escape_merge=True, poles=(0.4, 0.4)),
 }
 
 
