@@ -15,6 +15,14 @@ from safe_torchrl.safety import HOCBFSafetyLayer
 from safe_torchrl.safety.layer import escape
 
 
+def shielded_pd_step(sim, layer, u_max):
+    """One step of a greedy PD controller (saturated at 3·u_max) through the layer."""
+    u = 0.05 * (sim.target - sim.position) - 0.5 * sim.velocity
+    norm = u.norm(dim=-1, keepdim=True)
+    u = u / norm.clamp_min(1e-9) * norm.clamp_max(3 * u_max)
+    sim.step(layer.project(u, sim.position, sim.velocity, sim.obstacle_position, sim.obstacle_radius)["action"])
+
+
 def fly(dim, escape_distance, head_on, steps=400):
     """A greedy PD controller (saturated at 3·u_max) through the layer; (final distance, clearance)."""
     n = 2 if head_on else 1
@@ -33,10 +41,7 @@ def fly(dim, escape_distance, head_on, steps=400):
     layer = HOCBFSafetyLayer.from_scenario(sc, escape_distance=escape_distance)
     clearance = float("inf")
     for _ in range(steps):
-        u = 0.05 * (sim.target - sim.position) - 0.5 * sim.velocity
-        norm = u.norm(dim=-1, keepdim=True)
-        u = u / norm.clamp_min(1e-9) * norm.clamp_max(3 * sc.u_max)
-        sim.step(layer.project(u, sim.position, sim.velocity, sim.obstacle_position, sim.obstacle_radius)["action"])
+        shielded_pd_step(sim, layer, sc.u_max)
         gaps = [(sim.position - sim.obstacle_position).norm(dim=-1) - (sc.drone_radius + 0.2)]
         if head_on:
             gaps.append((sim.position[:, 0] - sim.position[:, 1]).norm(dim=-1) - 2 * sc.drone_radius)
@@ -98,10 +103,7 @@ def fly_at_wall(dim, steps=400, **escape_kwargs):
     layer = HOCBFSafetyLayer.from_scenario(sc, poles=(0.4, 0.4), **escape_kwargs)
     clearance = float("inf")
     for _ in range(steps):
-        u = 0.05 * (sim.target - sim.position) - 0.5 * sim.velocity
-        norm = u.norm(dim=-1, keepdim=True)
-        u = u / norm.clamp_min(1e-9) * norm.clamp_max(3 * sc.u_max)
-        sim.step(layer.project(u, sim.position, sim.velocity, sim.obstacle_position, sim.obstacle_radius)["action"])
+        shielded_pd_step(sim, layer, sc.u_max)
         gap = (sim.position.unsqueeze(-2) - obs.unsqueeze(-3)).norm(dim=-1) - (sc.drone_radius + 0.2)
         clearance = min(clearance, float(gap.min()))
     return float((sim.target - sim.position).norm(dim=-1).max()), clearance
