@@ -168,9 +168,9 @@ def test_escape_mode_is_validated():
 
 def test_gradient_leak_changes_only_the_backward_pass():
     sc = DroneScenario(n_drones=1, n_obstacles=2)
-    p = torch.tensor([[[-0.3 * 0.8, 0.0]]], dtype=torch.float64)  # in the pocket of a two-disc wall
+    # in the pocket of a two-disc wall, on both barriers at once
+    p = torch.tensor([[[-((0.35 ** 2 - 0.3 ** 2) ** 0.5), 0.0]]], dtype=torch.float64)
     o = torch.tensor([[[0.0, 0.3], [0.0, -0.3]]], dtype=torch.float64)
-    p[..., 0] = -((0.35 ** 2 - 0.3 ** 2) ** 0.5)  # on both barriers at once
     v, r = torch.zeros_like(p), torch.full((1, 2), 0.2, dtype=torch.float64)
     outs = {}
     for leak in (0.0, 0.25):

@@ -156,10 +156,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             raise ValueError(f"escape_distance must be None or > 0, got {escape_distance}")
         if escape_mode not in ("add", "slide"):
             raise ValueError(f"escape_mode must be 'add' or 'slide', got {escape_mode!r}")
-        self.slack_mode = slack_mode
-        self.escape_mode, self.escape_merge = escape_mode, bool(escape_merge)
         if not (gradient_leak >= 0):
             raise ValueError(f"gradient_leak must be >= 0, got {gradient_leak}")
+        self.slack_mode = slack_mode
+        self.escape_mode, self.escape_merge = escape_mode, bool(escape_merge)
         self.gradient_leak = float(gradient_leak)
         self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
@@ -242,7 +242,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
                 active = active.index_put(idx, soft.active)
                 ok = ok.index_put(idx, soft.ok)
         safe = u.to(dtype)
-        if self.gradient_leak and self.differentiable and nominal.requires_grad:
+        if self.gradient_leak and nominal.requires_grad:  # (a non-differentiable layer detached it above)
             # value unchanged; backward J + λI, so a drone held at a vertex (J = 0) still learns
             safe = safe + self.gradient_leak * (nominal - nominal.detach())
         barrier = G[..., -1] != 0  # rows that carry the slack column
@@ -289,28 +289,32 @@ def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, 
         raise ValueError(f"escape needs 2-D or 3-D actions, got d={d}")
     n, m = nominal.shape[-2], obstacle_position.shape[-2]
     delta_o = drone_radius + margin + obstacle_radius  # [*B, M]
-    r_obs = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)  # [*B, N, M, d]
-    obs_on = torch.ones(r_obs.shape[:-1], dtype=torch.bool, device=nominal.device)
+    # (r [*B, N, K, d] from each body to each drone, its safety distance, the pairs that are off or None)
     bodies = []
+    obstacles_off = None
     if merge and m >= 2:
         capsule, in_pair = _obstacle_capsules(position, obstacle_position, delta_o, 2 * distance)
         bodies.append(capsule)
-        obs_on = ~in_pair.unsqueeze(-2).expand(obs_on.shape)  # a merged disc escapes as its capsule only
+        obstacles_off = in_pair.unsqueeze(-2)  # a merged disc escapes as its capsule only
     bodies += [
-        (r_obs, delta_o.unsqueeze(-2), obs_on),
+        (position.unsqueeze(-2) - obstacle_position.unsqueeze(-3), delta_o.unsqueeze(-2), obstacles_off),
         (position.unsqueeze(-2) - position.unsqueeze(-3), 2 * drone_radius + margin,
-         ~torch.eye(n, dtype=torch.bool, device=nominal.device)),
+         torch.eye(n, dtype=torch.bool, device=nominal.device)),
     ]
     out = nominal
     u = nominal.unsqueeze(-2)
-    for r, delta, on in bodies:
+    for r, delta, off in bodies:
         if r.shape[-2] == 0:
             continue
         dist = r.norm(dim=-1)  # (not the square root of a dot: its gradient at the self pair's 0 is NaN)
         normal = r / dist.unsqueeze(-1).clamp_min(1e-12)
-        weight = (1.0 - (dist - delta) / distance).clamp(0.0, 1.0) * on.to(nominal.dtype)
+        weight = (1.0 - (dist - delta) / distance).clamp(0.0, 1.0)
+        if off is not None:
+            weight = weight.masked_fill(off, 0.0)
         inward = (-_dot(u, normal)).clamp_min(0.0)
-        turn = _tangent(normal) + normal if mode == "slide" else _tangent(normal)
+        turn = _tangent(normal)
+        if mode == "slide":
+            turn = turn + normal
         out = out + ((weight * inward).unsqueeze(-1) * turn).sum(-2)
     return out
 
@@ -318,9 +322,9 @@ def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, 
 def _obstacle_capsules(position, obstacle_position, delta_o, gap):
     """Obstacle pairs closer than ``gap`` (between safety discs) as capsules, for the escape.
 
-    Returns ((r, delta, on), in_pair): r [*B, N, P, d] from each pair's nearest segment point to
+    Returns ((r, delta, off), in_pair): r [*B, N, P, d] from each pair's nearest segment point to
     each drone, delta [*B, N, P] the capsule's radius there (linear between the two discs'),
-    on [*B, N, P] the close pairs, and in_pair [*B, M] the obstacles that belong to one.
+    off [*B, 1, P] the pairs that are not close, and in_pair [*B, M] the obstacles in a close one.
     """
     m = obstacle_position.shape[-2]
     i, j = torch.triu_indices(m, m, 1, device=obstacle_position.device)
@@ -332,11 +336,9 @@ def _obstacle_capsules(position, obstacle_position, delta_o, gap):
     t = (_dot(p - a.unsqueeze(-3), seg) / _dot(seg, seg).clamp_min(1e-12)).clamp(0.0, 1.0)  # [*B, N, P]
     r = p - (a.unsqueeze(-3) + t.unsqueeze(-1) * seg)
     delta = da.unsqueeze(-2) + t * (db - da).unsqueeze(-2)
-    pairs = torch.zeros(m, i.numel(), dtype=obstacle_position.dtype, device=obstacle_position.device)
-    pairs[i, torch.arange(i.numel())] = 1.0
-    pairs[j, torch.arange(i.numel())] = 1.0
-    in_pair = (close.to(pairs.dtype) @ pairs.T) > 0  # [*B, M]
-    return (r, delta, close.unsqueeze(-2).expand(t.shape)), in_pair
+    hits = close.to(delta_o.dtype)
+    in_pair = delta_o.new_zeros(delta_o.shape).index_add(-1, i, hits).index_add(-1, j, hits) > 0  # [*B, M]
+    return (r, delta, ~close.unsqueeze(-2)), in_pair
 
 
 def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius) -> None:
