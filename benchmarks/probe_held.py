@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_baseline import checkpoint_label, load_hocbf_policy, write  # noqa: E402
-from safe_torchrl.evaluation import evaluate  # noqa: E402
+from safe_torchrl.evaluation import barrier_gaps, evaluate  # noqa: E402
 
 
 def failing_drones(trajectories: dict, scenario, touch: float = 0.01) -> list:
@@ -33,10 +33,10 @@ def failing_drones(trajectories: dict, scenario, touch: float = 0.01) -> list:
     tr, sc = trajectories, scenario
     rows = []
     final = tr["target_distance"][:, -1]  # [E, N]
+    gaps_obs, gaps_team = barrier_gaps(tr, sc)
     for e, i in zip(*np.nonzero(final > sc.target_tolerance)):
         p = tr["positions"][e, -1]
-        obstacle_gap = np.linalg.norm(p[i] - tr["obstacles"][e], axis=-1) - (sc.drone_radius + sc.barrier_margin + tr["radii"][e])
-        team_gap = np.delete(np.linalg.norm(p[i] - p, axis=-1), i) - (2 * sc.drone_radius + sc.barrier_margin)
+        obstacle_gap, team_gap = gaps_obs[e, i], gaps_team[e, i]  # (its own entry is +inf)
         nominal = float(np.linalg.norm(tr["nominal_actions"][e, -1, i])) / sc.u_max
         to_target = (tr["targets"][e, i] - p[i]) / final[e, i]
         cos = float(tr["nominal_actions"][e, -1, i] @ to_target) / max(nominal * sc.u_max, 1e-12)
@@ -77,8 +77,8 @@ def main() -> None:
         print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
         for r in rows:
             print(f"| {r['episode']} | {r['drone'] + 1} | {r['distance']:.2f} | {r['nominal']:.2f} | "
-              f"{r['nominal_angle_to_target_deg']:.0f}° | {r['safe']:.2f} | "
-                  f"{r['speed']:.3f} | {r['obstacle_gap']:.2f} | {r['team_gap']:.2f} | {'yes' if r['held'] else ''} |")
+                  f"{r['nominal_angle_to_target_deg']:.0f}° | {r['safe']:.2f} | {r['speed']:.3f} | "
+                  f"{r['obstacle_gap']:.2f} | {r['team_gap']:.2f} | {'yes' if r['held'] else ''} |")
     write(results, args.out, checkpoint=checkpoint_label(args.checkpoint), episodes=args.episodes)
 
 

@@ -46,7 +46,8 @@ from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 
-__all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "failure_modes", "SHIELD_METRICS"]
+__all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "failure_modes", "barrier_gaps",
+           "SHIELD_METRICS"]
 
 #: Keys of the shield metrics; they are None when the rollout carries no shield diagnostics.
 SHIELD_METRICS = (
@@ -456,6 +457,21 @@ def evaluate(
     return metrics
 
 
+def barrier_gaps(trajectories: Dict[str, np.ndarray], scenario: DroneScenario) -> Tuple[np.ndarray, np.ndarray]:
+    """Each drone's distance (km) to every obstacle's and teammate's safety distance at the last step.
+
+    From :func:`evaluate`'s recorded ``trajectories`` (h = ‖r‖² − δ², so the gap is √(h + δ²) − δ):
+    obstacles [E, N, M]; teammates [E, N, N], +inf on the diagonal.
+    """
+    delta_k = scenario.drone_radius + np.asarray(trajectories["radii"]) + scenario.barrier_margin  # [E, M]
+    h_obs = np.asarray(trajectories["h_obstacle"])[:, -1]  # [E, N, M]
+    gaps_obs = np.sqrt(np.maximum(h_obs + delta_k[:, None, :] ** 2, 0.0)) - delta_k[:, None, :]
+    delta_t = scenario.team_safety_distance
+    h_team = np.asarray(trajectories["h_team"])[:, -1]  # [E, N, N], +inf on the diagonal
+    gaps_team = np.sqrt(np.maximum(h_team + delta_t**2, 0.0)) - delta_t
+    return gaps_obs, gaps_team
+
+
 def failure_modes(trajectories: Dict[str, np.ndarray], scenario: DroneScenario, near: float = 0.05,
                   short: float = 0.05) -> Dict[str, int]:
     """Where each drone ended, from :func:`evaluate`'s recorded ``trajectories``.
@@ -481,12 +497,7 @@ def failure_modes(trajectories: Dict[str, np.ndarray], scenario: DroneScenario, 
         {'home': 1, 'wedged': 0, 'obstacle_barrier': 1, 'teammate_barrier': 0, 'short': 1, 'other': 0}
     """
     dist = np.asarray(trajectories["target_distance"])[:, -1]  # [E, N]
-    delta_k = scenario.drone_radius + np.asarray(trajectories["radii"]) + scenario.barrier_margin  # [E, M]
-    h_obs = np.asarray(trajectories["h_obstacle"])[:, -1]  # [E, N, M]
-    gaps_obs = np.sqrt(np.maximum(h_obs + delta_k[:, None, :] ** 2, 0.0)) - delta_k[:, None, :]  # [E, N, M]
-    delta_t = scenario.team_safety_distance
-    h_team = np.asarray(trajectories["h_team"])[:, -1]  # [E, N, N], +inf on the diagonal
-    gaps_team = np.sqrt(np.maximum(h_team + delta_t**2, 0.0)) - delta_t
+    gaps_obs, gaps_team = barrier_gaps(trajectories, scenario)
     near_obs, near_team = (gaps_obs <= near).sum(-1), (gaps_team <= near).sum(-1)
     home = dist <= scenario.target_tolerance
     wedged = ~home & (near_obs + near_team >= 2)
