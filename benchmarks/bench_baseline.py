@@ -5,6 +5,8 @@
 Policies, each followed by the HOCBF layer of the default recipe (100 deterministic test
 episodes, the recipe's evaluation seed 1000): GoToTargetController (every drone flies straight at
 its own target, blind to obstacles and teammates), the same with the shield's deadlock escape,
+the same controller along the route round the blocking obstacles (``route_radius``, the route
+observation's direction; with and without the escape),
 and the shipped MADDPG-CBF policy (results/checkpoints/maddpg_cbf_safe_seed0.pt) as trained and
 with the escape added at test time. For each: success with its Wilson 95 % interval, collisions,
 slack share, and where the drones that did not arrive ended (failure_modes).
@@ -86,9 +88,12 @@ def main() -> None:
         return TensorDictSequential(nominal, HOCBFSafetyLayer.from_scenario(scenario, **kwargs))
 
     greedy = GoToTargetController.from_scenario(scenario)
+    route = GoToTargetController.from_scenario(scenario, route_radius=scenario.replace(observation="route").route_radius)
     policies = {
         "greedy + shield": shielded(greedy, None),
         "greedy + shield + escape": shielded(greedy, args.escape),
+        "route-following + shield": shielded(route, None),
+        "route-following + shield + escape": shielded(route, args.escape),
         "MADDPG-CBF (shipped)": actor,
         "MADDPG-CBF (shipped) + escape at test": shielded(actor[:-1], args.escape),
     }

@@ -26,7 +26,7 @@ env:                     # any DroneScenario field; see safe_torchrl/envs/scenar
   init: safe             # safe (SI) | unsafe (UI)
   reward_weights: [1.0, 1.0, 1.0, 1.0, 1.0]
   team_bonus: 5.0
-  observation: heading   # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it)
+  observation: heading   # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it) | route (heading + the direction round the obstacles that block the way)
   num_envs: 32           # parallel scenes in the batched env
 
 shield:                  # HOCBFSafetyLayer arguments

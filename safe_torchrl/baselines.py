@@ -1,4 +1,5 @@
-"""A hand-written reference policy: each drone flies straight at its own target.
+"""A hand-written reference policy: each drone flies straight at its own target (or along the
+route round the obstacles that block the way).
 
 What a learned policy has to beat. Under the same HOCBF shield, it shows how much of the task a
 purely greedy, uncoordinated controller already solves, and which failures are left (drones
@@ -8,12 +9,14 @@ that need planning, i.e. what the learner has to discover.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+
+from safe_torchrl.envs.route import route_direction
 
 __all__ = ["GoToTargetController"]
 
@@ -24,14 +27,21 @@ class GoToTargetController(TensorDictModuleBase):
     The desired velocity points at the target with speed min(v_max, √(2·a·d)), d the distance and
     a = ``braking`` · u_max, the speed from which braking at a stops the drone at the target; the
     action tracks it, u = clamp((v_des − v) / ``tau``, ±u_max) per axis. It knows nothing of
-    obstacles or teammates: put an :class:`~safe_torchrl.safety.HOCBFSafetyLayer` after it (its
-    default ``out_key`` is the layer's input) for a safe, greedy reference policy.
+    teammates, and of obstacles only with ``route_radius``: then v_des points along
+    :func:`~safe_torchrl.envs.route.route_direction` (round the cluster of discs of that radius
+    that blocks the way) instead of at the target. Put an
+    :class:`~safe_torchrl.safety.HOCBFSafetyLayer` after it (its default ``out_key`` is the
+    layer's input) for a safe reference policy.
 
     Args:
         u_max, v_max: the scene's bounds (see :class:`~safe_torchrl.envs.DroneScenario`).
         braking: share of u_max planned for braking, in (0, 1] (margin for the box and the shield).
         tau: velocity-tracking time constant, s (> 0).
-        in_keys: position, velocity, target keys. out_key: where the action goes.
+        route_radius: None (straight at the target) or the route's obstacle disc radius, km (> 0;
+            :attr:`DroneScenario.route_radius <safe_torchrl.envs.DroneScenario.route_radius>` is the
+            observation's).
+        in_keys: position, velocity, target keys (and the obstacle positions', read with
+            ``route_radius``). out_key: where the action goes.
 
     Examples:
         >>> import torch
@@ -53,7 +63,9 @@ class GoToTargetController(TensorDictModuleBase):
         v_max: float,
         braking: float = 0.5,
         tau: float = 1.0,
-        in_keys: Sequence[NestedKey] = (("agents", "position"), ("agents", "velocity"), ("agents", "target")),
+        route_radius: Optional[float] = None,
+        in_keys: Sequence[NestedKey] = (("agents", "position"), ("agents", "velocity"), ("agents", "target"),
+                                        ("obstacles", "position")),
         out_key: NestedKey = ("agents", "nominal_action"),
     ) -> None:
         super().__init__()
@@ -63,19 +75,29 @@ class GoToTargetController(TensorDictModuleBase):
             raise ValueError(f"braking must be in (0, 1], got {braking}")
         if not (tau > 0):
             raise ValueError(f"tau must be > 0, got {tau}")
+        if route_radius is not None and not route_radius > 0:
+            raise ValueError(f"route_radius must be None or > 0, got {route_radius}")
         self.u_max, self.v_max, self.braking, self.tau = float(u_max), float(v_max), float(braking), float(tau)
-        self.in_keys = list(in_keys)
+        self.route_radius = None if route_radius is None else float(route_radius)
+        self.in_keys = list(in_keys) if self.route_radius is not None else list(in_keys)[:3]
+        if len(self.in_keys) != (3 if self.route_radius is None else 4):
+            raise ValueError(f"in_keys must be position, velocity, target (and obstacle position with route_radius), got {in_keys}")
         self.out_keys = [out_key]
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "GoToTargetController":
         return cls(scenario.u_max, scenario.v_max, **kwargs)
 
-    def action(self, position: torch.Tensor, velocity: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def action(self, position: torch.Tensor, velocity: torch.Tensor, target: torch.Tensor,
+               obstacle_position: Optional[torch.Tensor] = None) -> torch.Tensor:
         offset = target - position
         distance = offset.norm(dim=-1, keepdim=True)
         speed = torch.minimum((2 * self.braking * self.u_max * distance).sqrt(), distance.new_tensor(self.v_max))
-        desired = offset / distance.clamp_min(1e-12) * speed
+        if self.route_radius is None:
+            way = offset / distance.clamp_min(1e-12)
+        else:
+            way = route_direction(position, target, obstacle_position, self.route_radius)
+        desired = way * speed
         return ((desired - velocity) / self.tau).clamp(-self.u_max, self.u_max)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

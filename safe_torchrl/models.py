@@ -127,7 +127,7 @@ def make_actor(
         in_keys=[KEYS["observation"]],
         out_keys=[("agents", "action_param")],
     )
-    heading = sc.observation == "heading"
+    heading = sc.heading_observation
     squash = TanhModule(
         in_keys=[("agents", "action_param")], out_keys=[("agents", "frame_action") if heading else KEYS["nominal_action"]],
         low=-sc.u_max, high=sc.u_max,
@@ -174,7 +174,7 @@ def make_critic(
     observations and actions; ``False`` (IDDPG): only its own. With ``observation="heading"`` each
     drone's action enters in its own heading frame, like its observation."""
     sc = scenario
-    heading = sc.observation == "heading"
+    heading = sc.heading_observation
     cat = TensorDictModule(
         _concat,
         in_keys=[KEYS["observation"], ("agents", "action_in_frame") if heading else KEYS["action"]],

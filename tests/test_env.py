@@ -19,7 +19,7 @@ from safe_torchrl.envs import dynamics
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("n_drones,n_obstacles", [(1, 0), (3, 2), (6, 4)])
-@pytest.mark.parametrize("observation", ["paper", "extended", "heading"])
+@pytest.mark.parametrize("observation", ["paper", "extended", "heading", "route"])
 def test_check_env_specs(dim, n_drones, n_obstacles, observation):
     sc = DroneScenario(n_drones=n_drones, n_obstacles=n_obstacles, dim=dim, observation=observation)
     env = MultiDroneEnv(sc, num_envs=4, seed=0)
@@ -27,7 +27,7 @@ def test_check_env_specs(dim, n_drones, n_obstacles, observation):
     td = env.reset()
     assert td["agents", "observation"].shape == (4, n_drones, sc.observation_size)
     assert sc.observation_size == observation_size(n_drones, n_obstacles, dim, observation == "extended",
-                                                   observation == "heading")
+                                                   observation in ("heading", "route"), observation == "route")
     assert td["obstacles", "radius"].shape == (4, n_obstacles)
 
 

@@ -47,17 +47,21 @@ def test_heading_frame_is_a_rotation_whose_first_axis_points_at_the_target(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_heading_observation_is_invariant_under_a_rotation_of_the_scene(dim):
-    sc = DroneScenario(dim=dim, observation="heading")
+@pytest.mark.parametrize("observation", ["heading", "route"])
+def test_heading_observation_is_invariant_under_a_rotation_of_the_scene(dim, observation):
+    sc = DroneScenario(dim=dim, observation=observation)
     s = _scene(dim)
     q = _rotation(dim, 0.7)
     centre = 0.5 * sc.world_size
     turn = lambda x: (x - centre) @ q.T + centre  # noqa: E731  about the world's centre
-    args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, heading=True)
+    args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, heading=True,
+                route_radius=sc.route_radius)
     obs = encode_observation(s["position"], s["velocity"], s["target"], s["obstacle_position"], **args)
     turned = encode_observation(turn(s["position"]), s["velocity"] @ q.T, turn(s["target"]),
                                 turn(s["obstacle_position"]), **args)
-    assert obs.shape[-1] == sc.observation_size == {2: 26, 3: 36}[dim]
+    assert obs.shape[-1] == sc.observation_size == {2: 26, 3: 36}[dim] + (dim if observation == "route" else 0)
+    if observation == "route":
+        assert (obs[..., -dim] < 0.999).sum() > 5  # some routes do turn: the check covers them
     torch.testing.assert_close(turned, obs)
     # ... while the world-frame observation is not (it is what the heading frame buys)
     world = encode_observation(s["position"], s["velocity"], s["target"], s["obstacle_position"], sc.world_size,

@@ -36,6 +36,11 @@ obs   R_i (o_k − p_i) / L, ‖o_k − p_i‖ / D per obstacle         M(d+1)
 team  R_i (p_j − p_i) / L, ‖p_j − p_i‖ / D, R_i v_j / v_max,    (N−1)(3d+1)
       R_i (t_j − p_i) / L per teammate (rolled order)
 ====  ========================================================  =============
+
+``route=True`` (``observation="route"``, with ``heading``) appends R_i w_i (d numbers): the unit
+direction of a route round the obstacle cluster that blocks the way to the target
+(:func:`safe_torchrl.envs.route.route_direction`, discs of radius ``route_radius``); e1 when
+nothing blocks.
 """
 
 from __future__ import annotations
@@ -50,14 +55,18 @@ from tensordict.utils import NestedKey
 
 from safe_torchrl.envs.dynamics import geometry, rolled
 from safe_torchrl.envs.frames import heading_frame, to_frame
+from safe_torchrl.envs.route import route_direction
 
 __all__ = ["observation_size", "encode_observation", "DroneObservationEncoder"]
 
 
-def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool = False, heading: bool = False) -> int:
+def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool = False, heading: bool = False,
+                     route: bool = False) -> int:
     """Length of one drone's observation vector (see the module docstring for the layout)."""
+    if route and not heading:
+        raise ValueError("the route direction is part of the heading layout: route=True needs heading=True")
     if heading:
-        return 2 + 2 * dim + n_obstacles * (dim + 1) + (n_drones - 1) * (3 * dim + 1)
+        return 2 + 2 * dim + n_obstacles * (dim + 1) + (n_drones - 1) * (3 * dim + 1) + (dim if route else 0)
     size = 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
     if extended:
         size += dim * n_drones + dim + dim * n_obstacles + dim * (n_drones - 1)
@@ -75,16 +84,25 @@ def encode_observation(
     geo: Optional[Dict[str, torch.Tensor]] = None,
     target_tolerance: float = 0.01,
     heading: bool = False,
+    route_radius: Optional[float] = None,
 ) -> torch.Tensor:
     """Observation of every drone: [..., N, observation_size]. Inputs as in DESIGN.md §6.
 
     ``geo`` is :func:`safe_torchrl.envs.dynamics.geometry` of the same state, when the caller
-    already has it (the simulator does), to avoid computing the offsets twice.
+    already has it (the simulator does), to avoid computing the offsets twice. ``route_radius``
+    (heading layout only) appends the route direction round obstacle discs of that radius.
     """
+    if route_radius is not None and not heading:
+        raise ValueError("the route direction is part of the heading layout: route_radius needs heading=True")
     if geo is None:
         geo = geometry(position, target, obstacle_position)
     if heading:
-        return _heading_observation(position, velocity, target, geo, world_size, v_max, target_tolerance)
+        frame = heading_frame(position, target)  # [..., N, d, d]
+        obs = _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance)
+        if route_radius is None:
+            return obs
+        route = route_direction(position, target, obstacle_position, route_radius, frame=frame)
+        return torch.cat([obs, to_frame(frame, route)], dim=-1)
     n, d = position.shape[-2], position.shape[-1]
     batch = position.shape[:-2]
     diag = world_size * math.sqrt(d)
@@ -109,11 +127,10 @@ def encode_observation(
     return torch.cat(parts, dim=-1)
 
 
-def _heading_observation(position, velocity, target, geo, world_size, v_max, target_tolerance):
+def _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance):
     n, d = position.shape[-2], position.shape[-1]
     batch = position.shape[:-2]
     diag = world_size * math.sqrt(d)
-    frame = heading_frame(position, target)  # [..., N, d, d]
     per_entity = lambda x: x.movedim(0, -1)  # noqa: E731  coordinate-major [d, ..., N, K] -> [..., N, K, d]
     goal = geo["target_distance"][..., :1]  # [..., N, 1]
     obstacle_offset = to_frame(frame, per_entity(geo["obstacle_offset"])) / world_size  # [..., N, M, d]
@@ -143,6 +160,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         world_size, v_max: normalisation constants (see :class:`DroneScenario`).
         extended: append target and obstacle offsets and teammate velocities.
         heading: the heading-frame layout instead (see the module docstring; ``extended`` is then ignored).
+        route_radius: with ``heading``, append the route direction round obstacle discs of this radius.
         target_tolerance: ζ, sets the fine-resolution scale of the extended own-target offset.
         in_keys: position, velocity, target, obstacle position keys.
         out_key: where the observation goes.
@@ -168,6 +186,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         extended: bool = False,
         target_tolerance: float = 0.01,
         heading: bool = False,
+        route_radius: Optional[float] = None,
         in_keys: Sequence[NestedKey] = (
             ("agents", "position"),
             ("agents", "velocity"),
@@ -179,17 +198,21 @@ class DroneObservationEncoder(TensorDictModuleBase):
         super().__init__()
         self.world_size, self.v_max, self.extended = float(world_size), float(v_max), bool(extended)
         self.target_tolerance, self.heading = float(target_tolerance), bool(heading)
+        if route_radius is not None and not self.heading:
+            raise ValueError("the route direction is part of the heading layout: route_radius needs heading=True")
+        self.route_radius = None if route_radius is None else float(route_radius)
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "DroneObservationEncoder":
         return cls(scenario.world_size, scenario.v_max, scenario.observation == "extended",
-                   scenario.target_tolerance, scenario.observation == "heading", **kwargs)
+                   scenario.target_tolerance, scenario.heading_observation, scenario.route_radius, **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         p, v, t, o = (tensordict.get(k) for k in self.in_keys)
         obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.extended,
-                                 target_tolerance=self.target_tolerance, heading=self.heading)
+                                 target_tolerance=self.target_tolerance, heading=self.heading,
+                                 route_radius=self.route_radius)
         tensordict.set(self.out_keys[0], obs)
         return tensordict

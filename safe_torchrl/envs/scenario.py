@@ -16,7 +16,7 @@ from typing import Tuple
 __all__ = ["DroneScenario"]
 
 _INITS = ("safe", "unsafe")
-_OBSERVATIONS = ("paper", "extended", "heading")
+_OBSERVATIONS = ("paper", "extended", "heading", "route")
 
 
 @dataclass(frozen=True)
@@ -43,9 +43,10 @@ class DroneScenario:
             obstacle collision); all 1 in the paper.
         team_bonus: value of r_team (eq. 29) when every target is covered.
         observation: "paper" (eq. 20–24), "extended" (adds obstacle offsets and teammate
-            velocities, which the paper's observation lacks) or "heading" (everything in each
+            velocities, which the paper's observation lacks), "heading" (everything in each
             drone's heading frame, for a rotation-equivariant actor; see
-            :mod:`safe_torchrl.envs.observation`).
+            :mod:`safe_torchrl.envs.observation`) or "route" (heading, plus the direction of a
+            route round the obstacles that block the way: :mod:`safe_torchrl.envs.route`).
         max_sampling_rounds: bound on rejection-sampling rounds before an impossible scene
             raises instead of hanging.
 
@@ -161,7 +162,20 @@ class DroneScenario:
         from safe_torchrl.envs.observation import observation_size
 
         return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation == "extended",
-                                self.observation == "heading")
+                                self.heading_observation, self.observation == "route")
+
+    @property
+    def heading_observation(self) -> bool:
+        """Whether the observation (and the actor's action) is in each drone's heading frame."""
+        return self.observation in ("heading", "route")
+
+    @property
+    def route_radius(self) -> "float | None":
+        """Radius of the obstacle discs the route goes round (δ_o plus one more barrier margin of
+        clearance); None unless ``observation="route"``."""
+        if self.observation != "route":
+            return None
+        return self.obstacle_safety_distance + self.barrier_margin
 
     def replace(self, **changes) -> "DroneScenario":
         """A copy with some fields changed (validated again)."""

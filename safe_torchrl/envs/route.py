@@ -1,0 +1,108 @@
+"""Which way round the obstacles: each drone's direction along a route past the blocking cluster.
+
+A drone whose target lies behind two obstacles that stand closer than it can pass between sees,
+in the heading frame, "target straight ahead" — and a greedy push there ends in the pocket
+between them, held at a vertex of its safe set (``benchmarks/probe_held.py``). The geometry that
+says "go round the left end of that wall" is in the observation, but a small MLP has to learn it
+from reward alone. ``route_direction`` computes it, cheaply and from the state keys only, so it
+can be part of the observation (``observation="route"``).
+
+For drone i at p with target t, and discs (centre c_k, radius r_k: the obstacles' safety
+distance plus a clearance):
+
+1. A disc (shrunk to ‖t − c_k‖ if that is smaller than r_k, so that it never covers the
+   target) *blocks* when its centre is ahead (c_k − p)·f̂ > 0 and the segment p→t passes closer
+   than r_k to it (f̂ the unit direction to the target).
+2. The nearest blocking disc (smallest distance along the segment) and every disc chained to it
+   by overlap (centre distance < r_k + r_l: no gap the drone fits through) form the *cluster*.
+3. Seen from p, in the plane spanned by f̂ and the nearest blocking centre, each cluster disc
+   covers the angles φ_k ± asin(r_k / ‖c_k − p‖) (φ_k relative to f̂; in 3-D the disc is the
+   sphere's cut with that plane). The route turns f̂ by the edge of the union nearer to 0.
+4. Nothing blocks: the route is f̂.
+
+The turn is continuous where the segment stops being blocked (the edge is then at angle 0), and
+the side chosen is self-reinforcing: moving towards the nearer edge makes it nearer. It is a
+local rule (like the tangent-bug planner), not a shortest path; it knows nothing of teammates,
+which move and which the policy and the shield handle.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from safe_torchrl.envs.frames import heading_frame
+
+__all__ = ["route_direction"]
+
+
+def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_position: torch.Tensor,
+                    radius: float, frame: "torch.Tensor | None" = None) -> torch.Tensor:
+    """Unit route direction [..., N, d] in world coordinates (module docstring).
+
+    Args:
+        position, target: [..., N, d] drones and their own targets.
+        obstacle_position: [..., M, d] obstacle centres.
+        radius: r of every obstacle disc, km (safety distance plus clearance), > 0.
+        frame: :func:`~safe_torchrl.envs.heading_frame` of (position, target), when the caller has it.
+
+    Examples:
+        >>> import torch
+        >>> p, t = torch.tensor([[0.0, 0.0]]), torch.tensor([[2.0, 0.0]])
+        >>> wall = torch.tensor([[1.0, -0.05], [1.0, 0.55]])  # two discs that overlap, below the axis mostly
+        >>> route_direction(p, t, wall, radius=0.4)  # round their lower end: turns right
+        tensor([[ 0.8956, -0.4448]])
+    """
+    if position.shape != target.shape:
+        raise ValueError(f"position and target must share a shape, got {tuple(position.shape)} and {tuple(target.shape)}")
+    if not radius > 0:
+        raise ValueError(f"radius must be > 0, got {radius!r}")
+    if frame is None:
+        frame = heading_frame(position, target)  # rows e1 = f̂, e2 (e3)
+    f_hat = frame[..., 0, :]
+    m = obstacle_position.shape[-2]
+    if m == 0:
+        return f_hat
+    offset = target - position
+    reach = (offset * f_hat).sum(-1, keepdim=True)  # ‖t − p‖ [..., N, 1]
+    rel = obstacle_position.unsqueeze(-3) - position.unsqueeze(-2)  # c_k − p [..., N, M, d]
+    along = (rel * f_hat.unsqueeze(-2)).sum(-1)  # [..., N, M]
+    closest = rel - along.clamp(min=0).minimum(reach).unsqueeze(-1) * f_hat.unsqueeze(-2)
+    # a disc never covers the target: shrunk to pass through it when the target is within r
+    # (targets keep only the safety distance from obstacles), or no route would ever arrive
+    target_gap = (obstacle_position.unsqueeze(-3) - target.unsqueeze(-2)).norm(dim=-1)  # [..., N, M]
+    r = target_gap.clamp(max=radius)
+    # (a centre that projects beyond the target is nearest to the target itself, which it never covers)
+    blocking = (along > 0) & (along < reach) & (closest.norm(dim=-1) < r)
+    blocked = blocking.any(-1)  # [..., N]
+
+    # the plane of the turn: f̂ and the nearest blocking centre's perpendicular part (e2 when
+    # that centre lies on the segment, and always in 2-D, where e2 spans the rest of the plane)
+    nearest = along.masked_fill(~blocking, math.inf).argmin(-1, keepdim=True)  # [..., N, 1]
+    nearest_rel = rel.gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, rel.shape[-1])).squeeze(-2)
+    perp = nearest_rel - (nearest_rel * f_hat).sum(-1, keepdim=True) * f_hat
+    perp_norm = perp.norm(dim=-1, keepdim=True)
+    normal = frame[..., 1, :]
+    if position.shape[-1] == 3:
+        normal = torch.where(perp_norm > 1e-6, perp / perp_norm.clamp_min(1e-12), normal)
+
+    x, y = along, (rel * normal.unsqueeze(-2)).sum(-1)  # in-plane coordinates [..., N, M]
+    out_of_plane = (rel.square().sum(-1) - x.square() - y.square()).clamp(min=0)
+    cut = (r * r - out_of_plane).clamp(min=0).sqrt()  # radius of the disc's cut with the plane
+    present = cut > 0
+    # discs chained by overlap (in the plane) to the nearest blocking one
+    gap = torch.stack([x, y], -1)
+    link = (torch.cdist(gap, gap) < cut.unsqueeze(-1) + cut.unsqueeze(-2)) & present.unsqueeze(-1) & present.unsqueeze(-2)
+    chained = link.to(position.dtype)
+    for _ in range(max(1, math.ceil(math.log2(max(m, 2))))):  # transitive closure by squaring
+        chained = ((chained @ chained) > 0).to(position.dtype)
+    member = chained.gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, m)).squeeze(-2) > 0  # [..., N, M]
+
+    angle = torch.atan2(y, x)
+    half = torch.asin((cut / torch.sqrt(x.square() + y.square()).clamp_min(1e-12)).clamp(max=1.0))
+    low = (angle - half).masked_fill(~member, math.inf).amin(-1).clamp(min=-math.pi)
+    high = (angle + half).masked_fill(~member, -math.inf).amax(-1).clamp(max=math.pi)
+    turn = torch.where(-low <= high, low, high)
+    turn = torch.where(blocked, turn, torch.zeros_like(turn)).unsqueeze(-1)
+    return turn.cos() * f_hat + turn.sin() * normal
