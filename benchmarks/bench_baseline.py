@@ -88,7 +88,9 @@ def main() -> None:
         return TensorDictSequential(nominal, HOCBFSafetyLayer.from_scenario(scenario, **kwargs))
 
     greedy = GoToTargetController.from_scenario(scenario)
-    route = GoToTargetController.from_scenario(scenario, route_radius=scenario.replace(observation="route").route_radius)
+    routed = scenario.replace(observation="route")
+    route = GoToTargetController.from_scenario(scenario, route_radius=routed.route_radius,
+                                               route_team_radius=routed.route_team_radius)
     policies = {
         "greedy + shield": shielded(greedy, None),
         "greedy + shield + escape": shielded(greedy, args.escape),

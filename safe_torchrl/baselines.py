@@ -40,6 +40,8 @@ class GoToTargetController(TensorDictModuleBase):
         route_radius: None (straight at the target) or the route's obstacle disc radius, km (> 0;
             :attr:`DroneScenario.route_radius <safe_torchrl.envs.DroneScenario.route_radius>` is the
             observation's).
+        route_team_radius: with ``route_radius``, the route goes round teammates' discs of this
+            radius too (:attr:`DroneScenario.route_team_radius`).
         in_keys: position, velocity, target keys (and the obstacle positions', read with
             ``route_radius``). out_key: where the action goes.
 
@@ -64,6 +66,7 @@ class GoToTargetController(TensorDictModuleBase):
         braking: float = 0.5,
         tau: float = 1.0,
         route_radius: Optional[float] = None,
+        route_team_radius: Optional[float] = None,
         in_keys: Sequence[NestedKey] = (("agents", "position"), ("agents", "velocity"), ("agents", "target"),
                                         ("obstacles", "position")),
         out_key: NestedKey = ("agents", "nominal_action"),
@@ -79,6 +82,9 @@ class GoToTargetController(TensorDictModuleBase):
             raise ValueError(f"route_radius must be None or > 0, got {route_radius}")
         self.u_max, self.v_max, self.braking, self.tau = float(u_max), float(v_max), float(braking), float(tau)
         self.route_radius = None if route_radius is None else float(route_radius)
+        if route_team_radius is not None and self.route_radius is None:
+            raise ValueError("route_team_radius needs route_radius")
+        self.route_team_radius = None if route_team_radius is None else float(route_team_radius)
         self.in_keys = list(in_keys) if self.route_radius is not None else list(in_keys)[:3]
         if len(self.in_keys) != (3 if self.route_radius is None else 4):
             raise ValueError(f"in_keys must be position, velocity, target (and obstacle position with route_radius), got {in_keys}")
@@ -96,7 +102,8 @@ class GoToTargetController(TensorDictModuleBase):
         if self.route_radius is None:
             way = offset / distance.clamp_min(1e-12)
         else:
-            way = route_direction(position, target, obstacle_position, self.route_radius)
+            way = route_direction(position, target, obstacle_position, self.route_radius,
+                                  team_radius=self.route_team_radius)
         desired = way * speed
         return ((desired - velocity) / self.tau).clamp(-self.u_max, self.u_max)
 

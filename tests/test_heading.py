@@ -50,12 +50,12 @@ def test_heading_frame_is_a_rotation_whose_first_axis_points_at_the_target(dim):
 @pytest.mark.parametrize("observation", ["heading", "route"])
 def test_heading_observation_is_invariant_under_a_rotation_of_the_scene(dim, observation):
     sc = DroneScenario(dim=dim, observation=observation)
-    s = _scene(dim)
+    s = _scene(dim, batch=64)
     q = _rotation(dim, 0.7)
     centre = 0.5 * sc.world_size
     turn = lambda x: (x - centre) @ q.T + centre  # noqa: E731  about the world's centre
     args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, heading=True,
-                route_radius=sc.route_radius)
+                route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
     obs = encode_observation(s["position"], s["velocity"], s["target"], s["obstacle_position"], **args)
     turned = encode_observation(turn(s["position"]), s["velocity"] @ q.T, turn(s["target"]),
                                 turn(s["obstacle_position"]), **args)

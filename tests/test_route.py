@@ -22,15 +22,16 @@ def _scenes(batch=400, n=3, m=4, seed=0, dim=2):
     return rand(batch, n, dim), rand(batch, n, dim), rand(batch, m, dim)
 
 
-def _brute_force_turn(p, t, obstacles, radius):
+def _brute_force_turn(p, t, discs_in):
     """The smallest signed turn (rad) of the direction to t that clears the blocking cluster, by scan.
 
-    Written independently of the module: union-find clusters, then a 0.2 mrad angular scan."""
+    ``discs_in``: (centre, radius) pairs. Written independently of the module: union-find
+    clusters, then a 0.2 mrad angular scan."""
     f = t - p
     heading = math.atan2(f[1], f[0])
     length = float(f.norm())
     discs = []
-    for c in obstacles:
+    for c, radius in discs_in:
         r = min(radius, float((c - t).norm()))
         along = float((c - p) @ f) / length
         foot = p + f / length * min(max(along, 0.0), length)
@@ -69,18 +70,22 @@ def _brute_force_turn(p, t, obstacles, radius):
     return math.pi
 
 
-def test_the_route_is_the_smallest_turn_that_clears_the_blocking_cluster():
+@pytest.mark.parametrize("team_radius", [None, 0.25])
+def test_the_route_is_the_smallest_turn_that_clears_the_blocking_cluster(team_radius):
     p, t, o = _scenes(batch=60, m=4)
-    w = route_direction(p, t, o, R)
+    w = route_direction(p, t, o, R, team_radius=team_radius)
     torch.testing.assert_close(w.norm(dim=-1), torch.ones(w.shape[:-1], dtype=w.dtype))
     turned = 0
     for b in range(p.shape[0]):
         for i in range(p.shape[1]):
-            if float(min((o[b] - p[b, i]).norm(dim=-1))) < 0.35:
-                continue  # inside a disc's safety distance: a state the shield never lets a drone reach
+            discs = [(c, R) for c in o[b]]
+            if team_radius is not None:
+                discs += [(p[b, j], team_radius) for j in range(p.shape[1]) if j != i]
+            if any(float((c - p[b, i]).norm()) < r for c, r in discs):
+                continue  # inside a disc: a state the shield never lets a drone reach
             f = t[b, i] - p[b, i]
             turn = math.atan2(float(f[0] * w[b, i, 1] - f[1] * w[b, i, 0]), float(f @ w[b, i]))
-            expected = _brute_force_turn(p[b, i], t[b, i], o[b], R)
+            expected = _brute_force_turn(p[b, i], t[b, i], discs)
             assert turn == pytest.approx(expected, abs=1e-3), (b, i)
             turned += expected != 0.0
     assert turned > 20  # the scenes do exercise blocked routes
@@ -141,6 +146,8 @@ def test_invalid_inputs_fail_clearly():
     p, t, o = _scenes(batch=2)
     with pytest.raises(ValueError, match="radius"):
         route_direction(p, t, o, 0.0)
+    with pytest.raises(ValueError, match="team_radius"):
+        route_direction(p, t, o, R, team_radius=-1.0)
     with pytest.raises(ValueError, match="share a shape"):
         route_direction(p, t[:, :2], o, R)
     with pytest.raises(ValueError, match="heading"):
@@ -153,11 +160,13 @@ def test_route_observation_is_the_heading_layout_plus_the_route_in_the_frame(dim
     p, t, o = _scenes(batch=8, dim=dim, m=sc.n_obstacles)
     v = torch.zeros_like(p)
     args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, heading=True)
-    obs = encode_observation(p, v, t, o, **args, route_radius=sc.route_radius)
+    obs = encode_observation(p, v, t, o, **args, route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
     assert obs.shape[-1] == sc.observation_size == DroneScenario(dim=dim, observation="heading").observation_size + dim
     torch.testing.assert_close(obs[..., :-dim], encode_observation(p, v, t, o, **args))
-    torch.testing.assert_close(obs[..., -dim:], to_frame(heading_frame(p, t), route_direction(p, t, o, sc.route_radius)))
-    assert sc.route_radius == pytest.approx(sc.obstacle_safety_distance + sc.barrier_margin)
+    route = route_direction(p, t, o, sc.route_radius, team_radius=sc.route_team_radius)
+    torch.testing.assert_close(obs[..., -dim:], to_frame(heading_frame(p, t), route))
+    # the discs are the safety discs the shield keeps drones out of
+    assert (sc.route_radius, sc.route_team_radius) == (sc.obstacle_safety_distance, sc.team_safety_distance)
     assert DroneScenario(observation="heading").route_radius is None
 
 

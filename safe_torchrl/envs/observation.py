@@ -38,9 +38,9 @@ team  R_i (p_j − p_i) / L, ‖p_j − p_i‖ / D, R_i v_j / v_max,    (N−1)(
 ====  ========================================================  =============
 
 ``route=True`` (``observation="route"``, with ``heading``) appends R_i w_i (d numbers): the unit
-direction of a route round the obstacle cluster that blocks the way to the target
-(:func:`safe_torchrl.envs.route.route_direction`, discs of radius ``route_radius``); e1 when
-nothing blocks.
+direction of a route round the cluster of safety discs that blocks the way to the target
+(:func:`safe_torchrl.envs.route.route_direction`: obstacles as discs of radius ``route_radius``,
+teammates of ``route_team_radius``); e1 when nothing blocks.
 """
 
 from __future__ import annotations
@@ -85,12 +85,14 @@ def encode_observation(
     target_tolerance: float = 0.01,
     heading: bool = False,
     route_radius: Optional[float] = None,
+    route_team_radius: Optional[float] = None,
 ) -> torch.Tensor:
     """Observation of every drone: [..., N, observation_size]. Inputs as in DESIGN.md §6.
 
     ``geo`` is :func:`safe_torchrl.envs.dynamics.geometry` of the same state, when the caller
     already has it (the simulator does), to avoid computing the offsets twice. ``route_radius``
-    (heading layout only) appends the route direction round obstacle discs of that radius.
+    (heading layout only) appends the route direction round obstacle discs of that radius (and
+    teammate discs of ``route_team_radius``, when given).
     """
     if route_radius is not None and not heading:
         raise ValueError("the route direction is part of the heading layout: route_radius needs heading=True")
@@ -101,7 +103,8 @@ def encode_observation(
         obs = _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance)
         if route_radius is None:
             return obs
-        route = route_direction(position, target, obstacle_position, route_radius, frame=frame)
+        route = route_direction(position, target, obstacle_position, route_radius, frame=frame,
+                                team_radius=route_team_radius)
         return torch.cat([obs, to_frame(frame, route)], dim=-1)
     n, d = position.shape[-2], position.shape[-1]
     batch = position.shape[:-2]
@@ -160,7 +163,8 @@ class DroneObservationEncoder(TensorDictModuleBase):
         world_size, v_max: normalisation constants (see :class:`DroneScenario`).
         extended: append target and obstacle offsets and teammate velocities.
         heading: the heading-frame layout instead (see the module docstring; ``extended`` is then ignored).
-        route_radius: with ``heading``, append the route direction round obstacle discs of this radius.
+        route_radius: with ``heading``, append the route direction round obstacle discs of this radius
+            (and teammate discs of ``route_team_radius``).
         target_tolerance: ζ, sets the fine-resolution scale of the extended own-target offset.
         in_keys: position, velocity, target, obstacle position keys.
         out_key: where the observation goes.
@@ -187,6 +191,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         target_tolerance: float = 0.01,
         heading: bool = False,
         route_radius: Optional[float] = None,
+        route_team_radius: Optional[float] = None,
         in_keys: Sequence[NestedKey] = (
             ("agents", "position"),
             ("agents", "velocity"),
@@ -201,18 +206,20 @@ class DroneObservationEncoder(TensorDictModuleBase):
         if route_radius is not None and not self.heading:
             raise ValueError("the route direction is part of the heading layout: route_radius needs heading=True")
         self.route_radius = None if route_radius is None else float(route_radius)
+        self.route_team_radius = None if route_team_radius is None else float(route_team_radius)
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "DroneObservationEncoder":
         return cls(scenario.world_size, scenario.v_max, scenario.observation == "extended",
-                   scenario.target_tolerance, scenario.heading_observation, scenario.route_radius, **kwargs)
+                   scenario.target_tolerance, scenario.heading_observation, scenario.route_radius,
+                   scenario.route_team_radius, **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         p, v, t, o = (tensordict.get(k) for k in self.in_keys)
         obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.extended,
                                  target_tolerance=self.target_tolerance, heading=self.heading,
-                                 route_radius=self.route_radius)
+                                 route_radius=self.route_radius, route_team_radius=self.route_team_radius)
         tensordict.set(self.out_keys[0], obs)
         return tensordict

@@ -1,4 +1,4 @@
-"""Which way round the obstacles: each drone's direction along a route past the blocking cluster.
+"""Which way round: each drone's direction along a route past the cluster that blocks its way.
 
 A drone whose target lies behind two obstacles that stand closer than it can pass between sees,
 in the heading frame, "target straight ahead" — and a greedy push there ends in the pocket
@@ -7,8 +7,8 @@ says "go round the left end of that wall" is in the observation, but a small MLP
 from reward alone. ``route_direction`` computes it, cheaply and from the state keys only, so it
 can be part of the observation (``observation="route"``).
 
-For drone i at p with target t, and discs (centre c_k, radius r_k: the obstacles' safety
-distance plus a clearance):
+For drone i at p with target t, and discs (centre c_k, radius r_k: the obstacles, and with
+``team_radius`` the teammates, each with its safety distance in the observation):
 
 1. A disc (shrunk to ‖t − c_k‖ if that is smaller than r_k, so that it never covers the
    target) *blocks* when its centre is ahead (c_k − p)·f̂ > 0 and the segment p→t passes closer
@@ -16,14 +16,19 @@ distance plus a clearance):
 2. The nearest blocking disc (smallest distance along the segment) and every disc chained to it
    by overlap (centre distance < r_k + r_l: no gap the drone fits through) form the *cluster*.
 3. Seen from p, in the plane spanned by f̂ and the nearest blocking centre, each cluster disc
-   covers the angles φ_k ± asin(r_k / ‖c_k − p‖) (φ_k relative to f̂; in 3-D the disc is the
-   sphere's cut with that plane). The route turns f̂ by the edge of the union nearer to 0.
+   covers the arc of directions φ_k ± asin(r_k / ‖c_k − p‖) (φ_k relative to f̂; in 3-D the disc
+   is the sphere's cut with that plane). The route turns f̂ by the smallest angle that leaves
+   the union of these arcs, taken on the circle (a cluster may wrap round behind the drone):
+   the arc edge nearest to 0 that lies in no other arc. A drone enclosed on every side keeps f̂.
 4. Nothing blocks: the route is f̂.
 
 The turn is continuous where the segment stops being blocked (the edge is then at angle 0), and
 the side chosen is self-reinforcing: moving towards the nearer edge makes it nearer. It is a
-local rule (like the tangent-bug planner), not a shortest path; it knows nothing of teammates,
-which move and which the policy and the shield handle.
+local rule (like the tangent-bug planner), not a shortest path, and teammates are taken where
+they are now. With teammates the route also goes round a teammate parked at its target beside an
+obstacle — the other vertex a greedy drone is held at. A hand-written controller that follows it
+under the shield gets home in 0.94–0.96 of the default scenes, against 0.82–0.89 round the
+obstacles alone and 0.70 straight at the target (``benchmarks/bench_baseline.py``).
 """
 
 from __future__ import annotations
@@ -32,13 +37,15 @@ import math
 
 import torch
 
+from safe_torchrl.envs.dynamics import rolled
 from safe_torchrl.envs.frames import heading_frame
 
 __all__ = ["route_direction"]
 
 
 def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_position: torch.Tensor,
-                    radius: float, frame: "torch.Tensor | None" = None) -> torch.Tensor:
+                    radius: float, frame: "torch.Tensor | None" = None,
+                    team_radius: "float | None" = None) -> torch.Tensor:
     """Unit route direction [..., N, d] in world coordinates (module docstring).
 
     Args:
@@ -46,6 +53,7 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         obstacle_position: [..., M, d] obstacle centres.
         radius: r of every obstacle disc, km (safety distance plus clearance), > 0.
         frame: :func:`~safe_torchrl.envs.heading_frame` of (position, target), when the caller has it.
+        team_radius: None (obstacles only), or each teammate is a disc of this radius too.
 
     Examples:
         >>> import torch
@@ -58,21 +66,35 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         raise ValueError(f"position and target must share a shape, got {tuple(position.shape)} and {tuple(target.shape)}")
     if not radius > 0:
         raise ValueError(f"radius must be > 0, got {radius!r}")
+    if team_radius is not None and not team_radius > 0:
+        raise ValueError(f"team_radius must be None or > 0, got {team_radius!r}")
     if frame is None:
         frame = heading_frame(position, target)  # rows e1 = f̂, e2 (e3)
+    n = position.shape[-2]
+    centre = obstacle_position.unsqueeze(-3).expand(*position.shape[:-1], *obstacle_position.shape[-2:])
+    size = torch.full(centre.shape[:-1], float(radius), dtype=position.dtype, device=position.device)
+    if team_radius is not None and n > 1:
+        team = rolled(position)[..., 1:, :]  # [..., N, N−1, d]
+        centre = torch.cat([centre, team], -2)
+        size = torch.cat([size, torch.full(team.shape[:-1], float(team_radius), dtype=size.dtype, device=size.device)], -1)
+    return _route(position, target, centre, size, frame)
+
+
+def _route(position, target, centre, size, frame):
+    """The route for per-drone discs: centres [..., N, K, d], radii [..., N, K]."""
     f_hat = frame[..., 0, :]
-    m = obstacle_position.shape[-2]
+    m = centre.shape[-2]
     if m == 0:
         return f_hat
     offset = target - position
     reach = (offset * f_hat).sum(-1, keepdim=True)  # ‖t − p‖ [..., N, 1]
-    rel = obstacle_position.unsqueeze(-3) - position.unsqueeze(-2)  # c_k − p [..., N, M, d]
-    along = (rel * f_hat.unsqueeze(-2)).sum(-1)  # [..., N, M]
+    rel = centre - position.unsqueeze(-2)  # c_k − p [..., N, K, d]
+    along = (rel * f_hat.unsqueeze(-2)).sum(-1)  # [..., N, K]
     closest = rel - along.clamp(min=0).minimum(reach).unsqueeze(-1) * f_hat.unsqueeze(-2)
     # a disc never covers the target: shrunk to pass through it when the target is within r
     # (targets keep only the safety distance from obstacles), or no route would ever arrive
-    target_gap = (obstacle_position.unsqueeze(-3) - target.unsqueeze(-2)).norm(dim=-1)  # [..., N, M]
-    r = target_gap.clamp(max=radius)
+    target_gap = (centre - target.unsqueeze(-2)).norm(dim=-1)  # [..., N, K]
+    r = torch.minimum(target_gap, size)
     # (a centre that projects beyond the target is nearest to the target itself, which it never covers)
     blocking = (along > 0) & (along < reach) & (closest.norm(dim=-1) < r)
     blocked = blocking.any(-1)  # [..., N]
@@ -87,7 +109,7 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
     if position.shape[-1] == 3:
         normal = torch.where(perp_norm > 1e-6, perp / perp_norm.clamp_min(1e-12), normal)
 
-    x, y = along, (rel * normal.unsqueeze(-2)).sum(-1)  # in-plane coordinates [..., N, M]
+    x, y = along, (rel * normal.unsqueeze(-2)).sum(-1)  # in-plane coordinates [..., N, K]
     out_of_plane = (rel.square().sum(-1) - x.square() - y.square()).clamp(min=0)
     cut = (r * r - out_of_plane).clamp(min=0).sqrt()  # radius of the disc's cut with the plane
     present = cut > 0
@@ -97,12 +119,23 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
     chained = link.to(position.dtype)
     for _ in range(max(1, math.ceil(math.log2(max(m, 2))))):  # transitive closure by squaring
         chained = ((chained @ chained) > 0).to(position.dtype)
-    member = chained.gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, m)).squeeze(-2) > 0  # [..., N, M]
+    member = chained.gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, m)).squeeze(-2) > 0  # [..., N, K]
 
+    # the smallest turn to a direction no cluster disc covers: an arc's edge that lies in no other
+    # arc (a cluster can wrap round behind the drone, so the union is taken on the circle)
     angle = torch.atan2(y, x)
     half = torch.asin((cut / torch.sqrt(x.square() + y.square()).clamp_min(1e-12)).clamp(max=1.0))
-    low = (angle - half).masked_fill(~member, math.inf).amin(-1).clamp(min=-math.pi)
-    high = (angle + half).masked_fill(~member, -math.inf).amax(-1).clamp(max=math.pi)
-    turn = torch.where(-low <= high, low, high)
-    turn = torch.where(blocked, turn, torch.zeros_like(turn)).unsqueeze(-1)
+    edge = _wrap(torch.cat([angle - half, angle + half], -1))  # [..., N, 2K]
+    inside = (_wrap(edge.unsqueeze(-1) - angle.unsqueeze(-2)).abs() < half.unsqueeze(-2) - 1e-6) & member.unsqueeze(-2)
+    free = member.repeat(*([1] * (member.dim() - 1)), 2) & ~inside.any(-1)
+    score = edge.abs().masked_fill(~free, math.inf)
+    best = score.argmin(-1, keepdim=True)
+    turn = edge.gather(-1, best).squeeze(-1)
+    # enclosed on every side (no free edge), or nothing blocks: straight at the target
+    turn = torch.where(blocked & free.any(-1), turn, torch.zeros_like(turn)).unsqueeze(-1)
     return turn.cos() * f_hat + turn.sin() * normal
+
+
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    """Angles into [−π, π)."""
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi

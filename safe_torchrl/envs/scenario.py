@@ -46,7 +46,7 @@ class DroneScenario:
             velocities, which the paper's observation lacks), "heading" (everything in each
             drone's heading frame, for a rotation-equivariant actor; see
             :mod:`safe_torchrl.envs.observation`) or "route" (heading, plus the direction of a
-            route round the obstacles that block the way: :mod:`safe_torchrl.envs.route`).
+            route round the obstacles and teammates that block the way: :mod:`safe_torchrl.envs.route`).
         max_sampling_rounds: bound on rejection-sampling rounds before an impossible scene
             raises instead of hanging.
 
@@ -171,11 +171,15 @@ class DroneScenario:
 
     @property
     def route_radius(self) -> "float | None":
-        """Radius of the obstacle discs the route goes round (δ_o plus one more barrier margin of
-        clearance); None unless ``observation="route"``."""
-        if self.observation != "route":
-            return None
-        return self.obstacle_safety_distance + self.barrier_margin
+        """Radius of the obstacle discs the route goes round: their safety distance δ_o (None
+        unless ``observation="route"``)."""
+        return self.obstacle_safety_distance if self.observation == "route" else None
+
+    @property
+    def route_team_radius(self) -> "float | None":
+        """Radius of the teammate discs the route goes round: the safety distance δ_t (None
+        unless ``observation="route"``)."""
+        return self.team_safety_distance if self.observation == "route" else None
 
     def replace(self, **changes) -> "DroneScenario":
         """A copy with some fields changed (validated again)."""

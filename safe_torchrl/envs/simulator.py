@@ -112,7 +112,7 @@ class DroneSimulator:
         observation = encode_observation(
             self.position, self.velocity, self.target, self.obstacle_position,
             sc.world_size, sc.v_max, sc.observation == "extended", geo=geo, target_tolerance=sc.target_tolerance,
-            heading=sc.heading_observation, route_radius=sc.route_radius,
+            heading=sc.heading_observation, route_radius=sc.route_radius, route_team_radius=sc.route_team_radius,
         )
         return {
             "reward": reward,
