@@ -108,9 +108,14 @@ def load_policy(path, device: str = "cpu"):
     cfg.device = device
     scenario = make_scenario(cfg)
     actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, device,
-                          layer_kwargs=shield_kwargs(cfg))
+                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg))
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt
+
+
+def action_frame(cfg: DictConfig) -> str:
+    """The frame the actor acts in (runs from before ``model.action_frame`` existed: heading)."""
+    return cfg.model.get("action_frame", "heading")
 
 
 def require(cfg: DictConfig, ok: bool, key: str, rule: str) -> None:
@@ -133,6 +138,10 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
     need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
+    need(action_frame(cfg) in ("heading", "route"), "model.action_frame", "heading or route")
+    if action_frame(cfg) == "route":
+        need(cfg.env.observation == "route", "model.action_frame",
+             f"heading unless env.observation=route (the route frame needs the route), got env.observation={cfg.env.observation}")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
                                 "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
                                 "checkpoint.interval", "threads"))

@@ -12,6 +12,8 @@ MADDPG's losses see — and backpropagate through — the safe action (paper eq.
 With ``observation="heading"`` the network acts in each drone's heading frame (as it sees the
 scene): ``tanh → ("agents", "frame_action") ─ FrameToWorld ─▶ ("agents", "nominal_action")``,
 and the critic reads each drone's safe action turned into that drone's frame (WorldToFrame).
+``make_actor(action_frame="route")`` (with ``observation="route"``) has the network act in the
+route frame instead (first axis along the route round what blocks the way; FrameToWorld).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from torchrl.data import Bounded
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
+from safe_torchrl.envs.route import route_direction
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
@@ -52,7 +55,11 @@ class FrameToWorld(TensorDictModuleBase):
     u = Rᵀ a, then scaled by 1 / max(1, ‖u‖_∞ / u_max): a heading-frame box corner turned by 45°
     would leave the world box, and scaling (unlike clipping) keeps the direction and the gradient.
     R is :func:`~safe_torchrl.envs.heading_frame` of ``("agents", "position")`` and
-    ``("agents", "target")``, so nothing beyond the state keys the shield reads is needed.
+    ``("agents", "target")``, so nothing beyond the state keys the shield reads is needed. With
+    ``route_radius`` it is the *route frame* instead, whose first axis points along
+    :func:`~safe_torchrl.envs.route.route_direction` (obstacle discs of that radius, teammate discs
+    of ``route_team_radius``): "full thrust along axis 1" then follows the route round what blocks
+    the way, and is the heading frame wherever nothing does.
 
     Examples:
         >>> import torch
@@ -65,13 +72,21 @@ class FrameToWorld(TensorDictModuleBase):
     """
 
     def __init__(self, u_max: float, in_key: NestedKey = ("agents", "frame_action"),
-                 out_key: NestedKey = KEYS["nominal_action"], frame_keys: Sequence[NestedKey] = _FRAME_KEYS) -> None:
+                 out_key: NestedKey = KEYS["nominal_action"], frame_keys: Sequence[NestedKey] = _FRAME_KEYS,
+                 route_radius: Optional[float] = None, route_team_radius: Optional[float] = None,
+                 obstacle_key: NestedKey = ("obstacles", "position")) -> None:
         super().__init__()
         self.u_max = float(u_max)
+        self.route_radius, self.route_team_radius = route_radius, route_team_radius
         self.in_keys, self.out_keys = [in_key, *frame_keys], [out_key]
+        if route_radius is not None:
+            self.in_keys.append(obstacle_key)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action, position, target = (tensordict.get(k) for k in self.in_keys)
+        action, position, target, *obstacles = (tensordict.get(k) for k in self.in_keys)
+        if self.route_radius is not None:  # the route frame: first axis along the route
+            way = route_direction(position, target, obstacles[0], self.route_radius, team_radius=self.route_team_radius)
+            target = position + way
         world = from_frame(heading_frame(position, target).to(action.dtype), action)
         excess = world.abs().amax(-1, keepdim=True) / self.u_max
         tensordict.set(self.out_keys[0], world / excess.clamp_min(1.0))
@@ -107,17 +122,23 @@ def make_actor(
     share_params: bool = False,
     device: torch.device | str = "cpu",
     layer_kwargs: Optional[dict] = None,
+    action_frame: str = "heading",
 ) -> Tuple[TensorDictSequential, TensorDictModule]:
     """The deterministic actor, and its last module (the safety layer or the identity).
 
     ``safety``: "hocbf" ends the actor in a differentiable :class:`HOCBFSafetyLayer`; "filter" and
     "none" end it in the identity (for "filter" the shield sits in the env as a
     :class:`HOCBFSafetyTransform`, the naive combination the paper argues against: the losses
-    see the unsafe nominal action).
+    see the unsafe nominal action). ``action_frame``: with a heading-frame observation, the frame
+    the network acts in: "heading" or "route" (needs ``observation="route"``; see FrameToWorld).
     """
     if safety not in SAFETY_MODES:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
+    if action_frame not in ("heading", "route"):
+        raise ValueError(f"action_frame must be 'heading' or 'route', got {action_frame!r}")
     sc = scenario
+    if action_frame == "route" and sc.observation != "route":
+        raise ValueError(f"action_frame='route' needs the route observation (observation='route'), got {sc.observation!r}")
     net = TensorDictModule(
         MultiAgentMLP(
             n_agent_inputs=sc.observation_size, n_agent_outputs=sc.dim, n_agents=sc.n_drones,
@@ -132,7 +153,9 @@ def make_actor(
         in_keys=[("agents", "action_param")], out_keys=[("agents", "frame_action") if heading else KEYS["nominal_action"]],
         low=-sc.u_max, high=sc.u_max,
     )
-    nominal = [net, squash, FrameToWorld(sc.u_max)] if heading else [net, squash]
+    to_world = FrameToWorld(sc.u_max, route_radius=sc.route_radius, route_team_radius=sc.route_team_radius) \
+        if action_frame == "route" else FrameToWorld(sc.u_max)
+    nominal = [net, squash, to_world] if heading else [net, squash]
     if safety == "hocbf":
         last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
     else:
