@@ -150,7 +150,8 @@ def validate_config(cfg: DictConfig) -> None:
              f"none unless env.observation=route, got env.observation={cfg.env.observation}")
     if action_frame(cfg) == "route":
         need(cfg.env.observation == "route", "model.action_frame",
-             f"heading unless env.observation=route (the route frame needs the route), got env.observation={cfg.env.observation}")
+             f"heading unless env.observation=route (the route frame needs the route): with "
+             f"env.observation={cfg.env.observation} add model.action_frame=heading")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
                                 "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
                                 "checkpoint.interval", "threads"))

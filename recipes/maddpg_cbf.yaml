@@ -26,7 +26,7 @@ env:                     # any DroneScenario field; see safe_torchrl/envs/scenar
   init: safe             # safe (SI) | unsafe (UI)
   reward_weights: [1.0, 1.0, 1.0, 1.0, 1.0]
   team_bonus: 5.0
-  observation: heading   # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it) | route (heading + the direction round the obstacles that block the way)
+  observation: route     # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it) | route (heading + the direction round the obstacles that block the way)
   num_envs: 32           # parallel scenes in the batched env
 
 shield:                  # HOCBFSafetyLayer arguments
@@ -43,7 +43,7 @@ model:
   hidden: [256, 128]     # paper: 128 x 64 for actor and critic (README: what we tried)
   share_params: false
   prior: none            # none | route (env.observation=route): the actor's action is a residual added to the route follower
-  action_frame: heading  # with a heading-frame observation: heading | route (env.observation=route: axis 1 along the route)
+  action_frame: route    # with a heading-frame observation: heading | route (env.observation=route: axis 1 along the route)
 
 collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps

@@ -29,7 +29,6 @@ from torchrl.data import Bounded
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
-from safe_torchrl.envs.route import route_direction
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
@@ -56,10 +55,11 @@ class FrameToWorld(TensorDictModuleBase):
     would leave the world box, and scaling (unlike clipping) keeps the direction and the gradient.
     R is :func:`~safe_torchrl.envs.heading_frame` of ``("agents", "position")`` and
     ``("agents", "target")``, so nothing beyond the state keys the shield reads is needed. With
-    ``route_radius`` it is the *route frame* instead, whose first axis points along
-    :func:`~safe_torchrl.envs.route.route_direction` (obstacle discs of that radius, teammate discs
-    of ``route_team_radius``): "full thrust along axis 1" then follows the route round what blocks
-    the way, and is the heading frame wherever nothing does.
+    ``route_key`` (an ``observation="route"`` observation) it is the *route frame* instead, whose
+    first axis points along the route the observation ends with
+    (:func:`~safe_torchrl.envs.route.route_direction`, in the heading frame there): "full thrust
+    along axis 1" then follows the route round what blocks the way, and is the heading frame
+    wherever nothing does. Read, not recomputed: the route costs ~100 small kernels per call.
 
     Examples:
         >>> import torch
@@ -73,19 +73,19 @@ class FrameToWorld(TensorDictModuleBase):
 
     def __init__(self, u_max: float, in_key: NestedKey = ("agents", "frame_action"),
                  out_key: NestedKey = KEYS["nominal_action"], frame_keys: Sequence[NestedKey] = _FRAME_KEYS,
-                 route_radius: Optional[float] = None, route_team_radius: Optional[float] = None,
-                 obstacle_key: NestedKey = ("obstacles", "position")) -> None:
+                 route_key: Optional[NestedKey] = None) -> None:
         super().__init__()
         self.u_max = float(u_max)
-        self.route_radius, self.route_team_radius = route_radius, route_team_radius
         self.in_keys, self.out_keys = [in_key, *frame_keys], [out_key]
-        if route_radius is not None:
-            self.in_keys.append(obstacle_key)
+        self.route = route_key is not None
+        if self.route:
+            self.in_keys.append(route_key)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action, position, target, *obstacles = (tensordict.get(k) for k in self.in_keys)
-        if self.route_radius is not None:  # the route frame: first axis along the route
-            way = route_direction(position, target, obstacles[0], self.route_radius, team_radius=self.route_team_radius)
+        action, position, target, *observation = (tensordict.get(k) for k in self.in_keys)
+        if self.route:  # the route frame: first axis along the route the observation ends with
+            heading = heading_frame(position, target)
+            way = from_frame(heading, observation[0][..., -position.shape[-1]:].to(heading.dtype))
             target = position + way
         world = from_frame(heading_frame(position, target).to(action.dtype), action)
         excess = world.abs().amax(-1, keepdim=True) / self.u_max
@@ -187,8 +187,7 @@ def make_actor(
         low=-sc.u_max, high=sc.u_max,
     )
     out = ("agents", "residual_action") if prior == "route" else KEYS["nominal_action"]
-    to_world = FrameToWorld(sc.u_max, route_radius=sc.route_radius, route_team_radius=sc.route_team_radius,
-                            out_key=out) if action_frame == "route" else FrameToWorld(sc.u_max, out_key=out)
+    to_world = FrameToWorld(sc.u_max, out_key=out, route_key=KEYS["observation"] if action_frame == "route" else None)
     nominal = [net, squash, to_world] if heading else [net, squash]
     if prior == "route":
         nominal.append(AddRoutePrior(sc.u_max, sc.v_max, sc.route_radius, sc.route_team_radius))

@@ -205,19 +205,21 @@ def test_the_route_frame_turns_axis_one_along_the_route():
 
     from safe_torchrl.models import FrameToWorld, make_actor
 
-    p, t, o = _scenes(batch=64, m=2)
-    p, t, o = p.float(), t.float(), o.float()
+    sc = DroneScenario(observation="route")
+    p, t, o = (x.float() for x in _scenes(batch=64, m=2))
+    obs = encode_observation(p, torch.zeros_like(p), t, o, sc.world_size, sc.v_max, heading=True,
+                             route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
     td = TensorDict({("agents", "frame_action"): torch.tensor([0.02, 0.0]).expand(64, 3, 2),
-                     ("agents", "position"): p, ("agents", "target"): t, ("obstacles", "position"): o}, [64])
-    out = FrameToWorld(0.02, route_radius=0.35, route_team_radius=0.25)(td)["agents", "nominal_action"]
-    way = route_direction(p, t, o, 0.35, team_radius=0.25)
+                     ("agents", "position"): p, ("agents", "target"): t, ("agents", "observation"): obs}, [64])
+    out = FrameToWorld(0.02, route_key=("agents", "observation"))(td)["agents", "nominal_action"]
+    way = route_direction(p, t, o, sc.route_radius, team_radius=sc.route_team_radius)
     torch.testing.assert_close(out / out.norm(dim=-1, keepdim=True), way)  # full thrust along the route
     assert out.abs().max() <= 0.02 + 1e-7  # and inside the box
     assert (way[..., 0] * (t - p)[..., 0] + way[..., 1] * (t - p)[..., 1] < 0.999 * (t - p).norm(dim=-1)).sum() > 10
     with pytest.raises(ValueError, match="route observation"):
         make_actor(DroneScenario(observation="heading"), "none", action_frame="route")
     actor, _ = make_actor(DroneScenario(observation="route"), "hocbf", action_frame="route")
-    assert ("obstacles", "position") in actor.in_keys
+    assert isinstance(actor[2], FrameToWorld) and actor[2].route
 
 
 def test_the_route_prior_adds_the_network_residual_to_the_route_follower():

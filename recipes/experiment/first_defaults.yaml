@@ -11,3 +11,4 @@ shield:
   escape_distance: null
 model:
   hidden: [128, 64]
+  action_frame: heading     # the route frame needs the route observation (with extended: the world frame)
