@@ -108,7 +108,7 @@ def load_policy(path, device: str = "cpu"):
     cfg.device = device
     scenario = make_scenario(cfg)
     actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, device,
-                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg), prior=actor_prior(cfg))
+                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg))
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt
 
@@ -116,11 +116,6 @@ def load_policy(path, device: str = "cpu"):
 def action_frame(cfg: DictConfig) -> str:
     """The frame the actor acts in (runs from before ``model.action_frame`` existed: heading)."""
     return cfg.model.get("action_frame", "heading")
-
-
-def actor_prior(cfg: DictConfig) -> str:
-    """The hand-written controller the actor's action is a residual to (runs from before ``model.prior``: none)."""
-    return cfg.model.get("prior", "none")
 
 
 def require(cfg: DictConfig, ok: bool, key: str, rule: str) -> None:
@@ -144,10 +139,6 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
     need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
     need(action_frame(cfg) in ("heading", "route"), "model.action_frame", "heading or route")
-    need(actor_prior(cfg) in ("none", "route"), "model.prior", "none or route")
-    if actor_prior(cfg) == "route":
-        need(cfg.env.observation == "route", "model.prior",
-             f"none unless env.observation=route, got env.observation={cfg.env.observation}")
     if action_frame(cfg) == "route":
         need(cfg.env.observation == "route", "model.action_frame",
              f"heading unless env.observation=route (the route frame needs the route): with "

@@ -42,7 +42,6 @@ shield:                  # HOCBFSafetyLayer arguments
 model:
   hidden: [256, 128]     # paper: 128 x 64 for actor and critic (README: what we tried)
   share_params: false
-  prior: none            # none | route (env.observation=route): the actor's action is a residual added to the route follower
   action_frame: route    # with a heading-frame observation: heading | route (env.observation=route: axis 1 along the route)
 
 collector:

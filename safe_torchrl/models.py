@@ -107,32 +107,6 @@ class WorldToFrame(TensorDictModuleBase):
         return tensordict
 
 
-class AddRoutePrior(TensorDictModuleBase):
-    """nominal = route follower + the network's residual, scaled into the box ±u_max.
-
-    The prior is :class:`~safe_torchrl.baselines.GoToTargetController` along the route round the
-    safety discs that block the way (``route_radius``, ``route_team_radius``): the actor learns a
-    correction to it (residual RL) instead of the whole controller. The sum is scaled by
-    1 / max(1, ‖u‖_∞ / u_max) like FrameToWorld, so direction and gradient are kept.
-    """
-
-    def __init__(self, u_max: float, v_max: float, route_radius: float, route_team_radius: Optional[float],
-                 in_key: NestedKey = ("agents", "residual_action"), out_key: NestedKey = KEYS["nominal_action"]) -> None:
-        super().__init__()
-        from safe_torchrl.baselines import GoToTargetController
-
-        self.u_max = float(u_max)
-        self.prior = GoToTargetController(u_max, v_max, route_radius=route_radius, route_team_radius=route_team_radius)
-        self.in_keys, self.out_keys = [in_key, *self.prior.in_keys], [out_key]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        residual, *state = (tensordict.get(k) for k in self.in_keys)
-        total = self.prior.action(*state).to(residual.dtype) + residual
-        excess = total.abs().amax(-1, keepdim=True) / self.u_max
-        tensordict.set(self.out_keys[0], total / excess.clamp_min(1.0))
-        return tensordict
-
-
 def _identity(x: torch.Tensor) -> torch.Tensor:
     return x
 
@@ -149,7 +123,6 @@ def make_actor(
     device: torch.device | str = "cpu",
     layer_kwargs: Optional[dict] = None,
     action_frame: str = "heading",
-    prior: str = "none",
 ) -> Tuple[TensorDictSequential, TensorDictModule]:
     """The deterministic actor, and its last module (the safety layer or the identity).
 
@@ -158,8 +131,6 @@ def make_actor(
     :class:`HOCBFSafetyTransform`, the naive combination the paper argues against: the losses
     see the unsafe nominal action). ``action_frame``: with a heading-frame observation, the frame
     the network acts in: "heading" or "route" (needs ``observation="route"``; see FrameToWorld).
-    ``prior``: "none", or "route" (needs ``observation="route"``): the network's action is a
-    residual added to a route follower (:class:`AddRoutePrior`).
     """
     if safety not in SAFETY_MODES:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
@@ -168,10 +139,6 @@ def make_actor(
     sc = scenario
     if action_frame == "route" and sc.observation != "route":
         raise ValueError(f"action_frame='route' needs the route observation (observation='route'), got {sc.observation!r}")
-    if prior not in ("none", "route"):
-        raise ValueError(f"prior must be 'none' or 'route', got {prior!r}")
-    if prior == "route" and sc.observation != "route":
-        raise ValueError(f"prior='route' needs the route observation (observation='route'), got {sc.observation!r}")
     net = TensorDictModule(
         MultiAgentMLP(
             n_agent_inputs=sc.observation_size, n_agent_outputs=sc.dim, n_agents=sc.n_drones,
@@ -186,11 +153,8 @@ def make_actor(
         in_keys=[("agents", "action_param")], out_keys=[("agents", "frame_action") if heading else KEYS["nominal_action"]],
         low=-sc.u_max, high=sc.u_max,
     )
-    out = ("agents", "residual_action") if prior == "route" else KEYS["nominal_action"]
-    to_world = FrameToWorld(sc.u_max, out_key=out, route_key=KEYS["observation"] if action_frame == "route" else None)
+    to_world = FrameToWorld(sc.u_max, route_key=KEYS["observation"] if action_frame == "route" else None)
     nominal = [net, squash, to_world] if heading else [net, squash]
-    if prior == "route":
-        nominal.append(AddRoutePrior(sc.u_max, sc.v_max, sc.route_radius, sc.route_team_radius))
     if safety == "hocbf":
         last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
     else:

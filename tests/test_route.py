@@ -221,33 +221,3 @@ def test_the_route_frame_turns_axis_one_along_the_route():
     actor, _ = make_actor(DroneScenario(observation="route"), "hocbf", action_frame="route")
     assert isinstance(actor[2], FrameToWorld) and actor[2].route
 
-
-def test_the_route_prior_adds_the_network_residual_to_the_route_follower():
-    from tensordict import TensorDict
-
-    from safe_torchrl.baselines import GoToTargetController
-    from safe_torchrl.models import AddRoutePrior, make_actor
-
-    sc = DroneScenario(observation="route")
-    p, t, o = (x.float() for x in _scenes(batch=32, m=2))
-    v = 0.05 * torch.ones_like(p)
-    module = AddRoutePrior(sc.u_max, sc.v_max, sc.route_radius, sc.route_team_radius)
-    follower = GoToTargetController(sc.u_max, sc.v_max, route_radius=sc.route_radius,
-                                    route_team_radius=sc.route_team_radius).action(p, v, t, o)
-
-    def nominal(residual):
-        td = TensorDict({("agents", "residual_action"): residual, ("agents", "position"): p, ("agents", "velocity"): v,
-                         ("agents", "target"): t, ("obstacles", "position"): o}, [32])
-        return module(td)["agents", "nominal_action"]
-
-    torch.testing.assert_close(nominal(torch.zeros_like(p)), follower)  # no residual: the follower itself
-    push = torch.full_like(p, sc.u_max)
-    out = nominal(push)
-    assert out.abs().max() <= sc.u_max * (1 + 1e-6)  # scaled into the box
-    total = follower + push
-    some = total.norm(dim=-1) > 1e-4 * sc.u_max
-    cos = (out * total).sum(-1)[some] / (out.norm(dim=-1) * total.norm(dim=-1))[some]
-    assert some.sum() > 50
-    torch.testing.assert_close(cos, torch.ones_like(cos))  # keeping the direction of the sum
-    with pytest.raises(ValueError, match="route observation"):
-        make_actor(DroneScenario(observation="heading"), "none", prior="route")
