@@ -1,6 +1,6 @@
 """Why the drones that fail do not get home: held at a vertex of the safe set, or still on their way.
 
-    python benchmarks/probe_held.py                       # the shipped policy, test (1000) and validation (2000) scenes
+    python benchmarks/probe_held.py                       # the previous default's policy (heading_seed0.pt), test (1000) and validation (2000) scenes
     python benchmarks/probe_held.py --checkpoint runs/X/checkpoints/last.pt
 
 For every drone not within ζ of its target at the last step of a deterministic test episode, its
@@ -52,7 +52,7 @@ def failing_drones(trajectories: dict, scenario, touch: float = 0.01) -> list:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "checkpoints" / "maddpg_cbf_safe_seed0.pt"))
+    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "checkpoints" / "heading_seed0.pt"))
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000])
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "probe_held.json"))
