@@ -46,7 +46,7 @@ model:
 
 collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
-  total_frames: 800000   # 250 batches (960k took 21-22 min here with the route frame; README: how the default got here)
+  total_frames: 960000
   num_workers: 1         # >1: TorchRL's MultiSyncCollector, env.num_envs split over worker processes
   sync: true             # false (local, num_workers > 1): MultiAsyncCollector, workers keep collecting while the learner updates
   backend: local         # local | ray (TorchRL's RayCollector over num_workers remote collectors)
@@ -82,7 +82,7 @@ logger:
   group: null
 
 checkpoint:
-  interval: 25           # iterations (each writes the replay buffer, ~330 MB; SIGINT/SIGTERM always write one)
+  interval: 10           # iterations
   keep: false            # also keep checkpoints/iter_XXXXX.pt at every checkpoint
 
 hydra:
