@@ -27,9 +27,9 @@ class GoToTargetController(TensorDictModuleBase):
     The desired velocity points at the target with speed min(v_max, √(2·a·d)), d the distance and
     a = ``braking`` · u_max, the speed from which braking at a stops the drone at the target; the
     action tracks it, u = clamp((v_des − v) / ``tau``, ±u_max) per axis. It knows nothing of
-    teammates, and of obstacles only with ``route_radius``: then v_des points along
-    :func:`~safe_torchrl.envs.route.route_direction` (round the cluster of discs of that radius
-    that blocks the way) instead of at the target. Put an
+    obstacles or teammates unless given ``route_radius`` (and ``route_team_radius``): then v_des
+    points along :func:`~safe_torchrl.envs.route.route_direction`, round the cluster of obstacle
+    (and teammate) discs that blocks the way, instead of at the target. Put an
     :class:`~safe_torchrl.safety.HOCBFSafetyLayer` after it (its default ``out_key`` is the
     layer's input) for a safe reference policy.
 

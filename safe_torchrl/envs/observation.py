@@ -60,11 +60,15 @@ from safe_torchrl.envs.route import route_direction
 __all__ = ["observation_size", "encode_observation", "DroneObservationEncoder"]
 
 
+def _need_heading_for_route(heading: bool, route: bool) -> None:
+    if route and not heading:
+        raise ValueError("the route direction is part of the heading layout: a route needs heading=True")
+
+
 def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool = False, heading: bool = False,
                      route: bool = False) -> int:
     """Length of one drone's observation vector (see the module docstring for the layout)."""
-    if route and not heading:
-        raise ValueError("the route direction is part of the heading layout: route=True needs heading=True")
+    _need_heading_for_route(heading, route)
     if heading:
         return 2 + 2 * dim + n_obstacles * (dim + 1) + (n_drones - 1) * (3 * dim + 1) + (dim if route else 0)
     size = 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
@@ -94,8 +98,7 @@ def encode_observation(
     (heading layout only) appends the route direction round obstacle discs of that radius (and
     teammate discs of ``route_team_radius``, when given).
     """
-    if route_radius is not None and not heading:
-        raise ValueError("the route direction is part of the heading layout: route_radius needs heading=True")
+    _need_heading_for_route(heading, route_radius is not None)
     if geo is None:
         geo = geometry(position, target, obstacle_position)
     if heading:
@@ -203,8 +206,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         super().__init__()
         self.world_size, self.v_max, self.extended = float(world_size), float(v_max), bool(extended)
         self.target_tolerance, self.heading = float(target_tolerance), bool(heading)
-        if route_radius is not None and not self.heading:
-            raise ValueError("the route direction is part of the heading layout: route_radius needs heading=True")
+        _need_heading_for_route(self.heading, route_radius is not None)
         self.route_radius = None if route_radius is None else float(route_radius)
         self.route_team_radius = None if route_team_radius is None else float(route_team_radius)
         self.in_keys = list(in_keys)
