@@ -95,13 +95,15 @@ class GoToTargetController(TensorDictModuleBase):
         return cls(scenario.u_max, scenario.v_max, **kwargs)
 
     def action(self, position: torch.Tensor, velocity: torch.Tensor, target: torch.Tensor,
-               obstacle_position: Optional[torch.Tensor] = None) -> torch.Tensor:
+               obstacle_position: Optional[torch.Tensor] = None, way: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The action [..., N, d]; ``way`` (unit [..., N, d]), when given, is the direction to fly instead of
+        the target's or the route's (a caller that already has the route)."""
         offset = target - position
         distance = offset.norm(dim=-1, keepdim=True)
         speed = torch.minimum((2 * self.braking * self.u_max * distance).sqrt(), distance.new_tensor(self.v_max))
-        if self.route_radius is None:
+        if way is None and self.route_radius is None:
             way = offset / distance.clamp_min(1e-12)
-        else:
+        elif way is None:
             way = route_direction(position, target, obstacle_position, self.route_radius,
                                   team_radius=self.route_team_radius)
         desired = way * speed

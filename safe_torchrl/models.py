@@ -28,6 +28,7 @@ from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
+from safe_torchrl.assist import RouteAssist
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
@@ -123,6 +124,7 @@ def make_actor(
     device: torch.device | str = "cpu",
     layer_kwargs: Optional[dict] = None,
     action_frame: str = "heading",
+    route_assist: Optional[Tuple[float, float]] = None,
 ) -> Tuple[TensorDictSequential, TensorDictModule]:
     """The deterministic actor, and its last module (the safety layer or the identity).
 
@@ -131,6 +133,9 @@ def make_actor(
     :class:`HOCBFSafetyTransform`, the naive combination the paper argues against: the losses
     see the unsafe nominal action). ``action_frame``: with a heading-frame observation, the frame
     the network acts in: "heading" or "route" (needs ``observation="route"``; see FrameToWorld).
+    ``route_assist``: None, or (θ₀, θ₁) degrees: a :class:`~safe_torchrl.assist.RouteAssist` after the
+    network hands the nominal action to the route follower where the route turns from the target
+    by more than θ₀ (wholly beyond θ₁); needs ``observation="route"``.
     """
     if safety not in SAFETY_MODES:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
@@ -155,6 +160,8 @@ def make_actor(
     )
     to_world = FrameToWorld(sc.u_max, route_key=KEYS["observation"] if action_frame == "route" else None)
     nominal = [net, squash, to_world] if heading else [net, squash]
+    if route_assist is not None:
+        nominal.append(RouteAssist.from_scenario(sc, blend=tuple(route_assist)))
     if safety == "hocbf":
         last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
     else:
