@@ -101,14 +101,18 @@ def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frame
                         **{key: v for key, v in common.items() if key not in kwargs})
 
 
-def load_policy(path, device: str = "cpu"):
-    """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained."""
+def load_policy(path, device: str = "cpu", assist="as_trained"):
+    """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained.
+
+    ``assist``: "as_trained", or the route assist to evaluate it with instead (None: the learned
+    actor alone; [θ0, θ1]); it has no weights, so any checkpoint loads either way."""
     ckpt = load(path)
     cfg = OmegaConf.create(ckpt["config"])
     cfg.device = device
     scenario = make_scenario(cfg)
+    blend = route_assist(cfg) if assist == "as_trained" else None if assist is None else tuple(float(b) for b in assist)
     actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, device,
-                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg))
+                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg), route_assist=blend)
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt
 
@@ -116,6 +120,12 @@ def load_policy(path, device: str = "cpu"):
 def action_frame(cfg: DictConfig) -> str:
     """The frame the actor acts in (runs from before ``model.action_frame`` existed: heading)."""
     return cfg.model.get("action_frame", "heading")
+
+
+def route_assist(cfg: DictConfig):
+    """The route assist's (θ0, θ1) in degrees, or None (runs from before ``model.route_assist``: None)."""
+    blend = cfg.model.get("route_assist", None)
+    return None if blend is None else tuple(float(b) for b in blend)
 
 
 def require(cfg: DictConfig, ok: bool, key: str, rule: str) -> None:
@@ -143,6 +153,14 @@ def validate_config(cfg: DictConfig) -> None:
         need(cfg.env.observation == "route", "model.action_frame",
              f"heading unless env.observation=route (the route frame needs the route): with "
              f"env.observation={cfg.env.observation} add model.action_frame=heading")
+    blend = cfg.model.get("route_assist", None)
+    if blend is not None:
+        need(OmegaConf.is_list(blend) and len(blend) == 2 and all(isinstance(b, (int, float)) for b in blend)
+             and 0 <= blend[0] < blend[1] <= 180, "model.route_assist",
+             "null or [θ0, θ1] degrees with 0 <= θ0 < θ1 <= 180")
+        need(cfg.env.observation == "route", "model.route_assist",
+             f"null unless env.observation=route (the assist reads the route from the observation): with "
+             f"env.observation={cfg.env.observation} add model.route_assist=null")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
                                 "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
                                 "checkpoint.interval", "threads"))

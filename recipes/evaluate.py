@@ -1,6 +1,7 @@
 """Evaluate a trained policy, deterministically and shielded as it was trained.
 
     python recipes/evaluate.py checkpoint=results/checkpoints/maddpg_cbf_safe_seed0.pt episodes=100 seed=1000
+    python recipes/evaluate.py checkpoint=... route_assist=null      # the learned actor alone, without the route assist
 
 Writes ``eval.json`` (the same keys as the training run's) to the hydra run directory.
 """
@@ -13,8 +14,9 @@ from pathlib import Path
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
+from safe_torchrl.assist import RouteAssist
 from safe_torchrl.evaluation import evaluate, failure_modes
 
 from common import load_policy, make_env
@@ -25,7 +27,11 @@ def main(cfg: DictConfig) -> None:
     if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
         raise ValueError(f"config episodes={cfg.episodes!r} is invalid: must be a positive int")
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    actor, scenario, train_cfg, ckpt = load_policy(cfg.checkpoint, cfg.device)
+    assist = cfg.get("route_assist", "as_trained")
+    if not (assist in ("as_trained", None) or (OmegaConf.is_list(assist) and len(assist) == 2)):
+        raise ValueError(f"config route_assist={assist!r} is invalid: must be as_trained, null or [θ0, θ1] degrees")
+    actor, scenario, train_cfg, ckpt = load_policy(cfg.checkpoint, cfg.device,
+                                                   assist=OmegaConf.to_object(assist) if OmegaConf.is_list(assist) else assist)
     env = make_env(train_cfg, scenario, cfg.episodes, cfg.seed)
     metrics = evaluate(actor, scenario, episodes=cfg.episodes, seed=cfg.seed, env=env, record=cfg.record)
     trajectories = metrics.pop("trajectories", None)
@@ -37,6 +43,7 @@ def main(cfg: DictConfig) -> None:
         "test_collisions_per_drone": metrics["collisions_per_drone"],
         "algorithm": train_cfg.algorithm, "safety": train_cfg.safety, "init": train_cfg.env.init,
         "train_seed": train_cfg.seed, "eval_seed": cfg.seed, "checkpoint": str(cfg.checkpoint),
+        "route_assist": next((list(m.blend) for m in actor if isinstance(m, RouteAssist)), None),
     }
     if trajectories is not None:  # where the drones that did not get home ended (evaluation.failure_modes)
         summary["failure_modes"] = failure_modes(trajectories, scenario)

@@ -32,8 +32,8 @@ from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
 from safe_torchrl.objectives import SafeDDPGLoss
 
-from common import (RunLogger, action_frame, base_env, batch_frames, make_collector, make_env, make_scenario, shield_kwargs,
-                    validate_config)
+from common import (RunLogger, action_frame, base_env, batch_frames, make_collector, make_env, make_scenario, route_assist,
+                    shield_kwargs, validate_config)
 
 
 def crossed(before: int, after: int, every: int) -> bool:
@@ -52,7 +52,8 @@ def main(cfg: DictConfig) -> None:
 
     # ---------------------------------------------------------------- components
     actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
-                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg))
+                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg),
+                          route_assist=route_assist(cfg))
     iterations = cfg.collector.total_frames // cfg.collector.frames_per_batch
     policy, noise = make_exploration_policy(
         actor, scenario, cfg.exploration.sigma_init, cfg.exploration.sigma_end,

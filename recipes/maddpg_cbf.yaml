@@ -43,6 +43,7 @@ model:
   hidden: [256, 128]     # paper: 128 x 64 for actor and critic (README: what we tried)
   share_params: false
   action_frame: route    # with a heading-frame observation: heading | route (env.observation=route: axis 1 along the route)
+  route_assist: [15, 60] # null | [θ0, θ1] degrees: the nominal action goes over to the route follower as the route turns from the target by θ0..θ1 (safe_torchrl/assist.py)
 
 collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
@@ -82,7 +83,7 @@ logger:
   group: null
 
 checkpoint:
-  interval: 10           # iterations
+  interval: 25           # iterations (each writes the replay buffer, ~1 s when full)
   keep: false            # also keep checkpoints/iter_XXXXX.pt at every checkpoint
 
 hydra:

@@ -12,3 +12,4 @@ shield:
 model:
   hidden: [128, 64]
   action_frame: heading     # the route frame needs the route observation (with extended: the world frame)
+  route_assist: null        # the assist reads the route from the observation
