@@ -8,7 +8,8 @@ its own target, blind to obstacles and teammates), the same with the shield's de
 the same controller along the route round the blocking obstacles (``route_radius``, the route
 observation's direction; with and without the escape),
 and the shipped MADDPG-CBF policy (results/checkpoints/maddpg_cbf_safe_seed0.pt) as trained and
-with the escape added at test time. For each: success with its Wilson 95 % interval, collisions,
+with the escape added at test time; a policy trained with the route assist also runs with the
+assist removed (the learned actor alone), one trained without it with the assist added. For each: success with its Wilson 95 % interval, collisions,
 slack share, and where the drones that did not arrive ended (failure_modes).
 """
 
@@ -26,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
 from common import load_policy, shield_kwargs  # noqa: E402
+from safe_torchrl.assist import RouteAssist  # noqa: E402
 from safe_torchrl.baselines import GoToTargetController  # noqa: E402
 from safe_torchrl.evaluation import evaluate, failure_modes  # noqa: E402
 from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
@@ -77,6 +79,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(ROOT / "results" / "checkpoints" / "maddpg_cbf_safe_seed0.pt"))
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--assist", type=float, nargs=2, default=[15.0, 60.0],
+                    help="(θ0, θ1) of the '+ route assist at test' row, for a policy trained without it")
     ap.add_argument("--escape", type=float, default=0.1, help="escape_distance of the '+ escape' rows, km")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_baseline.json"))
     args = ap.parse_args()
@@ -99,6 +103,12 @@ def main() -> None:
         "MADDPG-CBF (shipped)": actor,
         "MADDPG-CBF (shipped) + escape at test": shielded(actor[:-1], args.escape),
     }
+    learned = [m for m in actor if not isinstance(m, RouteAssist)]
+    if len(learned) < len(actor):  # what the learned actor does alone, and what the assist adds
+        policies["MADDPG-CBF (shipped), route assist removed at test"] = TensorDictSequential(*learned)
+    elif scenario.observation == "route":
+        policies["MADDPG-CBF (shipped) + route assist at test"] = TensorDictSequential(
+            *learned[:-1], RouteAssist.from_scenario(scenario, blend=tuple(args.assist)), learned[-1])
     rows = compare(policies, scenario, args.episodes, args.seed)
     write(rows, args.out, checkpoint=checkpoint_label(args.checkpoint), episodes=args.episodes, seed=args.seed,
           escape_distance=args.escape)

@@ -31,7 +31,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from common import action_frame, make_scenario, shield_kwargs  # noqa: E402
+from common import action_frame, make_scenario, route_assist, shield_kwargs  # noqa: E402
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv  # noqa: E402
 from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy  # noqa: E402
@@ -39,22 +39,23 @@ from safe_torchrl.safety import HOCBFSafetyTransform  # noqa: E402
 
 
 def setup(first_defaults: bool):
-    """(scenario, network sizes, shield keywords, actor frame) of the recipe's defaults, or of its first ones."""
+    """(scenario, network sizes, shield keywords, actor keywords) of the recipe's defaults, or of its first ones."""
     if first_defaults:
-        return DroneScenario(observation="extended"), (128, 64), {}, "heading"
+        return DroneScenario(observation="extended"), (128, 64), {}, {"action_frame": "heading"}
     cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "recipes" / "maddpg_cbf.yaml")
-    return make_scenario(cfg), tuple(cfg.model.hidden), shield_kwargs(cfg), action_frame(cfg)
+    return (make_scenario(cfg), tuple(cfg.model.hidden), shield_kwargs(cfg),
+            {"action_frame": action_frame(cfg), "route_assist": route_assist(cfg)})
 
 
 def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int, batch: int,
                        first_defaults: bool = False):
     """Yields (collect seconds, update seconds) of each training iteration of one variant."""
     torch.manual_seed(0)
-    sc, hidden, shield, frame = setup(first_defaults)
+    sc, hidden, shield, actor_kwargs = setup(first_defaults)
     env = MultiDroneEnv(sc, num_envs=num_envs, seed=0)
     if safety == "filter":
         env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, **shield))
-    actor, _ = make_actor(sc, safety, hidden, layer_kwargs=shield, action_frame=frame)
+    actor, _ = make_actor(sc, safety, hidden, layer_kwargs=shield, **actor_kwargs)
     policy, noise = make_exploration_policy(actor, sc)
     loss = DDPGLoss(actor, make_critic(sc, hidden=hidden), delay_actor=True, delay_value=True)
     loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"), done=("agents", "done"),
