@@ -1,0 +1,38 @@
+# @package _global_
+# The paper's comparison (§5.2) on the recipe's *current* defaults (route observation and frame,
+# route assist, 256 x 128, poles 0.4 with the escape): {MADDPG, IDDPG} × {CBF layer, CBF filter,
+# no shield} × {SI, UI} × 3 seeds, two runs at a time. paper_sweep.yaml is the same grid on the
+# first defaults. Interrupt it at will: running it again resumes every unfinished run from its
+# checkpoint and skips the finished ones.
+#
+#   python recipes/maddpg_cbf.py +experiment=paper_sweep_default
+#   python recipes/summarize.py sweep_dir=runs/paper_sweep_default prefix=default_ ship_prefix=sweep_
+#
+# Every variant's actor has the route assist in front of it (with safety=none too: the assist
+# steers, it does not shield), so the comparison isolates the shield.
+defaults:
+  - /launcher: local        # joblib, 2 jobs (recipes/launcher/local.yaml)
+  - _self_
+
+resume: auto
+threads: 1                       # one core per run, two runs side by side
+collector:
+  total_frames: 480000           # per-run budget: 150 iterations of 3200 frames (≈ 11 min two at a time)
+eval:
+  interval: 25
+logger:
+  group: paper_sweep_default
+checkpoint:
+  interval: 10
+
+hydra:
+  mode: MULTIRUN
+  sweep:
+    dir: runs/paper_sweep_default
+    subdir: ${algorithm}_${safety}_${env.init}_s${seed}
+  sweeper:
+    params:                      # first listed varies slowest: SI seed 0's comparison comes first
+      env.init: safe,unsafe
+      seed: 0,1,2
+      safety: hocbf,none,filter
+      algorithm: maddpg,iddpg
