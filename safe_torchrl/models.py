@@ -14,6 +14,8 @@ scene): ``tanh → ("agents", "frame_action") ─ FrameToWorld ─▶ ("agents",
 and the critic reads each drone's safe action turned into that drone's frame (WorldToFrame).
 ``make_actor(action_frame="route")`` (with ``observation="route"``) has the network act in the
 route frame instead (first axis along the route round what blocks the way; FrameToWorld).
+``make_actor(route_assist=(θ₀, θ₁))`` adds a :class:`~safe_torchrl.assist.RouteAssist` last in
+the nominal chain, so the noise and the shield act on the blended nominal action.
 """
 
 from __future__ import annotations
