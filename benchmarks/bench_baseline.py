@@ -9,8 +9,9 @@ the same controller along the route round the blocking obstacles (``route_radius
 observation's direction; with and without the escape),
 and the shipped MADDPG-CBF policy (results/checkpoints/maddpg_cbf_safe_seed0.pt) as trained and
 with the escape added at test time; a policy trained with the route assist also runs with the
-assist removed (the learned actor alone), one trained without it with the assist added. For each: success with its Wilson 95 % interval, collisions,
-slack share, and where the drones that did not arrive ended (failure_modes).
+assist removed (the learned actor alone), one trained without it with the assist added. For each:
+success with its Wilson 95 % interval, collisions, slack share, and where the drones that did not
+arrive ended (failure_modes).
 """
 
 from __future__ import annotations

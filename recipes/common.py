@@ -101,18 +101,25 @@ def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frame
                         **{key: v for key, v in common.items() if key not in kwargs})
 
 
-def load_policy(path, device: str = "cpu", assist="as_trained"):
-    """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained.
+def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained"):
+    """The run's deterministic actor and its last module (``make_actor`` with every option the config sets).
 
-    ``assist``: "as_trained", or the route assist to evaluate it with instead (None: the learned
-    actor alone; [θ0, θ1]); it has no weights, so any checkpoint loads either way."""
+    ``assist``: "as_trained" (the config's ``model.route_assist``), or the route assist to build it
+    with instead (None: the learned actor alone; [θ0, θ1]); it has no weights, so a checkpoint's
+    actor loads into either."""
+    blend = route_assist(cfg) if assist == "as_trained" else None if assist is None else tuple(float(b) for b in assist)
+    return make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
+                      layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg), route_assist=blend)
+
+
+def load_policy(path, device: str = "cpu", assist="as_trained"):
+    """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained
+    (``assist``: see :func:`build_actor`)."""
     ckpt = load(path)
     cfg = OmegaConf.create(ckpt["config"])
     cfg.device = device
     scenario = make_scenario(cfg)
-    blend = route_assist(cfg) if assist == "as_trained" else None if assist is None else tuple(float(b) for b in assist)
-    actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, device,
-                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg), route_assist=blend)
+    actor, _ = build_actor(cfg, scenario, assist)
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt
 

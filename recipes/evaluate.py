@@ -30,8 +30,7 @@ def main(cfg: DictConfig) -> None:
     assist = cfg.get("route_assist", "as_trained")
     if not (assist in ("as_trained", None) or (OmegaConf.is_list(assist) and len(assist) == 2)):
         raise ValueError(f"config route_assist={assist!r} is invalid: must be as_trained, null or [θ0, θ1] degrees")
-    actor, scenario, train_cfg, ckpt = load_policy(cfg.checkpoint, cfg.device,
-                                                   assist=OmegaConf.to_object(assist) if OmegaConf.is_list(assist) else assist)
+    actor, scenario, train_cfg, ckpt = load_policy(cfg.checkpoint, cfg.device, assist=assist)
     env = make_env(train_cfg, scenario, cfg.episodes, cfg.seed)
     metrics = evaluate(actor, scenario, episodes=cfg.episodes, seed=cfg.seed, env=env, record=cfg.record)
     trajectories = metrics.pop("trajectories", None)

@@ -29,11 +29,11 @@ from tqdm import tqdm
 
 from safe_torchrl.checkpoint import atomic_save, export_policy, load, rng_state, set_rng_state
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
-from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
+from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
 from safe_torchrl.objectives import SafeDDPGLoss
 
-from common import (RunLogger, action_frame, base_env, batch_frames, make_collector, make_env, make_scenario, route_assist,
-                    shield_kwargs, validate_config)
+from common import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env, make_scenario,
+                    validate_config)
 
 
 def crossed(before: int, after: int, every: int) -> bool:
@@ -51,9 +51,7 @@ def main(cfg: DictConfig) -> None:
     scenario = make_scenario(cfg)
 
     # ---------------------------------------------------------------- components
-    actor, _ = make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
-                          layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg),
-                          route_assist=route_assist(cfg))
+    actor, _ = build_actor(cfg, scenario)
     iterations = cfg.collector.total_frames // cfg.collector.frames_per_batch
     policy, noise = make_exploration_policy(
         actor, scenario, cfg.exploration.sigma_init, cfg.exploration.sigma_end,
