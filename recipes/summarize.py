@@ -8,6 +8,8 @@ Writes to ``out_dir``: ``summary.json`` ({alg: {init: {...}}}, see
 ``summary.md`` (the README table), ``fig6_reward.png``, ``fig7_train_collisions.png``,
 ``fig8_test_collisions.png``, ``fig9_trajectories.png``, ``fig10_drone1.png``, and the small
 policies of ``ship_seeds`` under ``checkpoints/``. Unfinished runs are listed, not summarised.
+``inits=[unsafe]`` summarises one half of a sweep on its own (with its own ``prefix``), e.g. when
+the two halves ran in different sittings or on different machines.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from omegaconf import DictConfig
 
 from safe_torchrl.evaluation import evaluate
 from safe_torchrl.plots import LABELS, plot_curves, plot_drone_signals, plot_test_collisions, plot_trajectories
-from safe_torchrl.sweep import find_runs, paper_claims, read_curve, summarize
+from safe_torchrl.sweep import INITS, find_runs, paper_claims, read_curve, summarize
 
 from common import load_policy, make_env
 
@@ -79,13 +81,17 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    inits = list(cfg.inits)
+    if not inits or set(inits) - set(INITS):
+        raise SystemExit(f"inits must be a non-empty subset of {list(INITS)}, got {inits}")
     runs, pending = find_runs(cfg.sweep_dir)
+    runs = [r for r in runs if r["init"] in inits]
     if not runs:
-        raise SystemExit(f"no finished run under {cfg.sweep_dir} ({len(pending)} unfinished)")
+        raise SystemExit(f"no finished run with init in {inits} under {cfg.sweep_dir} ({len(pending)} unfinished)")
     summary = summarize(runs)
     p = cfg.prefix
     (out / f"{p}summary.json").write_text(json.dumps(summary, indent=2))
-    claims = {init: paper_claims(summary, init) for init in ("safe", "unsafe")}
+    claims = {init: paper_claims(summary, init) for init in inits}
     (out / f"{p}claims.json").write_text(json.dumps(claims, indent=2))
     (out / f"{p}summary.md").write_text(table(summary) + "\n\n" + claims_table(claims) + "\n")
 
@@ -102,16 +108,19 @@ def main(cfg: DictConfig) -> None:
                 out / f"{p}fig7_train_collisions.png", title="Collisions during training (contact-steps)", log=True)
     plot_test_collisions(summary, out / f"{p}fig8_test_collisions.png")
 
-    # one test round per algorithm (Fig. 9) and drone 1 of MADDPG-CBF (Fig. 10), seed-0 SI policies
+    # one test round per algorithm (Fig. 9) and drone 1 of MADDPG-CBF (Fig. 10), seed-0 policies of
+    # SI as in the paper (UI where only UI is summarised)
     first = {}
     for r in sorted(runs, key=lambda r: r["seed"]):
         first.setdefault((r["name"], r["init"]), r)
+    init = "safe" if any(i == "safe" for _, i in first) else "unsafe"
     trajectories, scenario = {}, None
-    for name in [n for n in LABELS if (n, "safe") in first]:
-        trajectories[name], scenario = record(first[(name, "safe")], cfg)
+    for name in [n for n in LABELS if (n, init) in first]:
+        trajectories[name], scenario = record(first[(name, init)], cfg)
     if trajectories:
         plot_trajectories(trajectories, out / f"{p}fig9_trajectories.png", episode=cfg.episode,
-                          world_size=scenario.world_size, title=f"Test episode {cfg.episode} (seed {cfg.eval_seed}), SI")
+                          world_size=scenario.world_size,
+                          title=f"Test episode {cfg.episode} (seed {cfg.eval_seed}), {'SI' if init == 'safe' else 'UI'}")
         name = "maddpg_cbf" if "maddpg_cbf" in trajectories else next(iter(trajectories))
         plot_drone_signals(trajectories[name], out / f"{p}fig10_drone1.png", episode=cfg.episode, drone=0,
                            u_max=scenario.u_max, dt=scenario.dt, title=f"{LABELS.get(name, name)}: drone 1")

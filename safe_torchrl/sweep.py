@@ -24,7 +24,10 @@ import numpy as np
 
 from safe_torchrl.evaluation import wilson_interval
 
-__all__ = ["ALGORITHM_NAMES", "algorithm_name", "find_runs", "read_curve", "summarize", "paper_claims"]
+__all__ = ["ALGORITHM_NAMES", "INITS", "algorithm_name", "find_runs", "read_curve", "summarize", "paper_claims"]
+
+#: the recipe's ``env.init`` values: SI (safe initialisation) and UI (unsafe)
+INITS = ("safe", "unsafe")
 
 #: (algorithm, safety) of the recipe -> name in the summary
 ALGORITHM_NAMES = {

@@ -71,6 +71,18 @@ def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path):
     assert (tmp_path / "checkpoints" / "sweep_maddpg_cbf_safe_seed0.pt").is_file()
 
 
+def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tmp_path):
+    sweep, _, _ = tiny_sweep  # SI runs only
+    env = {**os.environ, "HYDRA_FULL_ERROR": "1"}
+    for inits, message in [("[unsafe]", "no finished run with init in ['unsafe']"),
+                           ("[bogus]", "inits must be a non-empty subset"), ("[]", "inits must be a non-empty subset")]:
+        proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "summarize.py"), f"sweep_dir={sweep}",
+                               f"out_dir={tmp_path}", f"inits={inits}"], capture_output=True, text=True, env=env,
+                              cwd=ROOT, timeout=200)
+        assert proc.returncode != 0 and message in proc.stderr, (inits, proc.stderr[-2000:])
+    assert list(tmp_path.iterdir()) == []  # refused before writing anything
+
+
 def test_the_slurm_launcher_config_composes():
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="pip install -e '.[cluster]'")
     proc = _run("maddpg_cbf.py", "+experiment=paper_sweep", "launcher=slurm", "--cfg", "hydra")
