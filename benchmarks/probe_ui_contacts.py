@@ -1,0 +1,108 @@
+"""Where the test contacts of unsafe-initialisation (UI) policies come from: the starts, or the flight.
+
+    python benchmarks/probe_ui_contacts.py      # the shipped UI seed-0 policies of paper_sweep_default
+    python benchmarks/probe_ui_contacts.py --checkpoint runs/paper_sweep_default/maddpg_hocbf_unsafe_s1/checkpoints/policy.pt
+
+Under UI, drones may start inside each other's safety distance, touching. No shield can undo a
+contact that is there at t = 0. It can keep a drone that has once been free from touching again.
+For each policy this runs deterministic test episodes on its own training scenes (the env as the
+run built it, so a ``filter`` policy's env shield is there) and splits the contact-steps (drone
+and step in contact with a teammate or an obstacle, the env's own flags) into:
+
+- those in episodes that start with a contact and those in episodes that do not;
+- those of a drone *after* its first contact-free state ("after free"): contacts the policy and
+  shield could have avoided. For a CBF policy these are the number to read.
+
+It also gives the step of the last contact in each episode. Writes
+benchmarks/results/probe_ui_contacts.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "recipes"))
+
+from bench_baseline import checkpoint_label, write  # noqa: E402
+from common import load_policy, make_env  # noqa: E402
+from safe_torchrl.envs import dynamics  # noqa: E402
+from safe_torchrl.evaluation import evaluate  # noqa: E402
+
+SHIPPED = [ROOT / "results" / "checkpoints" / f"sweep_default_{name}_unsafe_seed0.pt"
+           for name in ("maddpg_cbf", "iddpg_cbf", "maddpg_filter", "iddpg_filter", "maddpg", "iddpg")]
+
+
+def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
+    """Split the contact-steps of recorded ``trajectories`` (see :func:`safe_torchrl.evaluation.evaluate`).
+
+    A state's contacts use the env's rule (:func:`safe_torchrl.envs.dynamics.contacts`); the
+    flags ``collision_team|obstacle`` [E, T, N] are those of the states after each step, and the
+    start state [E, N] is evaluated here from the recorded positions.
+    """
+    tr = trajectories
+    geo = dynamics.geometry(torch.as_tensor(tr["positions"][:, 0]), torch.as_tensor(tr["targets"]),
+                            torch.as_tensor(tr["obstacles"]))
+    team0, obstacle0 = dynamics.contacts(geo, torch.as_tensor(tr["radii"]), drone_radius)
+    start = (team0 | obstacle0).numpy()  # [E, N]
+    # contact-steps as the evaluation counts them: a teammate contact and an obstacle contact are two
+    counts = tr["collision_team"].astype(np.int64) + tr["collision_obstacle"].astype(np.int64)  # [E, T, N]
+    contact = np.concatenate([start[:, None], counts > 0], axis=1)  # [E, T+1, N], in contact at state t
+    free = np.cumsum(~contact, axis=1) > 0  # contact-free at some state <= t
+    after_free = counts * free[:, :-1]  # contacts at state t+1 of a drone that was free at some state <= t
+    steps = counts.sum(axis=(1, 2))  # per episode
+    starts = start.any(-1)
+    touched = counts.sum(-1) > 0  # [E, T]
+    last = [int(np.nonzero(touched[e])[0].max()) + 1 if touched[e].any() else 0 for e in range(len(counts))]
+    return {
+        "episodes": int(len(counts)),
+        "contact_steps_per_drone_per_episode": float(counts.sum() / (counts.shape[0] * counts.shape[2])),
+        "episodes_starting_in_contact": int(starts.sum()),
+        "drones_starting_in_contact": int(start.sum()),
+        "contact_steps": int(steps.sum()),
+        "contact_steps_in_episodes_starting_in_contact": int(steps[starts].sum()),
+        "contact_steps_in_other_episodes": int(steps[~starts].sum()),
+        "contact_steps_after_free": int(after_free.sum()),
+        "episodes_with_contact_after_free": int((after_free.sum(axis=(1, 2)) > 0).sum()),
+        "last_contact_step_max": int(max(last)),
+        "last_contact_step_median": float(np.median([s for s in last if s > 0])) if any(last) else 0.0,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", nargs="+", default=[str(p) for p in SHIPPED])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1000, help="the runs' test seed")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "probe_ui_contacts.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    rows = {}
+    print("| policy | success | contact-steps / drone / episode | episodes starting in contact | contact-steps: "
+          "in those / in the others | after free | last contact step (median, max) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for path in args.checkpoint:
+        actor, scenario, cfg, _ = load_policy(path)
+        if cfg.env.init != "unsafe":
+            raise SystemExit(f"{path} was trained with env.init={cfg.env.init}; this probe is for UI policies")
+        env = make_env(cfg, scenario, args.episodes, args.seed)
+        m = evaluate(actor, scenario, episodes=args.episodes, seed=args.seed, env=env, record=True)
+        row = {"success_rate": m["success_rate"], "test_collisions_per_drone": m.get("collisions_per_drone"),
+               **contact_accounting(m["trajectories"], scenario.drone_radius)}
+        name = Path(path).stem
+        rows[name] = {"checkpoint": checkpoint_label(path), "algorithm": cfg.algorithm, "safety": cfg.safety, **row}
+        print(f"| {name} | {row['success_rate']:.2f} | {row['contact_steps_per_drone_per_episode']:.2f} "
+              f"| {row['episodes_starting_in_contact']} | {row['contact_steps_in_episodes_starting_in_contact']} / "
+              f"{row['contact_steps_in_other_episodes']} | {row['contact_steps_after_free']} "
+              f"| {row['last_contact_step_median']:.0f}, {row['last_contact_step_max']} |")
+    write(rows, args.out, episodes=args.episodes, seed=args.seed)
+
+
+if __name__ == "__main__":
+    main()

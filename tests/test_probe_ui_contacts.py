@@ -1,0 +1,34 @@
+"""The UI contact probe's split of contact-steps (benchmarks/probe_ui_contacts.py) on a hand-built record."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from probe_ui_contacts import contact_accounting  # noqa: E402
+
+
+def test_contacts_are_split_into_start_contacts_and_contacts_after_a_drone_was_free():
+    r = 0.01
+    e, t, n = 2, 3, 2
+    positions = np.zeros((e, t + 1, n, 2))
+    positions[0, 0] = [[0.0, 0.0], [0.015, 0.0]]  # episode 0 starts with its drones touching (< 2r)
+    positions[1, 0] = [[0.0, 0.0], [0.5, 0.0]]    # episode 1 starts free and stays free
+    team = np.zeros((e, t, n), bool)
+    obstacle = np.zeros((e, t, n), bool)
+    team[0, 0] = True         # still touching after step 1: a start contact, not avoidable
+    obstacle[0, 2, 0] = True  # drone 1 was free after step 2, touches an obstacle after step 3
+    record = {"positions": positions, "targets": np.ones((e, n, 2)), "obstacles": np.full((e, 1, 2), 2.0),
+              "radii": np.full((e, 1), 0.1), "collision_team": team, "collision_obstacle": obstacle}
+    got = contact_accounting(record, r)
+    assert got["episodes_starting_in_contact"] == 1 and got["drones_starting_in_contact"] == 2
+    assert got["contact_steps"] == 3
+    assert got["contact_steps_in_episodes_starting_in_contact"] == 3 and got["contact_steps_in_other_episodes"] == 0
+    assert got["contact_steps_after_free"] == 1 and got["episodes_with_contact_after_free"] == 1
+    assert got["last_contact_step_max"] == 3 and got["last_contact_step_median"] == 3
+    assert got["contact_steps_per_drone_per_episode"] == 3 / (e * n)
+
+    obstacle[0, 2, 0] = False  # without the late contact every contact is the start's
+    got = contact_accounting(record, r)
+    assert got["contact_steps_after_free"] == 0 and got["last_contact_step_max"] == 1
