@@ -35,7 +35,7 @@ from common import load_policy, make_env  # noqa: E402
 from safe_torchrl.envs import dynamics  # noqa: E402
 from safe_torchrl.evaluation import evaluate  # noqa: E402
 
-SHIPPED = [ROOT / "results" / "checkpoints" / f"sweep_default_{name}_unsafe_seed0.pt"
+SHIPPED = [ROOT / "results" / "checkpoints" / f"sweep_default_ui_{name}_unsafe_seed0.pt"
            for name in ("maddpg_cbf", "iddpg_cbf", "maddpg_filter", "iddpg_filter", "maddpg", "iddpg")]
 
 
