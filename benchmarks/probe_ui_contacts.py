@@ -1,7 +1,8 @@
 """Where the test contacts of unsafe-initialisation (UI) policies come from: the starts, or the flight.
 
     python benchmarks/probe_ui_contacts.py      # the shipped UI seed-0 policies of paper_sweep_default
-    python benchmarks/probe_ui_contacts.py --checkpoint runs/paper_sweep_default/maddpg_hocbf_unsafe_s1/checkpoints/policy.pt
+    python benchmarks/probe_ui_contacts.py --out benchmarks/results/probe_ui_contacts_all.json \
+        --checkpoint runs/paper_sweep_default/*_{hocbf,filter}_unsafe_s*/checkpoints/policy.pt   # every shielded UI run
 
 Under UI, drones may start inside each other's safety distance, touching. No shield can undo a
 contact that is there at t = 0. It can keep a drone that has once been free from touching again.
@@ -95,7 +96,8 @@ def main() -> None:
         m = evaluate(actor, scenario, episodes=args.episodes, seed=args.seed, env=env, record=True)
         row = {"success_rate": m["success_rate"], "test_collisions_per_drone": m.get("collisions_per_drone"),
                **contact_accounting(m["trajectories"], scenario.drone_radius)}
-        name = Path(path).stem
+        name = Path(path).stem  # a run's own checkpoint is named by its run directory
+        name = Path(path).parents[1].name if name in ("policy", "last") else name
         rows[name] = {"checkpoint": checkpoint_label(path), "algorithm": cfg.algorithm, "safety": cfg.safety, **row}
         print(f"| {name} | {row['success_rate']:.2f} | {row['contact_steps_per_drone_per_episode']:.2f} "
               f"| {row['episodes_starting_in_contact']} | {row['contact_steps_in_episodes_starting_in_contact']} / "

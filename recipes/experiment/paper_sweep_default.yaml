@@ -6,7 +6,10 @@
 # checkpoint and skips the finished ones.
 #
 #   python recipes/maddpg_cbf.py +experiment=paper_sweep_default
-#   python recipes/summarize.py sweep_dir=runs/paper_sweep_default prefix=default_ ship_prefix=sweep_
+#   python recipes/summarize.py sweep_dir=runs/paper_sweep_default prefix=default_ inits=[safe]
+#   python recipes/summarize.py sweep_dir=runs/paper_sweep_default prefix=default_ui_ inits=[unsafe]
+#   (or both halves in one: prefix=default_; the committed results are the two halves, which ran
+#   on different machines)
 #
 # Every variant's actor has the route assist in front of it (with safety=none too: the assist
 # steers, it does not shield), so the comparison isolates the shield.
