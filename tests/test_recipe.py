@@ -94,7 +94,8 @@ def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
      ("optim.intervention_coef=-1", "optim.intervention_coef"), ("optim.saturation_coef=-1", "optim.saturation_coef"),
      ("env.observation=heading", "add model.action_frame=heading"), ("model.action_frame=polar", "model.action_frame"),
      ("env.observation=heading model.action_frame=heading", "add model.route_assist=null"),
-     ("model.route_assist=[60,15]", "model.route_assist"), ("model.route_assist=[30]", "model.route_assist")],
+     ("model.route_assist=[60,15]", "model.route_assist"), ("model.route_assist=[30]", "model.route_assist"),
+     ("model.route_assist=[false,true]", "model.route_assist")],
 )
 def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, message):
     proc = run(tmp_path, *override.split(), check=False)
