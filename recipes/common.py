@@ -162,8 +162,8 @@ def validate_config(cfg: DictConfig) -> None:
              f"env.observation={cfg.env.observation} add model.action_frame=heading")
     blend = cfg.model.get("route_assist", None)
     if blend is not None:
-        need(OmegaConf.is_list(blend) and len(blend) == 2 and all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in blend)
-             and 0 <= blend[0] < blend[1] <= 180, "model.route_assist",
+        angles = OmegaConf.is_list(blend) and all(type(b) in (int, float) for b in blend)  # bools are ints
+        need(angles and len(blend) == 2 and 0 <= blend[0] < blend[1] <= 180, "model.route_assist",
              "null or [θ0, θ1] degrees with 0 <= θ0 < θ1 <= 180")
         need(cfg.env.observation == "route", "model.route_assist",
              f"null unless env.observation=route (the assist reads the route from the observation): with "
