@@ -1,8 +1,9 @@
 # @package _global_
 # Beyond the paper on the recipe's current defaults (route observation and frame, route assist,
 # 256 x 128, poles 0.4 with the escape): a larger 2-D scene (6 drones, 4 obstacles in a 3 km
-# square), MADDPG-CBF. scene_large.yaml is the same scene on the first defaults; the world and
-# the episodes grow with the swarm as there (4.24 km / 0.1 km/s + 10 s < 75 s).
+# square), MADDPG-CBF. The world grows with the swarm so the scene is not just crowded; episodes
+# grow with the world so the farthest target stays reachable (4.24 km / 0.1 km/s + 10 s < 75 s).
+# scene_large.yaml is the same scene on the first defaults (it includes this file).
 #   python recipes/maddpg_cbf.py +experiment=scene_large_default
 #   python recipes/summarize.py sweep_dir=runs/scene_large_default prefix=large_default_
 resume: auto
