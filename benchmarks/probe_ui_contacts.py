@@ -7,8 +7,9 @@
 Under UI, drones may start inside each other's safety distance, touching. No shield can undo a
 contact that is there at t = 0. It can keep a drone that has once been free from touching again.
 For each policy this runs deterministic test episodes on its own training scenes (the env as the
-run built it, so a ``filter`` policy's env shield is there) and splits the contact-steps (drone
-and step in contact with a teammate or an obstacle, the env's own flags) into:
+run built it, so a ``filter`` policy's env shield is there) and splits the contact-steps (the
+env's own flags, counted as the evaluation counts them: a drone touching a teammate and an
+obstacle in one step is two) into:
 
 - those in episodes that start with a contact and those in episodes that do not;
 - those of a drone *after* its first contact-free state ("after free"): contacts the policy and

@@ -79,16 +79,16 @@ def record(run: dict, cfg: DictConfig) -> dict:
 @hydra.main(config_path=".", config_name="summarize", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
-    out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     inits = list(cfg.inits)
     if not inits or set(inits) - set(INITS):
         raise SystemExit(f"inits must be a non-empty subset of {list(INITS)}, got {inits}")
+    out = Path(cfg.out_dir)
     runs, pending = find_runs(cfg.sweep_dir)
     runs = [r for r in runs if r["init"] in inits]
     if not runs:
         raise SystemExit(f"no finished run with init in {inits} under {cfg.sweep_dir} ({len(pending)} unfinished)")
     summary = summarize(runs)
+    out.mkdir(parents=True, exist_ok=True)
     p = cfg.prefix
     (out / f"{p}summary.json").write_text(json.dumps(summary, indent=2))
     claims = {init: paper_claims(summary, init) for init in inits}
@@ -113,7 +113,7 @@ def main(cfg: DictConfig) -> None:
     first = {}
     for r in sorted(runs, key=lambda r: r["seed"]):
         first.setdefault((r["name"], r["init"]), r)
-    init = "safe" if any(i == "safe" for _, i in first) else "unsafe"
+    init = "safe" if any(r["init"] == "safe" for r in runs) else "unsafe"
     trajectories, scenario = {}, None
     for name in [n for n in LABELS if (n, init) in first]:
         trajectories[name], scenario = record(first[(name, init)], cfg)

@@ -25,6 +25,7 @@ COLORS = {
     "maddpg_filter": "tab:purple", "iddpg_filter": "tab:brown",
 }
 INIT_TITLES = {"safe": "safe initialisation (SI)", "unsafe": "unsafe initialisation (UI)"}
+INIT_COLORS = {"safe": "tab:gray", "unsafe": "tab:olive"}
 
 Curve = Tuple[np.ndarray, np.ndarray]
 
@@ -78,15 +79,14 @@ def plot_curves(curves: Dict[str, Dict[str, List[Curve]]], ylabel: str, path, *,
 def plot_test_collisions(summary: dict, path) -> Path:
     """Grouped bars: test collisions per drone (mean over seeds) per algorithm, SI and UI (Fig. 8)."""
     names = [n for n in LABELS if n in summary] + [n for n in summary if n not in LABELS]
-    inits = [i for i in ("safe", "unsafe") if any(i in summary[n] for n in names)]
+    inits = [i for i in INIT_TITLES if any(i in summary[n] for n in names)]
     fig = Figure(figsize=(7.5, 3.8), layout="constrained")
     ax = fig.subplots()
     width = 0.8 / len(inits)
     for k, init in enumerate(inits):
         values = [summary[n].get(init, {}).get("test_collisions_per_drone") for n in names]
         xs = np.arange(len(names)) + (k - (len(inits) - 1) / 2) * width
-        ax.bar(xs, [v or 0.0 for v in values], width, label=INIT_TITLES[init],
-               color={"safe": "tab:gray", "unsafe": "tab:olive"}[init])
+        ax.bar(xs, [v or 0.0 for v in values], width, label=INIT_TITLES[init], color=INIT_COLORS[init])
         for x, v in zip(xs, values):
             ax.text(x, (v or 0.0), "n/a" if v is None else f"{v:.2f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(np.arange(len(names)), [_label(n) for n in names], rotation=20, ha="right", fontsize=8)

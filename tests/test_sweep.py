@@ -22,11 +22,12 @@ TINY = [
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def _run(script, *args):
+def _run(script, *args, check=True):
     env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "HYDRA_FULL_ERROR": "1"}
     proc = subprocess.run([sys.executable, str(ROOT / "recipes" / script), *args], capture_output=True, text=True,
                           env=env, cwd=ROOT, timeout=400)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    if check:
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 
 
@@ -73,12 +74,9 @@ def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path):
 
 def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tmp_path):
     sweep, _, _ = tiny_sweep  # SI runs only
-    env = {**os.environ, "HYDRA_FULL_ERROR": "1"}
     for inits, message in [("[unsafe]", "no finished run with init in ['unsafe']"),
                            ("[bogus]", "inits must be a non-empty subset"), ("[]", "inits must be a non-empty subset")]:
-        proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "summarize.py"), f"sweep_dir={sweep}",
-                               f"out_dir={tmp_path}", f"inits={inits}"], capture_output=True, text=True, env=env,
-                              cwd=ROOT, timeout=200)
+        proc = _run("summarize.py", f"sweep_dir={sweep}", f"out_dir={tmp_path}", f"inits={inits}", check=False)
         assert proc.returncode != 0 and message in proc.stderr, (inits, proc.stderr[-2000:])
     assert list(tmp_path.iterdir()) == []  # refused before writing anything
 
