@@ -18,20 +18,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 from tensordict.nn import TensorDictSequential
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
 
-from common import load_policy, shield_kwargs  # noqa: E402
-from safe_torchrl.assist import RouteAssist  # noqa: E402
-from safe_torchrl.baselines import GoToTargetController  # noqa: E402
-from safe_torchrl.evaluation import evaluate, failure_modes  # noqa: E402
-from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
+from safe_torchrl.training import load_policy, shield_kwargs
+from safe_torchrl.assist import RouteAssist
+from safe_torchrl.baselines import GoToTargetController
+from safe_torchrl.evaluation import evaluate, failure_modes
+from safe_torchrl.safety import HOCBFSafetyLayer
 
 
 def compare(policies: dict, scenario, episodes: int, seed: int) -> dict:

@@ -20,17 +20,14 @@ import argparse
 import itertools
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from test_forward_invariance import POLICIES, SCENES  # noqa: E402  (one definition of the grid)
-
-from safe_torchrl.envs import MultiDroneEnv  # noqa: E402
-from safe_torchrl.safety import HOCBFSafetyTransform  # noqa: E402
+from safe_torchrl.envs import MultiDroneEnv
+from safe_torchrl.safety import HOCBFSafetyTransform
+from safe_torchrl.testing.invariance import POLICIES, SCENES  # one definition of the grid
 
 CONFIGS = {
     "velocity": dict(team_mode="velocity"),

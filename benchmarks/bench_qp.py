@@ -31,20 +31,15 @@ import math
 import os
 import platform
 import statistics
-import sys
 import time
 import warnings
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-
-from safe_torchrl.safety import native  # noqa: E402
-from safe_torchrl.safety.qp import kkt_residual, solve_qp, solve_qp_full  # noqa: E402
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-from test_qp import cvx_solve  # noqa: E402  (one cvxpy/Clarabel reference for tests and benchmark)
+from safe_torchrl.safety import native
+from safe_torchrl.safety.qp import kkt_residual, solve_qp, solve_qp_full
+from safe_torchrl.testing.qp_problems import cvx_solve  # one cvxpy/Clarabel reference for tests and benchmark
 
 BATCHES = (1, 3, 96, 768, 3072, 12288)
 F64 = torch.float64

@@ -36,11 +36,10 @@ from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
 
-from common import make_collector  # noqa: E402
-from safe_torchrl.envs import DroneScenario  # noqa: E402
-from safe_torchrl.models import make_actor, make_exploration_policy  # noqa: E402
+from safe_torchrl.training import make_collector
+from safe_torchrl.envs import DroneScenario
+from safe_torchrl.models import make_actor, make_exploration_policy
 
 
 def collection(workers: int, backend: str, threads: int, batches: int, num_envs: int = 32, sync: bool = True) -> dict:

@@ -19,7 +19,6 @@ import argparse
 import json
 import platform
 import statistics
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -30,12 +29,11 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from common import action_frame, make_scenario, route_assist, shield_kwargs  # noqa: E402
+from safe_torchrl.training import action_frame, make_scenario, route_assist, shield_kwargs
 
-from safe_torchrl.envs import DroneScenario, MultiDroneEnv  # noqa: E402
-from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy  # noqa: E402
-from safe_torchrl.safety import HOCBFSafetyTransform  # noqa: E402
+from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
+from safe_torchrl.safety import HOCBFSafetyTransform
 
 
 def setup(first_defaults: bool):

@@ -41,10 +41,10 @@ import torch
 
 warnings.filterwarnings("ignore")
 
-from torchrl.envs import TransformedEnv  # noqa: E402
-from torchrl.envs.libs.vmas import VmasEnv  # noqa: E402
+from torchrl.envs import TransformedEnv
+from torchrl.envs.libs.vmas import VmasEnv
 
-from safe_torchrl.integrations.vmas import (  # noqa: E402
+from safe_torchrl.integrations.vmas import (
     DEFAULT_MARGIN,
     DEFAULT_POLES,
     ObstacleNavigationScenario,

@@ -45,18 +45,18 @@ import torch
 
 warnings.filterwarnings("ignore")
 
-from tensordict.nn import NormalParamExtractor, TensorDictModule  # noqa: E402
-from torch import nn  # noqa: E402
-from torchrl.collectors import Collector  # noqa: E402
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement  # noqa: E402
-from torchrl.envs import TransformedEnv  # noqa: E402
-from torchrl.envs.libs.vmas import VmasEnv  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
-from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal  # noqa: E402
-from torchrl.objectives import ClipPPOLoss, ValueEstimators  # noqa: E402
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
+from torchrl.envs import TransformedEnv
+from torchrl.envs.libs.vmas import VmasEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
-from bench_vmas import add_shares, contact_counts  # noqa: E402  (the same accounting as the random-policy bench)
-from safe_torchrl.integrations.vmas import (  # noqa: E402
+from bench_vmas import add_shares, contact_counts  # the same accounting as the random-policy bench
+from safe_torchrl.integrations.vmas import (
     DEFAULT_MARGIN,
     DEFAULT_POLES,
     ObstacleNavigationScenario,

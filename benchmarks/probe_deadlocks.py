@@ -24,12 +24,11 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_baseline import compare, write  # noqa: E402  (one evaluation table for both scripts)
-from safe_torchrl.baselines import GoToTargetController  # noqa: E402
-from safe_torchrl.envs import DroneScenario  # noqa: E402
-from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
+from bench_baseline import compare, write  # one evaluation table for both scripts
+from safe_torchrl.baselines import GoToTargetController
+from safe_torchrl.envs import DroneScenario
+from safe_torchrl.safety import HOCBFSafetyLayer
 
 
 class GeodesicGoToTarget(TensorDictModuleBase):

@@ -15,17 +15,15 @@ moves. Writes benchmarks/results/probe_held.json.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_baseline import checkpoint_label, load_hocbf_policy, write  # noqa: E402
-from safe_torchrl.evaluation import barrier_gaps, evaluate  # noqa: E402
+from bench_baseline import checkpoint_label, load_hocbf_policy, write
+from safe_torchrl.evaluation import barrier_gaps, evaluate
 
 
 def failing_drones(trajectories: dict, scenario, touch: float = 0.01) -> list:

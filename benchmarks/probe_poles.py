@@ -13,19 +13,16 @@ poles 0.2 was found, before any run was trained with faster ones.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from tensordict.nn import TensorDictSequential
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_baseline import checkpoint_label, compare, load_hocbf_policy, write  # noqa: E402
-from common import shield_kwargs  # noqa: E402
-from safe_torchrl.baselines import GoToTargetController  # noqa: E402
-from safe_torchrl.safety import HOCBFSafetyLayer  # noqa: E402
+from bench_baseline import checkpoint_label, compare, load_hocbf_policy, write
+from safe_torchrl.training import shield_kwargs
+from safe_torchrl.baselines import GoToTargetController
+from safe_torchrl.safety import HOCBFSafetyLayer
 
 
 def main() -> None:

@@ -22,59 +22,18 @@ benchmarks/results/probe_ui_contacts.json.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-sys.path.insert(0, str(ROOT / "recipes"))
 
-from bench_baseline import checkpoint_label, write  # noqa: E402
-from common import load_policy, make_env  # noqa: E402
-from safe_torchrl.envs import dynamics  # noqa: E402
-from safe_torchrl.evaluation import evaluate  # noqa: E402
+from bench_baseline import checkpoint_label, write
+from safe_torchrl.training import load_policy, make_env
+from safe_torchrl.evaluation import contact_accounting, evaluate
 
 SHIPPED = [ROOT / "results" / "checkpoints" / f"sweep_default_ui_{name}_unsafe_seed0.pt"
            for name in ("maddpg_cbf", "iddpg_cbf", "maddpg_filter", "iddpg_filter", "maddpg", "iddpg")]
-
-
-def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
-    """Split the contact-steps of recorded ``trajectories`` (see :func:`safe_torchrl.evaluation.evaluate`).
-
-    A state's contacts use the env's rule (:func:`safe_torchrl.envs.dynamics.contacts`); the
-    flags ``collision_team|obstacle`` [E, T, N] are those of the states after each step, and the
-    start state [E, N] is evaluated here from the recorded positions.
-    """
-    tr = trajectories
-    geo = dynamics.geometry(torch.as_tensor(tr["positions"][:, 0]), torch.as_tensor(tr["targets"]),
-                            torch.as_tensor(tr["obstacles"]))
-    team0, obstacle0 = dynamics.contacts(geo, torch.as_tensor(tr["radii"]), drone_radius)
-    start = (team0 | obstacle0).numpy()  # [E, N]
-    # contact-steps as the evaluation counts them: a teammate contact and an obstacle contact are two
-    counts = tr["collision_team"].astype(np.int64) + tr["collision_obstacle"].astype(np.int64)  # [E, T, N]
-    contact = np.concatenate([start[:, None], counts > 0], axis=1)  # [E, T+1, N], in contact at state t
-    free = np.cumsum(~contact, axis=1) > 0  # contact-free at some state <= t
-    after_free = counts * free[:, :-1]  # contacts at state t+1 of a drone that was free at some state <= t
-    steps = counts.sum(axis=(1, 2))  # per episode
-    starts = start.any(-1)
-    touched = counts.sum(-1) > 0  # [E, T]
-    last = [int(np.nonzero(touched[e])[0].max()) + 1 if touched[e].any() else 0 for e in range(len(counts))]
-    return {
-        "episodes": int(len(counts)),
-        "contact_steps_per_drone_per_episode": float(counts.sum() / (counts.shape[0] * counts.shape[2])),
-        "episodes_starting_in_contact": int(starts.sum()),
-        "drones_starting_in_contact": int(start.sum()),
-        "contact_steps": int(steps.sum()),
-        "contact_steps_in_episodes_starting_in_contact": int(steps[starts].sum()),
-        "contact_steps_in_other_episodes": int(steps[~starts].sum()),
-        "contact_steps_after_free": int(after_free.sum()),
-        "episodes_with_contact_after_free": int((after_free.sum(axis=(1, 2)) > 0).sum()),
-        "last_contact_step_max": int(max(last)),
-        "last_contact_step_median": float(np.median([s for s in last if s > 0])) if any(last) else 0.0,
-    }
 
 
 def main() -> None:

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from safe_torchrl.assist import RouteAssist
 from safe_torchrl.evaluation import evaluate, failure_modes
 
-from common import load_policy, make_env
+from safe_torchrl.training import load_policy, make_env
 
 
 @hydra.main(config_path=".", config_name="evaluate", version_base="1.3")

@@ -33,7 +33,7 @@ from safe_torchrl.envs import MultiDroneEnv
 from safe_torchrl.evaluation import evaluate, shield_metrics
 from safe_torchrl.safety import HOCBFSafetyTransform
 
-from common import RunLogger, make_scenario, require, require_positive_ints
+from safe_torchrl.training import RunLogger, make_scenario, require, require_positive_ints
 
 LOG_PROB = ("agents", "action_log_prob")
 

@@ -32,7 +32,7 @@ from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
 from safe_torchrl.objectives import SafeDDPGLoss
 
-from common import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env, make_scenario,
+from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env, make_scenario,
                     validate_config)
 
 

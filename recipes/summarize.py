@@ -26,7 +26,7 @@ from safe_torchrl.evaluation import evaluate
 from safe_torchrl.plots import LABELS, plot_curves, plot_drone_signals, plot_test_collisions, plot_trajectories
 from safe_torchrl.sweep import INITS, find_runs, paper_claims, read_curve, summarize
 
-from common import load_policy, make_env
+from safe_torchrl.training import load_policy, make_env
 
 
 def table(summary: dict) -> str:

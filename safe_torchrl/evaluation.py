@@ -42,11 +42,13 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from safe_torchrl.envs import dynamics
 from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 
 __all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "failure_modes", "barrier_gaps",
+           "contact_accounting",
            "SHIELD_METRICS"]
 
 #: Keys of the shield metrics; they are None when the rollout carries no shield diagnostics.
@@ -507,3 +509,39 @@ def failure_modes(trajectories: Dict[str, np.ndarray], scenario: DroneScenario, 
     other = ~(home | wedged | on_obstacle | on_team | is_short)
     return {"home": int(home.sum()), "wedged": int(wedged.sum()), "obstacle_barrier": int(on_obstacle.sum()),
             "teammate_barrier": int(on_team.sum()), "short": int(is_short.sum()), "other": int(other.sum())}
+
+
+def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
+    """Split the contact-steps of recorded ``trajectories`` (see :func:`safe_torchrl.evaluation.evaluate`).
+
+    A state's contacts use the env's rule (:func:`safe_torchrl.envs.dynamics.contacts`); the
+    flags ``collision_team|obstacle`` [E, T, N] are those of the states after each step, and the
+    start state [E, N] is evaluated here from the recorded positions.
+    """
+    tr = trajectories
+    geo = dynamics.geometry(torch.as_tensor(tr["positions"][:, 0]), torch.as_tensor(tr["targets"]),
+                            torch.as_tensor(tr["obstacles"]))
+    team0, obstacle0 = dynamics.contacts(geo, torch.as_tensor(tr["radii"]), drone_radius)
+    start = (team0 | obstacle0).numpy()  # [E, N]
+    # contact-steps as the evaluation counts them: a teammate contact and an obstacle contact are two
+    counts = tr["collision_team"].astype(np.int64) + tr["collision_obstacle"].astype(np.int64)  # [E, T, N]
+    contact = np.concatenate([start[:, None], counts > 0], axis=1)  # [E, T+1, N], in contact at state t
+    free = np.cumsum(~contact, axis=1) > 0  # contact-free at some state <= t
+    after_free = counts * free[:, :-1]  # contacts at state t+1 of a drone that was free at some state <= t
+    steps = counts.sum(axis=(1, 2))  # per episode
+    starts = start.any(-1)
+    touched = counts.sum(-1) > 0  # [E, T]
+    last = [int(np.nonzero(touched[e])[0].max()) + 1 if touched[e].any() else 0 for e in range(len(counts))]
+    return {
+        "episodes": int(len(counts)),
+        "contact_steps_per_drone_per_episode": float(counts.sum() / (counts.shape[0] * counts.shape[2])),
+        "episodes_starting_in_contact": int(starts.sum()),
+        "drones_starting_in_contact": int(start.sum()),
+        "contact_steps": int(steps.sum()),
+        "contact_steps_in_episodes_starting_in_contact": int(steps[starts].sum()),
+        "contact_steps_in_other_episodes": int(steps[~starts].sum()),
+        "contact_steps_after_free": int(after_free.sum()),
+        "episodes_with_contact_after_free": int((after_free.sum(axis=(1, 2)) > 0).sum()),
+        "last_contact_step_max": int(max(last)),
+        "last_contact_step_median": float(np.median([s for s in last if s > 0])) if any(last) else 0.0,
+    }

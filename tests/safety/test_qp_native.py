@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from safe_torchrl.safety import native, solve_qp_full
-from test_qp import generic_problems, hocbf_problems
+from safe_torchrl.testing.qp_problems import generic_problems, hocbf_problems
 
 F64 = torch.float64
 needs_kernel = pytest.mark.skipif(not native.available(), reason=native.status())

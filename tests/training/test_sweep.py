@@ -1,9 +1,6 @@
 """The reproduction sweep: hydra multirun on the joblib launcher, resume-in-place, summarizer, figures."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +10,7 @@ from safe_torchrl.evaluation import wilson_interval
 from safe_torchrl.plots import plot_drone_signals, plot_trajectories
 from safe_torchrl.sweep import find_runs, paper_claims, read_curve, summarize
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = [
     "env.num_envs=4", "env.max_steps=20", "collector.frames_per_batch=80", "collector.total_frames=160",
     "buffer.batch_size=32", "buffer.size=1000", "optim.updates_per_batch=2", "eval.episodes=4",
@@ -22,17 +19,16 @@ TINY = [
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def _run(script, *args, check=True):
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "HYDRA_FULL_ERROR": "1"}
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / script), *args], capture_output=True, text=True,
-                          env=env, cwd=ROOT, timeout=400)
-    if check:
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return proc
+@pytest.fixture(scope="module")
+def _run(run_script):
+    """A recipe script (``maddpg_cbf.py``, ``summarize.py``) with arguments."""
+    def go(script, *args, check=True):
+        return run_script(f"recipes/{script}", *args, check=check)
+    return go
 
 
 @pytest.fixture(scope="module")
-def tiny_sweep(tmp_path_factory):
+def tiny_sweep(tmp_path_factory, _run):
     """Two runs of the paper sweep (MADDPG-CBF and MADDPG, SI, seed 0) on the joblib launcher."""
     sweep = tmp_path_factory.mktemp("sweep")
     args = ["+experiment=paper_sweep", f"hydra.sweep.dir={sweep}", *TINY,
@@ -41,7 +37,7 @@ def tiny_sweep(tmp_path_factory):
     return sweep, args, first
 
 
-def test_sweep_runs_every_job_and_reruns_resume_in_place(tiny_sweep):
+def test_sweep_runs_every_job_and_reruns_resume_in_place(tiny_sweep, _run):
     sweep, args, first = tiny_sweep
     assert "Joblib" in first.stdout + first.stderr  # hydra's joblib launcher ran the jobs
     runs, pending = find_runs(sweep)
@@ -52,7 +48,7 @@ def test_sweep_runs_every_job_and_reruns_resume_in_place(tiny_sweep):
     assert stamp == {r["dir"]: Path(r["dir"], "eval.json").stat().st_mtime_ns for r in find_runs(sweep)[0]}
 
 
-def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path):
+def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path, _run):
     sweep, _, _ = tiny_sweep
     _run("summarize.py", f"sweep_dir={sweep}", f"out_dir={tmp_path}", "episodes=2")
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -72,7 +68,7 @@ def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path):
     assert (tmp_path / "checkpoints" / "sweep_maddpg_cbf_safe_seed0.pt").is_file()
 
 
-def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tmp_path):
+def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tmp_path, _run):
     sweep, _, _ = tiny_sweep  # SI runs only
     for inits, message in [("[unsafe]", "no finished run with init in ['unsafe']"),
                            ("[bogus]", "inits must be a non-empty subset"), ("[]", "inits must be a non-empty subset")]:
@@ -81,7 +77,7 @@ def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tm
     assert list(tmp_path.iterdir()) == []  # refused before writing anything
 
 
-def test_the_slurm_launcher_config_composes():
+def test_the_slurm_launcher_config_composes(_run):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="pip install -e '.[cluster]'")
     proc = _run("maddpg_cbf.py", "+experiment=paper_sweep", "launcher=slurm", "--cfg", "hydra")
     assert "SlurmLauncher" in proc.stdout and "submitit_folder" in proc.stdout

@@ -1,12 +1,7 @@
 """Tests for safe_torchrl.safety.qp: the certified batched QP solver.
 
-Reference answers come from cvxpy + Clarabel (an independent interior-point
-solver run to tight tolerances).  Problem families:
-
-* HOCBF-shaped: z = (u, ε), Q = diag(1, …, 1, Kε), p = (−u_rl, 0), barrier rows
-  [a, −1]·z ≤ b (some active, some not) and box rows ±u_i ≤ u_max;
-* generic: random SPD Q and rows, feasible by construction (h = G z_feas + s,
-  s ≥ 0 with exact zeros in float64, so degenerate vertices occur).
+Reference answers come from cvxpy + Clarabel; the problem families are those of
+:mod:`safe_torchrl.testing.qp_problems`.
 """
 
 from __future__ import annotations
@@ -22,6 +17,7 @@ from hypothesis import strategies as st
 from safe_torchrl.safety import native
 from safe_torchrl.safety import qp as qpm
 from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
+from safe_torchrl.testing.qp_problems import cvx_solve, generic_problems, hocbf_problems, reference
 
 cp = pytest.importorskip("cvxpy")
 
@@ -33,79 +29,12 @@ F64 = torch.float64
 # --------------------------------------------------------------------------
 
 
-def hocbf_problems(B, n, n_barrier, dtype=F64, seed=0, k_eps=1e3, u_max=1.5):
-    """B HOCBF-shaped QPs with n = dim(u) + 1 variables and n_barrier + 2·dim(u) rows."""
-    g = torch.Generator().manual_seed(seed)
-    nu = n - 1
-    Q = torch.diag(torch.tensor([1.0] * nu + [k_eps], dtype=F64))
-    u_rl = 2.0 * torch.randn(B, nu, generator=g, dtype=F64)
-    p = torch.cat([-u_rl, torch.zeros(B, 1, dtype=F64)], -1)
-    a = torch.randn(B, n_barrier, nu, generator=g, dtype=F64)
-    # offsets around a·u_rl: roughly a third of the barrier rows are violated at u_rl
-    b = (a @ u_rl.unsqueeze(-1)).squeeze(-1) + 0.4 + torch.randn(B, n_barrier, generator=g, dtype=F64)
-    Gb = torch.cat([a, -torch.ones(B, n_barrier, 1, dtype=F64)], -1)
-    eye = torch.eye(nu, dtype=F64)
-    Gbox = torch.cat([torch.cat([eye, -eye]), torch.zeros(2 * nu, 1, dtype=F64)], -1).expand(B, 2 * nu, n)
-    G = torch.cat([Gb, Gbox], 1)
-    h = torch.cat([b, torch.full((B, 2 * nu), u_max, dtype=F64)], 1)
-    return tuple(t.to(dtype) for t in (Q, p, G, h))
-
-
-def generic_problems(B, n, m, dtype=F64, seed=0, tight=True):
-    """B random feasible QPs; with ``tight`` ~30% of rows are tight at z_feas."""
-    g = torch.Generator().manual_seed(seed)
-    A = torch.randn(B, n, n, generator=g, dtype=F64)
-    Q = A @ A.mT + 0.1 * torch.eye(n, dtype=F64)
-    p = torch.randn(B, n, generator=g, dtype=F64)
-    G = torch.randn(B, m, n, generator=g, dtype=F64)
-    z_feas = torch.randn(B, n, generator=g, dtype=F64)
-    s = torch.rand(B, m, generator=g, dtype=F64)
-    s = s * (torch.rand(B, m, generator=g, dtype=F64) > 0.3) if tight else s + 0.05
-    h = (G @ z_feas.unsqueeze(-1)).squeeze(-1) + s
-    return tuple(t.to(dtype) for t in (Q, p, G, h))
-
-
-def cvx_solve(Q, p, G, h):
-    """Reference minimiser by cvxpy/Clarabel (numpy float64 in, out)."""
-    n = Q.shape[-1]
-    Qs = 0.5 * (Q + Q.T)
-
-    def solve(**tols):
-        z = cp.Variable(n)
-        cons = [G @ z <= h] if G.shape[0] else []
-        cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(Qs)) + p @ z), cons).solve(
-            solver=cp.CLARABEL, **tols)
-        return np.asarray(z.value)
-
-    try:
-        return solve(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
-    except cp.error.SolverError:  # too tight for this instance: Clarabel's defaults (1e-8)
-        return solve()
-
-
-def reference(Q, p, G, h, count):
-    """cvxpy answers for the first ``count`` problems of a batch (data taken as float64)."""
-    Q, p, G, h = (t.detach().double() for t in (Q, p, G, h))
-    out = []
-    for i in range(count):
-        Qi = Q if Q.dim() == 2 else Q[i]
-        out.append(cvx_solve(Qi.numpy(), p[i].numpy(), G[i].numpy(), h[i].numpy()))
-    return torch.tensor(np.stack(out))
-
-
 def rel_err(z, z_ref):
     scale = z_ref.abs().amax(-1).clamp_min(1.0)
     return ((z.double() - z_ref).abs().amax(-1) / scale).max().item()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These tiny problems gain nothing from intra-op threads; on a shared
-    2-core machine OpenMP barriers can make them 100× slower.  Restored after."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(params=["native", "enumerate", "active_set"])

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "maddpg_cbf.py"
 TINY = [
     "env.num_envs=4", "env.max_steps=20", "collector.frames_per_batch=80", "collector.total_frames=160",
@@ -21,18 +21,18 @@ TINY = [
 ]
 
 
-def run(run_dir: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "HYDRA_FULL_ERROR": "1"}
-    proc = subprocess.run([sys.executable, str(RECIPE), *TINY, f"hydra.run.dir={run_dir}", *overrides],
-                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"recipe failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return proc
+@pytest.fixture
+def run(run_script):
+    """The recipe at TINY in ``run_dir``, with more overrides."""
+    def go(run_dir: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+        return run_script("recipes/maddpg_cbf.py", *TINY, f"hydra.run.dir={run_dir}", *overrides, check=check,
+                          timeout=300)
+    return go
 
 
 @pytest.mark.parametrize("algorithm", ["maddpg", "iddpg"])
 @pytest.mark.parametrize("safety", ["hocbf", "filter", "none"])
-def test_every_variant_writes_all_artifacts(tmp_path, algorithm, safety):
+def test_every_variant_writes_all_artifacts(tmp_path, algorithm, safety, run):
     run(tmp_path, f"algorithm={algorithm}", f"safety={safety}")
     summary = json.loads((tmp_path / "eval.json").read_text())
     for key in ("success_rate", "success_ci_low", "success_ci_high", "frames", "train_collisions_per_drone",
@@ -47,12 +47,12 @@ def test_every_variant_writes_all_artifacts(tmp_path, algorithm, safety):
         assert summary["train_collisions_per_drone"] == 0.0
 
 
-def test_wandb_offline_run_is_written(tmp_path):
+def test_wandb_offline_run_is_written(tmp_path, run):
     run(tmp_path, "logger.backend=wandb")
     assert list((tmp_path / "wandb").glob("offline-run-*"))
 
 
-def test_resume_continues_exactly(tmp_path):
+def test_resume_continues_exactly(tmp_path, run):
     a, b = tmp_path / "a", tmp_path / "b"
     common = ["collector.total_frames=240", "checkpoint.interval=1", "checkpoint.keep=true"]
     run(a, *common)
@@ -97,20 +97,20 @@ def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
      ("model.route_assist=[60,15]", "model.route_assist"), ("model.route_assist=[30]", "model.route_assist"),
      ("model.route_assist=[false,true]", "model.route_assist")],
 )
-def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, message):
+def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, message, run):
     proc = run(tmp_path, *override.split(), check=False)
     assert proc.returncode != 0
     assert message in proc.stderr + proc.stdout
     assert not (tmp_path / "checkpoints").exists()
 
 
-def test_two_collector_workers_train_and_evaluate(tmp_path):
+def test_two_collector_workers_train_and_evaluate(tmp_path, run):
     run(tmp_path, "collector.num_workers=2", "safety=filter")
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["frames"] == 160 and summary["completed"] and summary["train_collisions_per_drone"] == 0.0
 
 
-def test_asynchronous_workers_train_with_the_same_updates_per_frame(tmp_path):
+def test_asynchronous_workers_train_with_the_same_updates_per_frame(tmp_path, run):
     # collector.sync=false: 4 batches of one worker's 40 frames, one update each (2 per 80 frames,
     # as in one process); iterations, evaluations and checkpoints still count frames_per_batch
     run(tmp_path, "collector.num_workers=2", "collector.sync=false")
@@ -129,13 +129,13 @@ def test_asynchronous_workers_train_with_the_same_updates_per_frame(tmp_path):
     (["collector.sync=false", "collector.num_workers=2", "collector.backend=ray"], "collector.sync"),
     (["collector.sync=false", "collector.num_workers=2", "optim.updates_per_batch=3"], "optim.updates_per_batch"),
 ])
-def test_bad_asynchronous_collector_config_fails_at_start(tmp_path, overrides, message):
+def test_bad_asynchronous_collector_config_fails_at_start(tmp_path, overrides, message, run):
     proc = run(tmp_path, *overrides, check=False)
     assert proc.returncode != 0 and message in proc.stderr + proc.stdout
     assert not (tmp_path / "checkpoints").exists()
 
 
-def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path):
+def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path, run):
     train = tmp_path / "train"
     run(train)
     env = {**os.environ, "WANDB_MODE": "offline"}
@@ -154,7 +154,7 @@ def test_evaluate_recipe_reproduces_the_training_evaluation(tmp_path):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine (run where one is lent)")
 @pytest.mark.parametrize("safety", ["hocbf", "filter"])
-def test_recipe_runs_unchanged_on_cuda(tmp_path, safety):
+def test_recipe_runs_unchanged_on_cuda(tmp_path, safety, run):
     run(tmp_path, "device=cuda", f"safety={safety}")
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["completed"] and summary["train_collisions_per_drone"] == 0.0

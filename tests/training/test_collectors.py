@@ -1,8 +1,6 @@
 """Collection past one process: MultiSyncCollector workers and the Ray backend keep weights in sync."""
 
 import os
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,8 +10,7 @@ from torchrl.envs.utils import ExplorationType
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.models import KEYS, make_actor, make_exploration_policy
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from common import make_collector  # noqa: E402
+from safe_torchrl.training import make_collector
 
 SC = DroneScenario(max_steps=10, observation="extended")
 

@@ -10,12 +10,12 @@ import pytest
 
 pytest.importorskip("vmas", reason="vmas is an optional extra (pip install 'safe_torchrl[vmas]'); the VMAS adapter cannot be tested without it")
 
-import torch  # noqa: E402
-from torchrl.envs import TransformedEnv  # noqa: E402
-from torchrl.envs.libs.vmas import VmasEnv  # noqa: E402
-from torchrl.envs.utils import check_env_specs  # noqa: E402
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.libs.vmas import VmasEnv
+from torchrl.envs.utils import check_env_specs
 
-from safe_torchrl.integrations.vmas import (  # noqa: E402
+from safe_torchrl.integrations.vmas import (
     DEFAULT_MARGIN,
     ObstacleNavigationScenario,
     VmasShield,
@@ -30,12 +30,7 @@ from safe_torchrl.integrations.vmas import (  # noqa: E402
 POLICIES = {"random": uniform_policy, "nearest": toward_nearest_policy, "centre": toward_centre_policy}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def obstacle_env(transform, num_envs=32, seed=0, **scenario_kwargs):

@@ -1,14 +1,11 @@
 """recipes/ippo_shielded.py: TorchRL's PPO with the shield appended to the env, and without it."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = [
     "env.num_envs=16", "env.max_steps=40", "collector.frames_per_batch=640", "collector.total_frames=1920",
     "ppo.minibatch_size=320", "ppo.epochs=2", "eval.episodes=8", "eval.interval=2", "model.hidden=[32,32]",
@@ -16,18 +13,17 @@ TINY = [
 ]
 
 
-def run(run_dir, *overrides, check=True):
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "HYDRA_FULL_ERROR": "1"}
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "ippo_shielded.py"), *TINY,
-                           f"hydra.run.dir={run_dir}", *overrides], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=300)
-    if check:
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return proc
+@pytest.fixture
+def run(run_script):
+    """The PPO recipe at TINY in ``run_dir``, with more overrides."""
+    def go(run_dir, *overrides, check=True):
+        return run_script("recipes/ippo_shielded.py", *TINY, f"hydra.run.dir={run_dir}", *overrides, check=check,
+                          timeout=300)
+    return go
 
 
 @pytest.mark.parametrize("init", ["safe", "unsafe"])
-def test_shielded_ppo_trains_without_a_contact(tmp_path, init):
+def test_shielded_ppo_trains_without_a_contact(tmp_path, init, run):
     # UI starts drones inside each other's unsafe set: contacts at the start are possible there,
     # so only SI is held to zero; UI must still write everything and shield the actions.
     run(tmp_path, "shield=true", f"env.init={init}")
@@ -41,7 +37,7 @@ def test_shielded_ppo_trains_without_a_contact(tmp_path, init):
     assert (tmp_path / "csv" / "scalars" / "train" / "collisions_per_drone_cum.csv").is_file()
 
 
-def test_unshielded_ppo_and_mappo_run(tmp_path):
+def test_unshielded_ppo_and_mappo_run(tmp_path, run):
     run(tmp_path / "a", "shield=false")
     summary = json.loads((tmp_path / "a" / "eval.json").read_text())
     assert summary["shield"] is False and summary["slack_share"] is None
@@ -49,6 +45,6 @@ def test_unshielded_ppo_and_mappo_run(tmp_path):
     assert json.loads((tmp_path / "b" / "eval.json").read_text())["algorithm"] == "mappo"
 
 
-def test_bad_config_fails_at_start(tmp_path):
+def test_bad_config_fails_at_start(tmp_path, run):
     proc = run(tmp_path, "ppo.minibatch_size=100000", check=False)
     assert proc.returncode != 0 and "ppo.minibatch_size" in proc.stderr

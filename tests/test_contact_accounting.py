@@ -1,12 +1,8 @@
-"""The UI contact probe's split of contact-steps (benchmarks/probe_ui_contacts.py) on a hand-built record."""
-
-import sys
-from pathlib import Path
+"""safe_torchrl.evaluation.contact_accounting (the UI contact probe's split of contact-steps) on a hand-built record."""
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from probe_ui_contacts import contact_accounting  # noqa: E402
+from safe_torchrl.evaluation import contact_accounting
 
 
 def test_contacts_are_split_into_start_contacts_and_contacts_after_a_drone_was_free():

@@ -7,47 +7,11 @@ From unsafe starts, violated barriers must recover to h ≥ 0.
 
 import pytest
 import torch
-from tensordict.nn import TensorDictModule
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
 from safe_torchrl.envs.dynamics import geometry
 from safe_torchrl.safety import HOCBFSafetyTransform
-
-
-def random_policy(sc, seed):
-    g = torch.Generator().manual_seed(seed)
-
-    def act(p):
-        return (torch.rand(p.shape, generator=g) * 2 - 1) * sc.u_max * 2
-
-    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
-
-
-def at_nearest_obstacle(sc):
-    def act(p, o):
-        off = o.unsqueeze(-3) - p.unsqueeze(-2)  # [B, N, M, d]
-        nearest = off.norm(dim=-1).argmin(-1, keepdim=True)
-        d = off.gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, p.shape[-1])).squeeze(-2)
-        return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9) * sc.u_max * 5
-
-    return TensorDictModule(act, in_keys=[("agents", "position"), ("obstacles", "position")], out_keys=[("agents", "action")])
-
-
-def at_swarm_centre(sc):
-    def act(p):
-        d = p.mean(-2, keepdim=True) - p
-        return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9) * sc.u_max * 5
-
-    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
-
-
-POLICIES = {"random": lambda sc: random_policy(sc, 0), "nearest_obstacle": at_nearest_obstacle, "swarm_centre": at_swarm_centre}
-SCENES = {
-    "2d_n3_m2": DroneScenario(),
-    "3d_n3_m2": DroneScenario(dim=3),
-    "2d_n8_m3": DroneScenario(n_drones=8, n_obstacles=3),
-    "3d_n8_m3": DroneScenario(n_drones=8, n_obstacles=3, dim=3),
-}
+from safe_torchrl.testing.invariance import POLICIES, SCENES, random_policy
 
 
 # with the deadlock escape on too (tests/test_escape.py), for the policies that press into barriers,

@@ -1,0 +1,54 @@
+"""Config → env and actor: what a recipe builds, and loading a saved run's policy."""
+
+from __future__ import annotations
+
+from functools import partial
+
+from omegaconf import DictConfig, OmegaConf
+
+from safe_torchrl.checkpoint import load
+from safe_torchrl.envs import DroneScenario
+from safe_torchrl.factory import make_env as build_env
+from safe_torchrl.models import make_actor
+from safe_torchrl.training.config import action_frame, make_scenario, route_assist, shield_kwargs
+
+__all__ = ["base_env", "make_env", "env_factory", "build_actor", "load_policy"]
+
+
+def base_env(env):
+    """The MultiDroneEnv under any transforms."""
+    return getattr(env, "base_env", env)
+
+
+def make_env(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int):
+    """The batched env of a run; with ``safety=filter`` the shield is part of it."""
+    return env_factory(cfg, scenario, num_envs, seed)()
+
+
+def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int):
+    """A picklable zero-argument callable building :func:`make_env`'s env (for workers, Ray actors)."""
+    shield = shield_kwargs(cfg) if cfg.safety == "filter" else None  # the losses never see this shield
+    return partial(build_env, scenario, num_envs, seed, cfg.device, shield)
+
+
+def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained"):
+    """The run's deterministic actor and its last module (``make_actor`` with every option the config sets).
+
+    ``assist``: "as_trained" (the config's ``model.route_assist``), or the route assist to build it
+    with instead (None: the learned actor alone; [θ0, θ1]); it has no weights, so a checkpoint's
+    actor loads into either."""
+    blend = route_assist(cfg) if assist == "as_trained" else None if assist is None else tuple(float(b) for b in assist)
+    return make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
+                      layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg), route_assist=blend)
+
+
+def load_policy(path, device: str = "cpu", assist="as_trained"):
+    """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained
+    (``assist``: see :func:`build_actor`)."""
+    ckpt = load(path)
+    cfg = OmegaConf.create(ckpt["config"])
+    cfg.device = device
+    scenario = make_scenario(cfg)
+    actor, _ = build_actor(cfg, scenario, assist)
+    actor.load_state_dict(ckpt["actor"])
+    return actor, scenario, cfg, ckpt
