@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safe_torchrl.safety import native
-from safe_torchrl.safety import qp as qpm
+from safe_torchrl.safety._qp import _exact as qp_exact  # _ENUM_DIRECT_MAX picks the torch method
 from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
 from safe_torchrl.testing.qp_problems import cvx_solve, generic_problems, hocbf_problems, reference
 
@@ -46,7 +46,7 @@ def path(request, monkeypatch):
             pytest.skip(native.status())
         yield request.param
         return
-    monkeypatch.setattr(qpm, "_ENUM_DIRECT_MAX", 1 << 30 if request.param == "enumerate" else 0)
+    monkeypatch.setattr(qp_exact, "_ENUM_DIRECT_MAX", 1 << 30 if request.param == "enumerate" else 0)
     with native.disabled():
         yield request.param
 
@@ -105,14 +105,14 @@ def test_paths_agree():
     """The compiled kernel, enumeration and the dual active-set method give the same answers."""
     Q, p, G, h = generic_problems(400, 3, 10, seed=5, tight=False)  # unique multipliers
     answers = []
-    old = qpm._ENUM_DIRECT_MAX
+    old = qp_exact._ENUM_DIRECT_MAX
     try:
         with native.disabled():
             for limit in (0, 1 << 30):  # torch: dual active set, then enumeration
-                qpm._ENUM_DIRECT_MAX = limit
+                qp_exact._ENUM_DIRECT_MAX = limit
                 answers.append(solve_qp_full(Q, p, G, h))
     finally:
-        qpm._ENUM_DIRECT_MAX = old
+        qp_exact._ENUM_DIRECT_MAX = old
     if native.available():
         answers.append(solve_qp_full(Q, p, G, h))
     a = answers[0]
