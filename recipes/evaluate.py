@@ -1,6 +1,6 @@
 """Evaluate a trained policy, deterministically and shielded as it was trained.
 
-    python recipes/evaluate.py checkpoint=results/checkpoints/maddpg_cbf_safe_seed0.pt episodes=100 seed=1000
+    python recipes/evaluate.py checkpoint=results/default/policy.pt episodes=100 seed=1000
     python recipes/evaluate.py checkpoint=... route_assist=null      # the learned actor alone, without the route assist
 
 Writes ``eval.json`` (the same keys as the training run's) to the hydra run directory.

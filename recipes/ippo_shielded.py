@@ -33,7 +33,9 @@ from safe_torchrl.envs import MultiDroneEnv
 from safe_torchrl.evaluation import evaluate, shield_metrics
 from safe_torchrl.safety import HOCBFSafetyTransform
 
-from safe_torchrl.training import RunLogger, make_scenario, require, require_positive_ints
+from safe_torchrl.training import RunLogger, make_scenario, register_schema, require, require_positive_ints
+
+register_schema()  # env.* and shield_kwargs.* default to the library's own values (ippo_shielded.yaml)
 
 LOG_PROB = ("agents", "action_log_prob")
 

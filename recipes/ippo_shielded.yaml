@@ -1,34 +1,20 @@
 # IPPO / MAPPO on MultiDroneEnv, the HOCBF shield appended to the env as a TorchRL transform.
 #   python recipes/ippo_shielded.py                 # shielded IPPO
 #   python recipes/ippo_shielded.py shield=false    # the same PPO without the shield
+defaults:                # env.* and shield_kwargs.*: the library's own defaults (safe_torchrl/training/config.py)
+  - env: library
+  - shield@shield_kwargs: library
+  - _self_
+
 seed: 0
 shield: true             # append HOCBFSafetyTransform to the env (the only safety-specific line)
 centralised_critic: false  # false: IPPO, true: MAPPO
 device: cpu
 threads: 2
 
-env:                     # any DroneScenario field; see safe_torchrl/envs/scenario.py
-  n_drones: 3
-  n_obstacles: 2
-  dim: 2
-  world_size: 2.0
-  drone_radius: 0.1
-  obstacle_radius: 0.2
-  barrier_margin: 0.05
-  dt: 0.5
-  v_max: 0.1
-  u_max: 0.02
-  max_steps: 100
-  target_tolerance: 0.01
-  init: safe             # safe (SI) | unsafe (UI)
-  reward_weights: [1.0, 1.0, 1.0, 1.0, 1.0]
-  team_bonus: 5.0
-  observation: extended  # paper | extended (adds obstacle offsets and teammate velocities)
+env:                     # any DroneScenario field (safe_torchrl/envs/scenario.py)
   num_envs: 64           # parallel scenes in the batched env
-
-shield_kwargs:           # HOCBFSafetyTransform.from_scenario keywords
-  poles: [0.2, 0.2]
-  team_mode: velocity
+# shield_kwargs.*: any HOCBFSafetyLayer keyword, for HOCBFSafetyTransform.from_scenario
 
 model:
   hidden: [128, 128]

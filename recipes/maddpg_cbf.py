@@ -24,16 +24,16 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
-from torchrl.objectives import SoftUpdate, ValueEstimators
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from tqdm import tqdm
 
 from safe_torchrl.checkpoint import atomic_save, export_policy, load, rng_state, set_rng_state
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
-from safe_torchrl.objectives import SafeDDPGLoss
+from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env,
+                                  make_scenario, register_schema, validate_config)
 
-from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env, make_scenario,
-                    validate_config)
+register_schema()  # env.*, shield.*, model.* default to the library's own values (maddpg_cbf.yaml)
 
 
 def crossed(before: int, after: int, every: int) -> bool:
@@ -59,9 +59,9 @@ def main(cfg: DictConfig) -> None:
     )
     critic = make_critic(scenario, centralized=cfg.algorithm == "maddpg", hidden=cfg.model.hidden,
                          share_params=cfg.model.share_params, device=cfg.device)
-    loss = SafeDDPGLoss(actor, critic, delay_actor=True, delay_value=True,
-                        intervention_coef=cfg.optim.intervention_coef if cfg.safety == "hocbf" else 0.0,
-                        u_scale=scenario.u_max, saturation_coef=cfg.optim.saturation_coef)
+    # with safety=hocbf the actor ends in the layer, so the actor loss is Q(o, u_safe(u_nom(o))) and its
+    # gradient passes through the QP (paper eq. 36-38); DDPGLoss needs nothing else for that
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
     loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"),
                   done=("agents", "done"), terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
@@ -136,7 +136,7 @@ def main(cfg: DictConfig) -> None:
         buffer.extend(data.reshape(-1))
 
         # update
-        actor_losses, critic_losses, penalties = [], [], []
+        actor_losses, critic_losses = [], []
         for _ in range(cfg.optim.updates_per_batch * frames // fpb):  # the same updates per frame either way
             batch = buffer.sample()
             out = loss(batch)
@@ -152,7 +152,6 @@ def main(cfg: DictConfig) -> None:
             target_updater.step()
             actor_losses.append(float(out["loss_actor"].detach()))
             critic_losses.append(float(out["loss_value"].detach()))
-            penalties.append(float(out["loss_intervention"]))
         collector.update_policy_weights_()
         for _ in range(state["iteration"] - done_before):
             noise.step()
@@ -175,7 +174,6 @@ def main(cfg: DictConfig) -> None:
             "train/episodes": state["train_episodes"],
             "loss/actor": sum(actor_losses) / len(actor_losses),
             "loss/critic": sum(critic_losses) / len(critic_losses),
-            "loss/intervention": sum(penalties) / len(penalties),
             "perf/frames_per_s": state["frames"] / max(wall, 1e-9),
             "perf/qp_time_share": qp_share,
             "exploration/sigma": float(noise.sigma),

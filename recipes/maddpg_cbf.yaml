@@ -1,6 +1,9 @@
 # MADDPG-CBF (paper: Drones 2024, 8(9), 481) on MultiDroneEnv. Every value can be overridden
 # on the command line, e.g. `python recipes/maddpg_cbf.py algorithm=iddpg safety=none seed=3`.
-defaults:
+defaults:                # env.*, shield.*, model.*: the library's own defaults (safe_torchrl/training/config.py)
+  - env: library
+  - shield: library
+  - model: library
   - _self_
 
 seed: 0
@@ -10,40 +13,11 @@ device: cpu
 resume: false            # continue the run in hydra.run.dir from checkpoints/last.pt; auto: if it exists
 threads: 2               # torch intra-op threads
 
-env:                     # any DroneScenario field; see safe_torchrl/envs/scenario.py
-  n_drones: 3
-  n_obstacles: 2
-  dim: 2
-  world_size: 2.0
-  drone_radius: 0.1
-  obstacle_radius: 0.2
-  barrier_margin: 0.05
-  dt: 0.5
-  v_max: 0.1
-  u_max: 0.02
-  max_steps: 100
-  target_tolerance: 0.01
-  init: safe             # safe (SI) | unsafe (UI)
-  reward_weights: [1.0, 1.0, 1.0, 1.0, 1.0]
-  team_bonus: 5.0
-  observation: route     # paper | extended (adds obstacle offsets and teammate velocities) | heading (all in each drone's heading frame; the actor acts in it) | route (heading + the direction round the obstacles that block the way)
-  num_envs: 32           # parallel scenes in the batched env
-
-shield:                  # HOCBFSafetyLayer arguments
-  poles: [0.4, 0.4]      # real poles of the HOCBF (1/s); 0.2 (the first default) made drones crawl near barriers
-  slack_weight: 1.0e6
-  team_mode: velocity    # velocity (ours) | reciprocal (the paper's split)
-  backend: exact         # exact | qpth
-  escape_distance: 0.1   # km; null = the paper's QP on the nominal as given; > 0 turns pushes into a barrier along it (layer docstring)
-  escape_mode: add       # add (a tangential push equal to the inward one is added) | slide (the inward push is replaced by it)
-  escape_merge: false    # true: obstacle pairs whose escape zones overlap escape as one capsule (no pocket between them)
-  gradient_leak: 0.0     # λ: the actor's gradient through the QP is J + λI (a drone held at a vertex of its safe set has J = 0); the action itself is unchanged
-
-model:
-  hidden: [256, 128]     # paper: 128 x 64 for actor and critic (README: what we tried)
-  share_params: false
-  action_frame: route    # with a heading-frame observation: heading | route (env.observation=route: axis 1 along the route)
-  route_assist: [15, 60] # null | [θ0, θ1] degrees: the nominal action goes over to the route follower as the route turns from the target by θ0..θ1 (safe_torchrl/assist.py)
+# env.*    any DroneScenario field (safe_torchrl/envs/scenario.py), e.g. env.dim=3 env.init=unsafe;
+#          env.num_envs: parallel scenes in the batched env (32)
+# shield.* any HOCBFSafetyLayer keyword (safe_torchrl/safety/layer.py), e.g. shield.poles=[0.3,0.3]
+# model.*  hidden (256 x 128), share_params, route_assist ([15, 60] degrees; null: the learned actor alone)
+# docs/defaults.md gives every value and why; +experiment=paper is the paper's own form.
 
 collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
@@ -62,8 +36,6 @@ optim:
   lr_actor: 3.0e-4
   lr_critic: 1.0e-3
   max_grad_norm: 1.0
-  intervention_coef: 0.0 # hocbf only: actor-loss penalty on ‖u_safe − u_nom‖²/u_max² (SafeDDPGLoss); 0.3 learnt slower
-  saturation_coef: 0.0   # actor-loss penalty on the pre-tanh output ‖a_pre‖² (keeps tanh out of saturation)
   gamma: 0.95            # paper
   tau: 0.01              # paper
 

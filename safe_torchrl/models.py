@@ -9,13 +9,14 @@ so the nominal and the executed actions are both in the data, exploration noise 
 nominal action *before* the shield (every executed action is shielded), and in ``safety="hocbf"``
 MADDPG's losses see — and backpropagate through — the safe action (paper eq. 36–38).
 
-With ``observation="heading"`` the network acts in each drone's heading frame (as it sees the
-scene): ``tanh → ("agents", "frame_action") ─ FrameToWorld ─▶ ("agents", "nominal_action")``,
-and the critic reads each drone's safe action turned into that drone's frame (WorldToFrame).
-``make_actor(action_frame="route")`` (with ``observation="route"``) has the network act in the
-route frame instead (first axis along the route round what blocks the way; FrameToWorld).
-``make_actor(route_assist=(θ₀, θ₁))`` adds a :class:`~safe_torchrl.assist.RouteAssist` last in
-the nominal chain, so the noise and the shield act on the blended nominal action.
+With the route observation (the default) the network acts in each drone's *route frame*, the
+heading frame turned so that its first axis lies along the route round what blocks the way:
+``tanh → ("agents", "frame_action") ─ FrameToWorld ─▶ ("agents", "nominal_action")``, and the
+critic reads each drone's safe action turned into that drone's heading frame (WorldToFrame), like
+its observation. With the paper's observation the network acts in world coordinates.
+``make_actor(route_assist=(θ₀, θ₁))`` (default :data:`DEFAULT_ROUTE_ASSIST`) adds a
+:class:`~safe_torchrl.assist.RouteAssist` last in the nominal chain, so the noise and the shield
+act on the blended nominal action.
 """
 
 from __future__ import annotations
@@ -35,10 +36,14 @@ from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
-__all__ = ["SAFETY_MODES", "make_actor", "make_exploration_policy", "make_critic", "KEYS", "FrameToWorld",
-           "WorldToFrame"]
+__all__ = ["SAFETY_MODES", "DEFAULT_HIDDEN", "DEFAULT_ROUTE_ASSIST", "make_actor", "make_exploration_policy",
+           "make_critic", "KEYS", "FrameToWorld", "WorldToFrame"]
 
 SAFETY_MODES = ("hocbf", "filter", "none")
+#: Hidden layers of the actor's and the critic's per-drone MLPs (the paper: 128 × 64).
+DEFAULT_HIDDEN = (256, 128)
+#: (θ₀, θ₁) degrees of the route assist: the route follower takes over as the route turns from the target.
+DEFAULT_ROUTE_ASSIST = (15.0, 60.0)
 
 KEYS = {
     "observation": ("agents", "observation"),
@@ -121,31 +126,39 @@ def _concat(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
 def make_actor(
     scenario: DroneScenario,
     safety: str = "hocbf",
-    hidden: Sequence[int] = (128, 64),
+    hidden: Sequence[int] = DEFAULT_HIDDEN,
     share_params: bool = False,
     device: torch.device | str = "cpu",
     layer_kwargs: Optional[dict] = None,
-    action_frame: str = "heading",
-    route_assist: Optional[Tuple[float, float]] = None,
+    route_assist: Optional[Tuple[float, float]] = DEFAULT_ROUTE_ASSIST,
 ) -> Tuple[TensorDictSequential, TensorDictModule]:
     """The deterministic actor, and its last module (the safety layer or the identity).
 
     ``safety``: "hocbf" ends the actor in a differentiable :class:`HOCBFSafetyLayer`; "filter" and
     "none" end it in the identity (for "filter" the shield sits in the env as a
     :class:`HOCBFSafetyTransform`, the naive combination the paper argues against: the losses
-    see the unsafe nominal action). ``action_frame``: with a heading-frame observation, the frame
-    the network acts in: "heading" or "route" (needs ``observation="route"``; see FrameToWorld).
-    ``route_assist``: None, or (θ₀, θ₁) degrees: a :class:`~safe_torchrl.assist.RouteAssist` after the
-    network hands the nominal action to the route follower where the route turns from the target
-    by more than θ₀ (wholly beyond θ₁); needs ``observation="route"``.
+    see the unsafe nominal action). The network acts in the route frame with the route
+    observation, in world coordinates with the paper's (see the module docstring).
+    ``route_assist``: (θ₀, θ₁) degrees, or None: a :class:`~safe_torchrl.assist.RouteAssist` after
+    the network hands the nominal action to the route follower where the route turns from the
+    target by more than θ₀ (wholly beyond θ₁); it reads the route, so it needs
+    ``observation="route"`` (with the paper's observation pass ``route_assist=None``).
+
+    Examples:
+        >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+        >>> actor, layer = make_actor(DroneScenario())
+        >>> [type(m).__name__ for m in actor]
+        ['TensorDictModule', 'TanhModule', 'FrameToWorld', 'RouteAssist', 'HOCBFSafetyLayer']
+        >>> td = actor(MultiDroneEnv(DroneScenario(), num_envs=2, seed=0).reset())
+        >>> td["agents", "action"].shape, td["agents", "nominal_action"].shape
+        (torch.Size([2, 3, 2]), torch.Size([2, 3, 2]))
     """
     if safety not in SAFETY_MODES:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
-    if action_frame not in ("heading", "route"):
-        raise ValueError(f"action_frame must be 'heading' or 'route', got {action_frame!r}")
     sc = scenario
-    if action_frame == "route" and sc.observation != "route":
-        raise ValueError(f"action_frame='route' needs the route observation (observation='route'), got {sc.observation!r}")
+    if route_assist is not None and sc.observation != "route":
+        raise ValueError(f"route_assist needs the route observation (observation='route'), got observation="
+                         f"{sc.observation!r}: pass route_assist=None")
     net = TensorDictModule(
         MultiAgentMLP(
             n_agent_inputs=sc.observation_size, n_agent_outputs=sc.dim, n_agents=sc.n_drones,
@@ -160,7 +173,7 @@ def make_actor(
         in_keys=[("agents", "action_param")], out_keys=[("agents", "frame_action") if heading else KEYS["nominal_action"]],
         low=-sc.u_max, high=sc.u_max,
     )
-    to_world = FrameToWorld(sc.u_max, route_key=KEYS["observation"] if action_frame == "route" else None)
+    to_world = FrameToWorld(sc.u_max, route_key=KEYS["observation"])
     nominal = [net, squash, to_world] if heading else [net, squash]
     if route_assist is not None:
         nominal.append(RouteAssist.from_scenario(sc, blend=tuple(route_assist)))
@@ -197,12 +210,12 @@ def make_exploration_policy(
 def make_critic(
     scenario: DroneScenario,
     centralized: bool = True,
-    hidden: Sequence[int] = (128, 64),
+    hidden: Sequence[int] = DEFAULT_HIDDEN,
     share_params: bool = False,
     device: torch.device | str = "cpu",
 ) -> TensorDictSequential:
     """Q(o, a) per drone. ``centralized=True`` (MADDPG): every drone's critic sees all drones'
-    observations and actions; ``False`` (IDDPG): only its own. With ``observation="heading"`` each
+    observations and actions; ``False`` (IDDPG): only its own. With the route observation each
     drone's action enters in its own heading frame, like its observation."""
     sc = scenario
     heading = sc.heading_observation

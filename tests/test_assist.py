@@ -26,7 +26,7 @@ def _batch(sc, batch=256, seed=0):
     p, t, o = rand(batch, sc.n_drones, sc.dim), rand(batch, sc.n_drones, sc.dim), rand(batch, sc.n_obstacles, sc.dim)
     v = sc.v_max * (2 * torch.rand(batch, sc.n_drones, sc.dim, generator=g) - 1) / math.sqrt(sc.dim)
     u = sc.u_max * (2 * torch.rand(batch, sc.n_drones, sc.dim, generator=g) - 1)
-    obs = encode_observation(p, v, t, o, sc.world_size, sc.v_max, sc.target_tolerance, heading=True,
+    obs = encode_observation(p, v, t, o, sc.world_size, sc.v_max, "route", target_tolerance=sc.target_tolerance,
                              route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
     td = TensorDict({("agents", "nominal_action"): u, ("agents", "position"): p, ("agents", "velocity"): v,
                      ("agents", "target"): t, ("agents", "observation"): obs}, [batch])
@@ -83,7 +83,7 @@ def _fly_at_the_wall(assisted: bool, steps: int = 300):
                          ("agents", "target"): sim.target,
                          ("agents", "observation"): encode_observation(
                              sim.position, sim.velocity, sim.target, sim.obstacle_position, sc.world_size, sc.v_max,
-                             sc.target_tolerance, heading=True, route_radius=sc.route_radius,
+                             "route", target_tolerance=sc.target_tolerance, route_radius=sc.route_radius,
                              route_team_radius=sc.route_team_radius)}, [1])
         u = (assist(td) if assisted else td)["agents", "nominal_action"]
         sim.step(layer.project(u, sim.position, sim.velocity, sim.obstacle_position, sim.obstacle_radius)["action"])
@@ -102,18 +102,18 @@ def test_a_greedy_actor_behind_the_assist_leaves_the_pocket_the_shield_parks_it_
 
 def test_the_actor_puts_the_assist_before_the_noise_and_the_shield():
     sc = DroneScenario(observation="route")
-    actor, last = make_actor(sc, "hocbf", hidden=(16,), action_frame="route", route_assist=BLEND)
+    actor, last = make_actor(sc, "hocbf", hidden=(16,), route_assist=BLEND)
     kinds = [type(m).__name__ for m in actor]
     assert kinds[-2:] == ["RouteAssist", "HOCBFSafetyLayer"] and actor[-2].blend == BLEND
     policy, _ = make_exploration_policy(actor, sc)
     # exploration perturbs the blended nominal action, and the shield still has the last word
     assert [type(m).__name__ for m in policy][-3:] == ["RouteAssist", "AdditiveGaussianModule", "HOCBFSafetyLayer"]
-    assert "RouteAssist" not in [type(m).__name__ for m in make_actor(sc, "hocbf", hidden=(16,))[0]]
+    assert "RouteAssist" not in [type(m).__name__ for m in make_actor(sc, "hocbf", hidden=(16,), route_assist=None)[0]]
 
 
 def test_bad_assist_arguments_fail_clearly():
     with pytest.raises(ValueError, match="observation='route'"):
-        make_actor(DroneScenario(observation="heading"), "none", route_assist=BLEND)
+        make_actor(DroneScenario(observation="paper"), "none", route_assist=BLEND)
     for blend in [(60.0, 15.0), (-1.0, 30.0), (30.0, 181.0), (30.0, 30.0)]:
         with pytest.raises(ValueError, match="blend"):
             RouteAssist(0.02, 0.1, blend=blend)

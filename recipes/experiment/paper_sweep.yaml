@@ -1,27 +1,29 @@
 # @package _global_
-# The paper's comparison (§5.2): {MADDPG, IDDPG} × {CBF layer, CBF filter, no shield} × {SI, UI}
-# × 3 seeds, two runs at a time on hydra's joblib launcher. Interrupt it at will: running it
-# again resumes every unfinished run from its checkpoint and skips the finished ones.
+# The paper's comparison (§5.2) on the recipe's defaults (route observation and frame, route
+# assist, 256 x 128, poles 0.4 with the escape): {MADDPG, IDDPG} × {CBF layer, CBF filter,
+# no shield} × {SI, UI} × 3 seeds, two runs at a time. Interrupt it at will: running it again
+# resumes every unfinished run from its checkpoint and skips the finished ones.
 #
 #   python recipes/maddpg_cbf.py +experiment=paper_sweep
-#   python recipes/summarize.py                 # results/summary.json, results/*.png
+#   python recipes/summarize.py                    # -> results/paper_sweep/ (docs/paper_reproduction.md)
+#   (one half: env.init=unsafe when training, inits=[unsafe] when summarising)
 #
-# On a SLURM cluster: add `launcher=slurm` (recipes/launcher/slurm.yaml).
+# Every variant's actor has the route assist in front of it (with safety=none too: the assist
+# steers, it does not shield), so the comparison isolates the shield.
 defaults:
   - /launcher: local        # joblib, 2 jobs (recipes/launcher/local.yaml)
-  - first_defaults          # the defaults these results were produced with (first_defaults.yaml)
   - _self_
 
 resume: auto
 threads: 1                       # one core per run, two runs side by side
 collector:
-  total_frames: 320000           # per-run budget: 100 iterations of 3200 frames
+  total_frames: 480000           # per-run budget: 150 iterations of 3200 frames (≈ 11 min two at a time)
 eval:
-  interval: 20
+  interval: 25
 logger:
   group: paper_sweep
 checkpoint:
-  interval: 5
+  interval: 10
 
 hydra:
   mode: MULTIRUN

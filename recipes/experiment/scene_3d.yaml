@@ -1,14 +1,11 @@
 # @package _global_
-# Beyond the paper: the default scene in 3-D (3 drones, 2 spherical obstacles), MADDPG-CBF, on
-# the first defaults. The scene itself is scene_3d_default.yaml's.
+# Beyond the paper: the default scene in 3-D (3 drones, 2 spherical obstacles in a 2 km cube),
+# MADDPG-CBF on the recipe's defaults (docs/scenes.md).
 #   python recipes/maddpg_cbf.py +experiment=scene_3d
-#   python recipes/summarize.py sweep_dir=runs/scene_3d prefix=3d_
-defaults:
-  - first_defaults          # the defaults these results were produced with (first_defaults.yaml)
-  - scene_3d_default        # the scene
-  - _self_
-
-threads: 1
+#   python recipes/summarize.py sweep_dir=runs/scene_3d out_dir=results/scene_3d
+resume: auto
+env:
+  dim: 3
 logger:
   group: scene_3d
 hydra:

@@ -1,14 +1,18 @@
 # @package _global_
-# Beyond the paper: a larger 2-D scene (6 drones, 4 obstacles in a 3 km square), MADDPG-CBF, on
-# the first defaults. The scene itself is scene_large_default.yaml's.
+# Beyond the paper: a larger 2-D scene (6 drones, 4 obstacles in a 3 km square), MADDPG-CBF on
+# the recipe's defaults (docs/scenes.md). The world grows with the swarm so the scene is not just
+# crowded; episodes grow with the world so the farthest target stays reachable
+# (4.24 km / 0.1 km/s + 10 s < 75 s).
 #   python recipes/maddpg_cbf.py +experiment=scene_large
-#   python recipes/summarize.py sweep_dir=runs/scene_large prefix=large_
-defaults:
-  - first_defaults          # the defaults these results were produced with (first_defaults.yaml)
-  - scene_large_default     # the scene
-  - _self_
-
-threads: 1
+#   python recipes/summarize.py sweep_dir=runs/scene_large out_dir=results/scene_large
+resume: auto
+env:
+  n_drones: 6
+  n_obstacles: 4
+  world_size: 3.0
+  max_steps: 150
+collector:
+  frames_per_batch: 4800         # one episode per scene per batch: 32 × 150
 logger:
   group: scene_large
 hydra:

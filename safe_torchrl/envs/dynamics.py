@@ -6,11 +6,12 @@ PettingZoo twin and the tests, so there is exactly one physics.
 
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import TYPE_CHECKING, Dict, Tuple
 
 import torch
 
-from safe_torchrl.envs.scenario import DroneScenario
+if TYPE_CHECKING:  # the physics reads a scenario's numbers; it never builds one
+    from safe_torchrl.envs.scenario import DroneScenario
 
 __all__ = ["integrate", "rolled", "geometry", "contacts", "reward"]
 
@@ -96,7 +97,7 @@ def contacts(
 
 
 def reward(
-    scenario: DroneScenario,
+    scenario: "DroneScenario",
     target_distance: torch.Tensor,
     collision_team: torch.Tensor,
     collision_obstacle: torch.Tensor,

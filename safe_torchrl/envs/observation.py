@@ -15,17 +15,11 @@ bear  bearing to every target k, / π         N (2-D), 2N     eq. 22 (atan2; 3-D
 obs   ‖o_k − p_i‖ / D for every obstacle k   M               eq. 23
 ====  =====================================  ==============  =========================
 
-``extended=True`` appends what the paper's observation lacks: the Cartesian target offsets
-(t_k − p_i) / L (dN, same order; the polar form makes a precise final approach hard to learn),
-the own target offset at fine resolution, clamp((t_i − p_i) / (10ζ), −1, 1) (d; 0.1 km is
-1.0, so the last 10 m are not lost in a 2 km normalisation), obstacle offsets (o_k − p_i) / L
-(dM) and teammates' velocities v_j / v_max (d(N−1)).
-
-``heading=True`` (``observation="heading"``; not in the paper) is a different, rotation-
-equivariant layout: every vector is expressed in the drone's heading frame R_i
-(:mod:`safe_torchrl.envs.frames`, first axis towards its own target), and the actor acts in the
-same frame (:class:`safe_torchrl.models.FrameToWorld`), so what it learns about one geometry
-holds for every rotation of it:
+``layout="route"`` (``observation="route"``, the default; not in the paper) is a different,
+rotation-equivariant layout: every vector is expressed in the drone's heading frame R_i
+(:mod:`safe_torchrl.envs.frames`, first axis towards its own target), and the actor acts in a
+frame built from it (:class:`safe_torchrl.models.FrameToWorld`), so what it learns about one
+geometry holds for every rotation of it:
 
 ====  ========================================================  =============
 part  content                                                   size
@@ -35,12 +29,12 @@ own   R_i v_i / v_max, R_i (p_i − centre) / L                   2d
 obs   R_i (o_k − p_i) / L, ‖o_k − p_i‖ / D per obstacle         M(d+1)
 team  R_i (p_j − p_i) / L, ‖p_j − p_i‖ / D, R_i v_j / v_max,    (N−1)(3d+1)
       R_i (t_j − p_i) / L per teammate (rolled order)
+route R_i w_i                                                   d
 ====  ========================================================  =============
 
-``route=True`` (``observation="route"``, with ``heading``) appends R_i w_i (d numbers): the unit
-direction of a route round the cluster of safety discs that blocks the way to the target
-(:func:`safe_torchrl.envs.route.route_direction`: obstacles as discs of radius ``route_radius``,
-teammates of ``route_team_radius``); e1 when nothing blocks.
+w_i is the unit direction of a route round the cluster of safety discs that blocks the way to
+the target (:func:`safe_torchrl.envs.route.route_direction`: obstacles as discs of radius
+``route_radius``, teammates of ``route_team_radius``); e1 when nothing blocks.
 """
 
 from __future__ import annotations
@@ -57,24 +51,28 @@ from safe_torchrl.envs.dynamics import geometry, rolled
 from safe_torchrl.envs.frames import heading_frame, to_frame
 from safe_torchrl.envs.route import route_direction
 
-__all__ = ["observation_size", "encode_observation", "DroneObservationEncoder"]
+__all__ = ["LAYOUTS", "observation_size", "encode_observation", "DroneObservationEncoder"]
 
 
-def _need_heading_for_route(heading: bool, route: bool) -> None:
-    if route and not heading:
-        raise ValueError("the route direction is part of the heading layout: a route needs heading=True")
+LAYOUTS = ("paper", "route")
 
 
-def observation_size(n_drones: int, n_obstacles: int, dim: int, extended: bool = False, heading: bool = False,
-                     route: bool = False) -> int:
+def _check_layout(layout: str, route_radius) -> None:
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "route" and route_radius is None:
+        raise ValueError("layout='route' needs route_radius (the obstacle discs the route goes round)")
+    if layout == "paper" and route_radius is not None:
+        raise ValueError("route_radius is part of the route layout: pass layout='route'")
+
+
+def observation_size(n_drones: int, n_obstacles: int, dim: int, layout: str = "paper") -> int:
     """Length of one drone's observation vector (see the module docstring for the layout)."""
-    _need_heading_for_route(heading, route)
-    if heading:
-        return 2 + 2 * dim + n_obstacles * (dim + 1) + (n_drones - 1) * (3 * dim + 1) + (dim if route else 0)
-    size = 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
-    if extended:
-        size += dim * n_drones + dim + dim * n_obstacles + dim * (n_drones - 1)
-    return size
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "route":
+        return 2 + 2 * dim + n_obstacles * (dim + 1) + (n_drones - 1) * (3 * dim + 1) + dim
+    return 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
 
 
 def encode_observation(
@@ -84,28 +82,26 @@ def encode_observation(
     obstacle_position: torch.Tensor,
     world_size: float,
     v_max: float,
-    extended: bool = False,
+    layout: str = "paper",
     geo: Optional[Dict[str, torch.Tensor]] = None,
     target_tolerance: float = 0.01,
-    heading: bool = False,
     route_radius: Optional[float] = None,
     route_team_radius: Optional[float] = None,
 ) -> torch.Tensor:
-    """Observation of every drone: [..., N, observation_size]. Inputs as in DESIGN.md §6.
+    """Observation of every drone: [..., N, observation_size].
 
+    Inputs: positions, velocities and targets [..., N, d], obstacle centres [..., M, d].
     ``geo`` is :func:`safe_torchrl.envs.dynamics.geometry` of the same state, when the caller
-    already has it (the simulator does), to avoid computing the offsets twice. ``route_radius``
-    (heading layout only) appends the route direction round obstacle discs of that radius (and
-    teammate discs of ``route_team_radius``, when given).
+    already has it (the simulator does), to avoid computing the offsets twice. The route layout
+    needs ``route_radius`` (the obstacle discs the route goes round) and takes
+    ``route_team_radius`` (teammate discs; None: teammates do not block the route).
     """
-    _need_heading_for_route(heading, route_radius is not None)
+    _check_layout(layout, route_radius)
     if geo is None:
         geo = geometry(position, target, obstacle_position)
-    if heading:
+    if layout == "route":
         frame = heading_frame(position, target)  # [..., N, d, d]
         obs = _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance)
-        if route_radius is None:
-            return obs
         route = route_direction(position, target, obstacle_position, route_radius, frame=frame,
                                 team_radius=route_team_radius)
         return torch.cat([obs, to_frame(frame, route)], dim=-1)
@@ -125,11 +121,6 @@ def encode_observation(
         horizontal = to_target[:2].square().sum(0).sqrt()
         parts.append(torch.atan2(to_target[2], horizontal) / (math.pi / 2))
     parts.append(geo["obstacle_distance"] / diag)
-    if extended:
-        parts.append(interleave(to_target / world_size))
-        parts.append((to_target[..., 0].movedim(0, -1) / (10 * target_tolerance)).clamp(-1, 1))
-        parts.append(interleave(geo["obstacle_offset"] / world_size))
-        parts.append((rolled(velocity)[..., 1:, :] / v_max).reshape(*batch, n, d * (n - 1)))
     return torch.cat(parts, dim=-1)
 
 
@@ -157,18 +148,16 @@ def _heading_observation(position, velocity, frame, geo, world_size, v_max, targ
 
 
 class DroneObservationEncoder(TensorDictModuleBase):
-    """Writes each drone's observation (eq. 20–24) from the physical state keys.
+    """Writes each drone's observation (paper eq. 20–24, or the route layout) from the physical state keys.
 
     Shared by :class:`~safe_torchrl.envs.MultiDroneEnv`, the PettingZoo twin, and usable inside a
     policy that wants to re-encode the state (e.g. after a model-based rollout).
 
     Args:
         world_size, v_max: normalisation constants (see :class:`DroneScenario`).
-        extended: append target and obstacle offsets and teammate velocities.
-        heading: the heading-frame layout instead (see the module docstring; ``extended`` is then ignored).
-        route_radius: with ``heading``, append the route direction round obstacle discs of this radius
-            (and teammate discs of ``route_team_radius``).
-        target_tolerance: ζ, sets the fine-resolution scale of the extended own-target offset.
+        layout: "paper" or "route" (see the module docstring).
+        target_tolerance: ζ, the fine-resolution scale of the route layout's distance to the target.
+        route_radius, route_team_radius: the route layout's obstacle and teammate disc radii.
         in_keys: position, velocity, target, obstacle position keys.
         out_key: where the observation goes.
 
@@ -176,23 +165,22 @@ class DroneObservationEncoder(TensorDictModuleBase):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from safe_torchrl.envs import DroneScenario, DroneObservationEncoder
-        >>> sc = DroneScenario()
-        >>> enc = DroneObservationEncoder.from_scenario(sc)
         >>> td = TensorDict({("agents", "position"): torch.rand(5, 3, 2),
         ...                  ("agents", "velocity"): torch.zeros(5, 3, 2),
         ...                  ("agents", "target"): torch.rand(5, 3, 2),
         ...                  ("obstacles", "position"): torch.rand(5, 2, 2)}, batch_size=[5])
-        >>> enc(td)["agents", "observation"].shape
+        >>> DroneObservationEncoder.from_scenario(DroneScenario(observation="paper"))(td)["agents", "observation"].shape
         torch.Size([5, 3, 16])
+        >>> DroneObservationEncoder.from_scenario(DroneScenario())(td)["agents", "observation"].shape  # route
+        torch.Size([5, 3, 28])
     """
 
     def __init__(
         self,
         world_size: float,
         v_max: float,
-        extended: bool = False,
+        layout: str = "paper",
         target_tolerance: float = 0.01,
-        heading: bool = False,
         route_radius: Optional[float] = None,
         route_team_radius: Optional[float] = None,
         in_keys: Sequence[NestedKey] = (
@@ -204,9 +192,9 @@ class DroneObservationEncoder(TensorDictModuleBase):
         out_key: NestedKey = ("agents", "observation"),
     ) -> None:
         super().__init__()
-        self.world_size, self.v_max, self.extended = float(world_size), float(v_max), bool(extended)
-        self.target_tolerance, self.heading = float(target_tolerance), bool(heading)
-        _need_heading_for_route(self.heading, route_radius is not None)
+        _check_layout(layout, route_radius)
+        self.world_size, self.v_max, self.layout = float(world_size), float(v_max), layout
+        self.target_tolerance = float(target_tolerance)
         self.route_radius = None if route_radius is None else float(route_radius)
         self.route_team_radius = None if route_team_radius is None else float(route_team_radius)
         self.in_keys = list(in_keys)
@@ -214,14 +202,13 @@ class DroneObservationEncoder(TensorDictModuleBase):
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "DroneObservationEncoder":
-        return cls(scenario.world_size, scenario.v_max, scenario.observation == "extended",
-                   scenario.target_tolerance, scenario.heading_observation, scenario.route_radius,
-                   scenario.route_team_radius, **kwargs)
+        return cls(scenario.world_size, scenario.v_max, scenario.observation, scenario.target_tolerance,
+                   scenario.route_radius, scenario.route_team_radius, **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         p, v, t, o = (tensordict.get(k) for k in self.in_keys)
-        obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.extended,
-                                 target_tolerance=self.target_tolerance, heading=self.heading,
-                                 route_radius=self.route_radius, route_team_radius=self.route_team_radius)
+        obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.layout,
+                                 target_tolerance=self.target_tolerance, route_radius=self.route_radius,
+                                 route_team_radius=self.route_team_radius)
         tensordict.set(self.out_keys[0], obs)
         return tensordict

@@ -2,8 +2,8 @@
 
 Every physical and reward parameter of the multi-drone task lives here, so the TorchRL env, the
 PettingZoo twin, the safety layer and the recipes read the same numbers. Distances are in km,
-times in s (the paper's units). Defaults are ours (the paper's Table 1 is unavailable); see
-DESIGN.md §7 and the README for why each was chosen.
+times in s (the paper's units). Defaults are ours (the paper's Table 1 is unavailable);
+``docs/defaults.md`` says why each was chosen.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Tuple
 __all__ = ["DroneScenario"]
 
 _INITS = ("safe", "unsafe")
-_OBSERVATIONS = ("paper", "extended", "heading", "route")
+from safe_torchrl.envs.observation import LAYOUTS as _OBSERVATIONS, observation_size
 
 
 @dataclass(frozen=True)
@@ -42,11 +42,10 @@ class DroneScenario:
         reward_weights: β1..β5 of eq. 31 (distance, reach, team collision, team bonus,
             obstacle collision); all 1 in the paper.
         team_bonus: value of r_team (eq. 29) when every target is covered.
-        observation: "paper" (eq. 20–24), "extended" (adds obstacle offsets and teammate
-            velocities, which the paper's observation lacks), "heading" (everything in each
-            drone's heading frame, for a rotation-equivariant actor; see
-            :mod:`safe_torchrl.envs.observation`) or "route" (heading, plus the direction of a
-            route round the obstacles and teammates that block the way: :mod:`safe_torchrl.envs.route`).
+        observation: "route" (default: everything in each drone's heading frame, for a
+            rotation-equivariant actor, plus the direction of a route round the obstacles and
+            teammates that block the way; :mod:`safe_torchrl.envs.observation`,
+            :mod:`safe_torchrl.envs.route`) or "paper" (eq. 20–24).
         max_sampling_rounds: bound on rejection-sampling rounds before an impossible scene
             raises instead of hanging.
 
@@ -75,7 +74,7 @@ class DroneScenario:
     init: str = "safe"
     reward_weights: Tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
     team_bonus: float = 5.0
-    observation: str = "paper"
+    observation: str = "route"
     max_sampling_rounds: int = 200
 
     def __post_init__(self) -> None:
@@ -159,15 +158,12 @@ class DroneScenario:
     @property
     def observation_size(self) -> int:
         """Length of one drone's observation; see :mod:`safe_torchrl.envs.observation`."""
-        from safe_torchrl.envs.observation import observation_size
-
-        return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation == "extended",
-                                self.heading_observation, self.observation == "route")
+        return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation)
 
     @property
     def heading_observation(self) -> bool:
-        """Whether the observation (and the actor's action) is in each drone's heading frame."""
-        return self.observation in ("heading", "route")
+        """Whether the observation (and the actor's action) is in each drone's heading frame (the route layout)."""
+        return self.observation == "route"
 
     @property
     def route_radius(self) -> "float | None":

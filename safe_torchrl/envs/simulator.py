@@ -111,8 +111,8 @@ class DroneSimulator:
         reward, at_target = dynamics.reward(sc, geo["target_distance"][..., 0], team, obstacle)
         observation = encode_observation(
             self.position, self.velocity, self.target, self.obstacle_position,
-            sc.world_size, sc.v_max, sc.observation == "extended", geo=geo, target_tolerance=sc.target_tolerance,
-            heading=sc.heading_observation, route_radius=sc.route_radius, route_team_radius=sc.route_team_radius,
+            sc.world_size, sc.v_max, sc.observation, geo=geo, target_tolerance=sc.target_tolerance,
+            route_radius=sc.route_radius, route_team_radius=sc.route_team_radius,
         )
         return {
             "reward": reward,

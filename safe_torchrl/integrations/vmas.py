@@ -15,8 +15,8 @@ Two TorchRL transforms and one scenario:
   (VMAS's own ``navigation`` has none); the shield works on any VMAS scenario with holonomic
   agents, see :class:`VmasShield`.
 
-The rows on VMAS's update (what was derived, what was measured)
----------------------------------------------------------------
+The rows on VMAS's update
+-------------------------
 VMAS (``World.step`` / ``_integrate_state``) turns the action ``x`` into a force ``F = x·μ``
 (μ = ``u_multiplier``, ``|x_c| ≤ u_range``) and integrates, per step of ``dt`` with ``S``
 substeps, ``v ← (1 − c)·v`` once (c = ``drag``), then S times ``v ← v + (F/m)·dt/S``
@@ -39,14 +39,10 @@ dynamics for *every* β(t) ≥ 0:
 * speed: 2vᵀv̇ = 2vᵀa − 2β‖v‖² ≤ 2vᵀa, so the row in ``a`` is conservative.
 
 So drag needs no row change (it is not subtracted; it is known braking the certificate ignores).
-Measured: what is left is the discretisation — the action is held for ``dt`` and integrated by
-semi-implicit Euler — which the ``margin`` (added to every contact distance) absorbs.
-``benchmarks/bench_vmas.py`` (64 envs × 200 steps × 3 seeds, VMAS defaults) found, at margin 0
-and the default poles, bodies at most 0.0006 m inside contact (all agents pushing to their
-centroid), shrinking with the step (at margin 0 over 10 s: 7e-5 m at dt 0.1, 1e-5 m with 4
-substeps, 8e-6 m at dt 0.05, 4e-8 m — float32 round-off — at dt 0.025: the rows fit VMAS's
-dynamics and the gap is the step); at
-:data:`DEFAULT_MARGIN` = 0.01 no contact in any run and at least 0.0089 m of clearance.
+What is left is the discretisation — the action is held for ``dt`` and integrated by
+semi-implicit Euler — which the ``margin`` (added to every contact distance) absorbs; its
+measurement, as a function of the margin, the poles and the step, is in ``docs/design/vmas.md``
+(``benchmarks/bench_vmas.py``).
 
 Not covered: world bounds (``x_semidim``/``y_semidim`` clamp positions, not forces: walls are
 no barrier here), action noise (``u_noise``), movable landmarks (ignored), non-holonomic agents
@@ -109,15 +105,12 @@ __all__ = [
     "DEFAULT_POLES",
 ]
 
-#: Added to every contact distance; covers the gap left by the discrete step (see the module docstring
-#: and benchmarks/bench_vmas.py, which sweeps it). In metres of VMAS's world (agents r = 0.1).
+#: Added to every contact distance; covers the gap left by the discrete step (see the module docstring;
+#: benchmarks/bench_vmas.py sweeps it). In metres of VMAS's world (agents r = 0.1).
 DEFAULT_MARGIN = 0.01
-#: Poles (1/s) of the rows in a = F/m, measured on VMAS's defaults (a_max = 1 m/s², drag 0.25,
-#: dt 0.1, speed ≤ 0.57 m/s; benchmarks/bench_vmas.py, 64 envs × 200 steps × 3 seeds): (2, 2) needed
-#: no slack in any run and lost at most ~0.001 m of the margin to the discrete step. (3, 3) intervenes
-#: on ~2.6× fewer random actions (8% vs 22%) but needs slack in crowds (0.06% of agent-steps, all
-#: agents pushing to their centroid) and lost up to 0.0044 m; (5, 5) more so. Slower dynamics
-#: (heavier agents, smaller u_multiplier) want slower poles.
+#: Poles (1/s) of the rows in a = F/m, chosen on VMAS's defaults (a_max = 1 m/s², drag 0.25, dt 0.1):
+#: faster poles intervene less but need slack in crowds and give up more of the margin
+#: (docs/design/vmas.md). Slower dynamics (heavier agents, smaller u_multiplier) want slower poles.
 DEFAULT_POLES = (2.0, 2.0)
 
 
@@ -517,7 +510,7 @@ class VmasShield(VmasState):
         u_max = float((x_max * self._scale).min()) if o["u_max"] is None else float(o["u_max"])
         v_max = self._reachable_speed(world, agents, self._scale * x_max) * 1.25 if o["v_max"] is None else float(o["v_max"])
         radius = max(_radius(a) for a in agents) if o["drone_radius"] is None else float(o["drone_radius"])
-        kwargs = dict(differentiable=False)
+        kwargs = dict(differentiable=False, escape_distance=None)  # the escape is tuned in km for MultiDroneEnv
         kwargs.update(o["layer_kwargs"])
         self._layer = HOCBFSafetyLayer(
             drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],

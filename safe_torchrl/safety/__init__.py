@@ -2,7 +2,7 @@
 
 from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
 from safe_torchrl.safety.barriers import gains_from_poles, hocbf_rows, row_count
-from safe_torchrl.safety.layer import DEFAULT_POLES, DEFAULT_SLACK_WEIGHT, HOCBFSafetyLayer
+from safe_torchrl.safety.layer import DEFAULT_ESCAPE_DISTANCE, DEFAULT_POLES, DEFAULT_SLACK_WEIGHT, HOCBFSafetyLayer
 from safe_torchrl.safety.transform import HOCBFSafetyTransform
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "hocbf_rows",
     "row_count",
     "DEFAULT_POLES",
+    "DEFAULT_ESCAPE_DISTANCE",
     "DEFAULT_SLACK_WEIGHT",
     "HOCBFSafetyLayer",
     "HOCBFSafetyTransform",

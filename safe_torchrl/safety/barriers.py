@@ -1,4 +1,4 @@
-"""High-order CBF rows of the safety QP (paper §3.3 eq. 13, §4.3 eq. 32–35; DESIGN.md §4).
+"""High-order CBF rows of the safety QP (paper §3.3 eq. 13, §4.3 eq. 32–35).
 
 For drone i with state (p_i, v_i), decision z = (u_i, ε) and linear class-K functions with
 gains K = [k1, k2] (poles p1, p2 of s² + k2 s + k1: k2 = p1 + p2, k1 = p1·p2), every barrier
@@ -13,7 +13,7 @@ h ≥ 0 of relative degree 2 gives the row ḧ + k2·ḣ + k1·h ≥ −ε, writ
     −2rᵀu_i − ε ≤ ½(2‖w‖² + 2k2·rᵀw + k1·h); the halves add up to ḧ + k2ḣ + k1h ≥ 0.
     It needs both drones to be able to brake their half at every instant; a drone squeezed
     between teammates and an obstacle cannot, the QP turns infeasible and crowds collide
-    (measured: 8 drones pushed at their centre, tests/test_forward_invariance.py).
+    (docs/design/safety_layer.md: 8 drones pushed at their centre).
   - ``team_mode="velocity"`` (default, ours): drone i keeps its *own* closing speed inside the
     envelope ψ_i = 2rᵀv_i + ½p_s·h ≥ 0 (p_s the slow pole, p_f the fast one), enforced by a
     first-order CBF row in u_i alone: ψ̇_i + p_f·ψ_i ≥ −ε, i.e.

@@ -13,14 +13,18 @@ from tensordict.utils import NestedKey
 from safe_torchrl.safety.barriers import _dot, gains_from_poles, hocbf_rows
 from safe_torchrl.safety.qp import solve_qp_full
 
-__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DIAGNOSTICS", "escape"]
+__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT_ESCAPE_DISTANCE", "DIAGNOSTICS",
+           "escape"]
 
 #: Names of the shield's diagnostics, written under the layer's ``diagnostics_key``.
 DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
 
-#: Real poles (1/s) of s² + k2 s + k1: 0.2/s ≈ 5 s, so the braking the barrier asks for near an
-#: obstacle (≈ pole × v_max = 0.02 km/s²) stays within the default |u| ≤ 0.02 km/s².
-DEFAULT_POLES = (0.2, 0.2)
+#: Real poles (1/s) of s² + k2 s + k1 (k1 = 0.16, k2 = 0.8). Near a barrier a drone may close in
+#: on it at ≈ pole · h / (2‖r‖): slower poles make drones crawl near obstacles, while the braking
+#: the barrier asks for (≈ pole · v_max = 0.04 km/s²) should stay of the order of the box u_max.
+DEFAULT_POLES = (0.4, 0.4)
+#: ρ (km) of the deadlock escape: within ρ of a barrier, a nominal push into it is turned along it.
+DEFAULT_ESCAPE_DISTANCE = 0.1
 #: K_ε of the slack penalty ½K_ε ε² (used only where no safe action exists): large against the
 #: action scale (|u| ≤ 0.02), so the soft QP first minimises the violation, then the deviation.
 DEFAULT_SLACK_WEIGHT = 1e6
@@ -60,33 +64,19 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         team_mode: how a teammate pair shares the work (see :mod:`safe_torchrl.safety.barriers`):
             "velocity" (default; each drone bounds its own closing speed, first-order row in its own
             action) or "reciprocal" (the paper's split of the second-order condition).
-        escape_distance: ``None`` (default: the paper's QP on the nominal action as given) or a
-            distance ρ > 0 (km) within which a nominal action pushing *into* an obstacle or
-            teammate gets an equal push along it before the QP. A CBF-QP has equilibria on the
-            barrier boundary (Reis et al., 2021): with the target straight behind an obstacle the
-            projection removes the inward push and nothing is left, so the drone parks. The
-            escape turns the inward component c_k = max(0, −u·n_k) of the nominal into a tangential
-            one, u ← u + Σ_k w_k c_k t_k, with n_k the outward normal, t_k = n_k turned by +90°
-            (2-D; in 3-D the tangent e_z × n_k, or e_x × n_k near the poles) and w_k rising from 0
-            at distance ρ from the barrier to 1 on it. The drone slides round instead of parking;
-            head-on teammates turn the same way and pass. The QP (hence the safety guarantee) is
-            unchanged: only the action it projects is; ``intervention`` is still measured from
-            the nominal action as given.
-        escape_mode: ``"add"`` (default, as above: the inward push stays and the QP removes it) or
-            ``"slide"``: u ← u + Σ_k w_k c_k (n_k + t_k), the inward push *replaced* by the
-            tangential one, so on the barrier nothing of it is left for the QP to cancel.
-        escape_merge: with ``True``, two obstacles whose escape zones overlap (safety discs less
-            than 2ρ apart) escape as one capsule, the segment between their centres swept by their
-            safety radii: its normal and tangent come from the segment's nearest point, and the two
-            discs' own escape terms are off. Disc by disc, each tangent leads into the other disc
-            and the drone stays in the pocket between them (``tests/test_escape.py``); round the
-            capsule it slides to the pair's end. Teammates always escape as discs.
-        gradient_leak: λ ≥ 0 (default 0). The safe action's value is unchanged, but its gradient
-            to the nominal action becomes J + λI, J the QP's Jacobian. Where two barriers hold a
-            drone at a vertex of its safe set (the pocket between two obstacles, an obstacle and a
-            teammate), J = 0 for a whole cone of nominal actions, so the actor loss cannot tell
-            the actor to turn: with λ > 0 the critic's gradient at the safe action still reaches
-            it. Only the backward pass changes; safety does not depend on λ.
+        escape_distance: a distance ρ > 0 (km; default :data:`DEFAULT_ESCAPE_DISTANCE`) within
+            which a nominal action pushing *into* an obstacle or teammate gets an equal push along
+            it before the QP, or ``None`` (the paper's QP on the nominal action as given). A CBF-QP
+            has equilibria on the barrier boundary (Reis et al., 2021): with the target straight
+            behind an obstacle the projection removes the inward push and nothing is left, so the
+            drone parks. The escape turns the inward component c_k = max(0, −u·n_k) of the nominal
+            into a tangential one, u ← u + Σ_k w_k c_k t_k, with n_k the outward normal, t_k = n_k
+            turned by +90° (2-D; in 3-D the tangent e_z × n_k, or e_x × n_k near the poles) and w_k
+            rising from 0 at distance ρ from the barrier to 1 on it. The drone slides round instead
+            of parking; head-on teammates turn the same way and pass. The QP (hence the safety
+            guarantee) is unchanged: only the action it projects is; ``intervention`` is still
+            measured from the nominal action as given.
+        differentiable: ``False`` returns the safe action without gradient (a plain filter).
 
     Examples:
         >>> import torch
@@ -122,10 +112,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         backend: str = "exact",
         slack_mode: str = "exact",
         team_mode: str = "velocity",
-        escape_distance: Optional[float] = None,
-        escape_mode: str = "add",
-        escape_merge: bool = False,
-        gradient_leak: float = 0.0,
+        escape_distance: Optional[float] = DEFAULT_ESCAPE_DISTANCE,
         differentiable: bool = True,
         solver_dtype: torch.dtype = torch.float64,
         action_key: NestedKey = ("agents", "nominal_action"),
@@ -154,13 +141,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             raise ValueError(f"slack_mode must be 'exact' or 'soft', got {slack_mode!r}")
         if escape_distance is not None and not (escape_distance > 0):
             raise ValueError(f"escape_distance must be None or > 0, got {escape_distance}")
-        if escape_mode not in ("add", "slide"):
-            raise ValueError(f"escape_mode must be 'add' or 'slide', got {escape_mode!r}")
-        if not (gradient_leak >= 0):
-            raise ValueError(f"gradient_leak must be >= 0, got {gradient_leak}")
         self.slack_mode = slack_mode
-        self.escape_mode, self.escape_merge = escape_mode, bool(escape_merge)
-        self.gradient_leak = float(gradient_leak)
         self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
             drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
@@ -219,7 +200,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         if self.escape_distance is not None:
             p, _, o, radius = state
             u_nom = escape(u_nom, p, o, radius, self.row_kwargs["drone_radius"], self.row_kwargs["margin"],
-                           self.escape_distance, self.escape_mode, self.escape_merge)
+                           self.escape_distance)
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.differentiable):
             # Stage 1, the hard HOCBF QP in u alone: min ½‖u − u_nom‖² s.t. every row with ε = 0.
             eye = torch.eye(d, dtype=sd, device=nominal.device)
@@ -242,9 +223,6 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
                 active = active.index_put(idx, soft.active)
                 ok = ok.index_put(idx, soft.ok)
         safe = u.to(dtype)
-        if self.gradient_leak and nominal.requires_grad:  # (a non-differentiable layer detached it above)
-            # value unchanged; backward J + λI, so a drone held at a vertex (J = 0) still learns
-            safe = safe + self.gradient_leak * (nominal - nominal.detach())
         barrier = G[..., -1] != 0  # rows that carry the slack column
         return {
             "action": safe,
@@ -277,27 +255,19 @@ def _tangent(n: torch.Tensor) -> torch.Tensor:
     return t / t.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
-def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, margin, distance,
-           mode: str = "add", merge: bool = False):
+def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, margin, distance):
     """The nominal action with its push into nearby obstacles/teammates turned along them.
 
-    See ``escape_distance``, ``escape_mode`` and ``escape_merge`` in :class:`HOCBFSafetyLayer`.
-    Shapes as :meth:`HOCBFSafetyLayer.project`.
+    See ``escape_distance`` in :class:`HOCBFSafetyLayer`. Shapes as :meth:`HOCBFSafetyLayer.project`.
     """
     d = nominal.shape[-1]
     if d not in (2, 3):
         raise ValueError(f"escape needs 2-D or 3-D actions, got d={d}")
-    n, m = nominal.shape[-2], obstacle_position.shape[-2]
+    n = nominal.shape[-2]
     delta_o = drone_radius + margin + obstacle_radius  # [*B, M]
     # (r [*B, N, K, d] from each body to each drone, its safety distance, the pairs that are off or None)
-    bodies = []
-    obstacles_off = None
-    if merge and m >= 2:
-        capsule, in_pair = _obstacle_capsules(position, obstacle_position, delta_o, 2 * distance)
-        bodies.append(capsule)
-        obstacles_off = in_pair.unsqueeze(-2)  # a merged disc escapes as its capsule only
-    bodies += [
-        (position.unsqueeze(-2) - obstacle_position.unsqueeze(-3), delta_o.unsqueeze(-2), obstacles_off),
+    bodies = [
+        (position.unsqueeze(-2) - obstacle_position.unsqueeze(-3), delta_o.unsqueeze(-2), None),
         (position.unsqueeze(-2) - position.unsqueeze(-3), 2 * drone_radius + margin,
          torch.eye(n, dtype=torch.bool, device=nominal.device)),
     ]
@@ -312,33 +282,8 @@ def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, 
         if off is not None:
             weight = weight.masked_fill(off, 0.0)
         inward = (-_dot(u, normal)).clamp_min(0.0)
-        turn = _tangent(normal)
-        if mode == "slide":
-            turn = turn + normal
-        out = out + ((weight * inward).unsqueeze(-1) * turn).sum(-2)
+        out = out + ((weight * inward).unsqueeze(-1) * _tangent(normal)).sum(-2)
     return out
-
-
-def _obstacle_capsules(position, obstacle_position, delta_o, gap):
-    """Obstacle pairs closer than ``gap`` (between safety discs) as capsules, for the escape.
-
-    Returns ((r, delta, off), in_pair): r [*B, N, P, d] from each pair's nearest segment point to
-    each drone, delta [*B, N, P] the capsule's radius there (linear between the two discs'),
-    off [*B, 1, P] the pairs that are not close, and in_pair [*B, M] the obstacles in a close one.
-    """
-    m = obstacle_position.shape[-2]
-    i, j = torch.triu_indices(m, m, 1, device=obstacle_position.device)
-    a, b = obstacle_position[..., i, :], obstacle_position[..., j, :]  # [*B, P, d]
-    da, db = delta_o[..., i], delta_o[..., j]
-    close = (b - a).norm(dim=-1) - da - db < gap  # [*B, P]
-    seg = (b - a).unsqueeze(-3)
-    p = position.unsqueeze(-2)  # [*B, N, 1, d]
-    t = (_dot(p - a.unsqueeze(-3), seg) / _dot(seg, seg).clamp_min(1e-12)).clamp(0.0, 1.0)  # [*B, N, P]
-    r = p - (a.unsqueeze(-3) + t.unsqueeze(-1) * seg)
-    delta = da.unsqueeze(-2) + t * (db - da).unsqueeze(-2)
-    hits = close.to(delta_o.dtype)
-    in_pair = delta_o.new_zeros(delta_o.shape).index_add(-1, i, hits).index_add(-1, j, hits) > 0  # [*B, M]
-    return (r, delta, ~close.unsqueeze(-2)), in_pair
 
 
 def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius) -> None:

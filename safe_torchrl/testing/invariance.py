@@ -43,10 +43,11 @@ def at_swarm_centre(sc):
 
 
 POLICIES = {"random": lambda sc: random_policy(sc, 0), "nearest_obstacle": at_nearest_obstacle, "swarm_centre": at_swarm_centre}
+# the shield reads the state keys only: the paper's observation spares computing routes nobody reads
 SCENES = {
-    "2d_n3_m2": DroneScenario(),
-    "3d_n3_m2": DroneScenario(dim=3),
-    "2d_n8_m3": DroneScenario(n_drones=8, n_obstacles=3),
-    "3d_n8_m3": DroneScenario(n_drones=8, n_obstacles=3, dim=3),
+    "2d_n3_m2": DroneScenario(observation="paper"),
+    "3d_n3_m2": DroneScenario(dim=3, observation="paper"),
+    "2d_n8_m3": DroneScenario(n_drones=8, n_obstacles=3, observation="paper"),
+    "3d_n8_m3": DroneScenario(n_drones=8, n_obstacles=3, dim=3, observation="paper"),
 }
 

@@ -10,7 +10,7 @@ from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
 from safe_torchrl.models import make_actor
-from safe_torchrl.training.config import action_frame, make_scenario, route_assist, shield_kwargs
+from safe_torchrl.training.config import make_scenario, route_assist, shield_kwargs, upgrade_config
 
 __all__ = ["base_env", "make_env", "env_factory", "build_actor", "load_policy"]
 
@@ -39,14 +39,14 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained"):
     actor loads into either."""
     blend = route_assist(cfg) if assist == "as_trained" else None if assist is None else tuple(float(b) for b in assist)
     return make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
-                      layer_kwargs=shield_kwargs(cfg), action_frame=action_frame(cfg), route_assist=blend)
+                      layer_kwargs=shield_kwargs(cfg), route_assist=blend)
 
 
 def load_policy(path, device: str = "cpu", assist="as_trained"):
     """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained
     (``assist``: see :func:`build_actor`)."""
     ckpt = load(path)
-    cfg = OmegaConf.create(ckpt["config"])
+    cfg = upgrade_config(OmegaConf.create(ckpt["config"]))
     cfg.device = device
     scenario = make_scenario(cfg)
     actor, _ = build_actor(cfg, scenario, assist)

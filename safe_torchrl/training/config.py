@@ -1,19 +1,106 @@
-"""Recipe configuration: the DroneScenario and shield arguments a config names, and its validation."""
+"""Recipe configuration: one set of defaults, the objects a config names, and its validation.
+
+The ``env``, ``shield`` and ``model`` groups of a recipe config take their defaults from the
+library itself — :class:`DroneScenario`'s fields, :class:`HOCBFSafetyLayer`'s keyword defaults
+and :func:`make_actor`'s — through the structured configs of :data:`SCHEMA`, which a recipe's
+yaml lists first in its ``defaults``; so a recipe trains exactly the system a user composes from
+the components, and its yaml restates a value only where it differs on purpose. The schema also
+makes hydra refuse an unknown key (``env.foo=1``) at the command line.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import typing
 from functools import partial
 
 from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.envs import DroneScenario
+from safe_torchrl.models import DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST
+from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
-__all__ = ["ALGORITHMS", "SAFETY", "make_scenario", "shield_kwargs", "action_frame", "route_assist", "require",
-           "require_positive_ints", "validate_config"]
+__all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
+           "route_assist", "upgrade_config", "require", "require_positive_ints", "validate_config"]
 
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
+
+#: Layer arguments a config does not set: the scene's (from ``env``), the keys, the dtype.
+_NOT_SHIELD_CONFIG = {"drone_radius", "margin", "u_max", "v_max", "k1", "k2", "differentiable", "solver_dtype"}
+
+
+def _shield_fields():
+    params = inspect.signature(HOCBFSafetyLayer.__init__).parameters.values()
+    return [(p.name, typing.Any, dataclasses.field(default=p.default)) for p in params
+            if p.kind is p.KEYWORD_ONLY and p.name not in _NOT_SHIELD_CONFIG and not p.name.endswith("_key")]
+
+
+#: ``env.*``: every DroneScenario field at its default, and the number of parallel scenes.
+EnvConfig = dataclasses.make_dataclass(
+    "EnvConfig", [(f.name, typing.Any, dataclasses.field(default=f.default)) for f in dataclasses.fields(DroneScenario)]
+    + [("num_envs", int, dataclasses.field(default=32))])
+#: ``shield.*``: HOCBFSafetyLayer's configurable keywords at their defaults.
+ShieldConfig = dataclasses.make_dataclass("ShieldConfig", _shield_fields())
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """``model.*``: :func:`~safe_torchrl.models.make_actor` / ``make_critic`` options."""
+
+    hidden: typing.Any = DEFAULT_HIDDEN
+    share_params: bool = False
+    route_assist: typing.Any = DEFAULT_ROUTE_ASSIST
+
+
+#: The library-default groups of a recipe config (see the module docstring).
+SCHEMA = {"env": EnvConfig, "shield": ShieldConfig, "model": ModelConfig}
+
+
+def register_schema(name: str = "library") -> None:
+    """Store the :data:`SCHEMA` groups in hydra's ConfigStore as ``env/library``, ``shield/library`` and
+    ``model/library``, for a yaml's ``defaults: [{env: library}, {shield: library}, {model: library}, _self_]``."""
+    from hydra.core.config_store import ConfigStore
+
+    for group, node in SCHEMA.items():
+        ConfigStore.instance().store(group=group, name=name, node=node)
+
+
+#: Options that earlier versions had and that were retired (docs/experiment_log.md says why), with
+#: the value at which they did nothing: a checkpoint that used another value cannot be rebuilt.
+RETIRED = {
+    "shield.escape_mode": "add", "shield.escape_merge": False, "shield.gradient_leak": 0.0,
+    "optim.intervention_coef": 0.0, "optim.saturation_coef": 0.0,
+}
+
+
+def upgrade_config(cfg: DictConfig) -> DictConfig:
+    """A saved run's config in today's terms: retired keys at their no-op values are dropped.
+
+    Raises a ValueError naming the key when a run used a retired option, or an observation or
+    action frame that no longer exists (the tag ``archive/pre-layout`` still builds those).
+    """
+    cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+
+    def refuse(what: str) -> None:
+        raise ValueError(f"this run was trained with {what}, which safe_torchrl no longer has; "
+                         "rebuild it with the release tagged archive/pre-layout")
+
+    for key, inert in RETIRED.items():
+        group, name = key.split(".")
+        if group in cfg and name in cfg[group]:
+            if cfg[group][name] != inert:
+                refuse(f"{key}={cfg[group][name]!r}")
+            del cfg[group][name]
+    observation = cfg.env.get("observation", "paper")
+    if observation not in ("paper", "route"):
+        refuse(f"env.observation={observation!r}")
+    frame = cfg.model.pop("action_frame", "heading")  # the frame now follows the observation
+    if observation == "route" and frame != "route":
+        refuse(f"model.action_frame={frame!r} with the route observation")
+    cfg.model.setdefault("route_assist", None)  # runs from before the assist had none
+    return cfg
 
 
 def make_scenario(cfg: DictConfig) -> DroneScenario:
@@ -25,7 +112,7 @@ def make_scenario(cfg: DictConfig) -> DroneScenario:
         raise ValueError(f"unknown env.* keys {unknown}; DroneScenario fields are {sorted(fields)}")
     try:
         return DroneScenario(**{k: v for k, v in given.items() if k in fields})
-    except ValueError as err:
+    except (TypeError, ValueError) as err:
         raise ValueError(f"bad env.* value: {err}") from None
 
 
@@ -36,13 +123,8 @@ def shield_kwargs(cfg: DictConfig) -> dict:
     return kw
 
 
-def action_frame(cfg: DictConfig) -> str:
-    """The frame the actor acts in (runs from before ``model.action_frame`` existed: heading)."""
-    return cfg.model.get("action_frame", "heading")
-
-
 def route_assist(cfg: DictConfig):
-    """The route assist's (θ0, θ1) in degrees, or None (runs from before ``model.route_assist``: None)."""
+    """The route assist's (θ0, θ1) in degrees, or None."""
     blend = cfg.model.get("route_assist", None)
     return None if blend is None else tuple(float(b) for b in blend)
 
@@ -67,11 +149,6 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
     need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
-    need(action_frame(cfg) in ("heading", "route"), "model.action_frame", "heading or route")
-    if action_frame(cfg) == "route":
-        need(cfg.env.observation == "route", "model.action_frame",
-             f"heading unless env.observation=route (the route frame needs the route): with "
-             f"env.observation={cfg.env.observation} add model.action_frame=heading")
     blend = cfg.model.get("route_assist", None)
     if blend is not None:
         angles = OmegaConf.is_list(blend) and all(type(b) in (int, float) for b in blend)  # bools are ints
@@ -101,8 +178,6 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.buffer.batch_size <= cfg.buffer.size, "buffer.batch_size", f"<= buffer.size={cfg.buffer.size}")
     for key in ("optim.lr_actor", "optim.lr_critic", "optim.max_grad_norm", "optim.tau"):
         need(float(OmegaConf.select(cfg, key)) > 0, key, "> 0")
-    need(float(cfg.optim.intervention_coef) >= 0, "optim.intervention_coef", ">= 0")
-    need(float(cfg.optim.saturation_coef) >= 0, "optim.saturation_coef", ">= 0")
     need(0 < float(cfg.optim.gamma) < 1, "optim.gamma", "in (0, 1)")
     need(0 < float(cfg.optim.tau) <= 1, "optim.tau", "in (0, 1]")
     need(0 < float(cfg.exploration.anneal_fraction) <= 1, "exploration.anneal_fraction", "in (0, 1]")

@@ -19,15 +19,14 @@ from safe_torchrl.envs import dynamics
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("n_drones,n_obstacles", [(1, 0), (3, 2), (6, 4)])
-@pytest.mark.parametrize("observation", ["paper", "extended", "heading", "route"])
+@pytest.mark.parametrize("observation", ["paper", "route"])
 def test_check_env_specs(dim, n_drones, n_obstacles, observation):
     sc = DroneScenario(n_drones=n_drones, n_obstacles=n_obstacles, dim=dim, observation=observation)
     env = MultiDroneEnv(sc, num_envs=4, seed=0)
     check_env_specs(env)
     td = env.reset()
     assert td["agents", "observation"].shape == (4, n_drones, sc.observation_size)
-    assert sc.observation_size == observation_size(n_drones, n_obstacles, dim, observation == "extended",
-                                                   observation in ("heading", "route"), observation == "route")
+    assert sc.observation_size == observation_size(n_drones, n_obstacles, dim, observation)
     assert td["obstacles", "radius"].shape == (4, n_obstacles)
 
 
@@ -112,7 +111,7 @@ def test_reward_terms_and_collision_flags():
 
 
 def test_observation_layout_matches_the_paper_formulas():
-    sc = DroneScenario(n_drones=3, n_obstacles=2)
+    sc = DroneScenario(n_drones=3, n_obstacles=2, observation="paper")
     p = torch.tensor([[0.2, 0.4], [1.0, 1.2], [1.6, 0.3]])
     v = torch.tensor([[0.01, -0.02], [0.0, 0.05], [0.1, 0.0]])
     t = torch.tensor([[1.8, 1.9], [0.3, 1.1], [0.9, 0.9]])
@@ -132,7 +131,7 @@ def test_observation_layout_matches_the_paper_formulas():
 
 
 def test_observation_3d_bearing_and_encoder_module():
-    sc = DroneScenario(n_drones=2, n_obstacles=1, dim=3)
+    sc = DroneScenario(n_drones=2, n_obstacles=1, dim=3, observation="paper")
     p = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
     t = torch.tensor([[1.0, 0.0, 1.0], [1.0, 1.0, 1.5]])
     obs = encode_observation(p, torch.zeros_like(p), t, torch.ones(1, 3), sc.world_size, sc.v_max)
@@ -264,22 +263,14 @@ def test_bad_constructor_arguments():
         MultiDroneEnv(scenario={"n_drones": 3})
 
 
-def test_extended_observation_appends_offsets_fine_target_and_velocities():
-    sc = DroneScenario(n_drones=2, n_obstacles=1, observation="extended")
-    p = torch.tensor([[0.5, 0.5], [1.5, 1.0]])
-    v = torch.tensor([[0.01, 0.0], [0.0, -0.05]])
-    t = torch.tensor([[0.53, 0.49], [0.2, 1.9]])
-    o = torch.tensor([[1.0, 1.2]])
-    paper = encode_observation(p, v, t, o, sc.world_size, sc.v_max)
-    ext = encode_observation(p, v, t, o, sc.world_size, sc.v_max, extended=True, target_tolerance=sc.target_tolerance)
-    assert ext.shape[-1] == sc.observation_size == paper.shape[-1] + 2 * 2 + 2 + 2 * 1 + 2 * 1
-    torch.testing.assert_close(ext[:, : paper.shape[-1]], paper)
-    extra = ext[0, paper.shape[-1]:]
-    L = sc.world_size
-    expected = torch.cat([(t[0] - p[0]) / L, (t[1] - p[0]) / L,                 # targets, own first
-                          ((t[0] - p[0]) / (10 * sc.target_tolerance)).clamp(-1, 1),  # fine own offset
-                          (o[0] - p[0]) / L, v[1] / sc.v_max])
-    torch.testing.assert_close(extra, expected)
+def test_observation_layouts_are_validated():
+    p = torch.rand(2, 2)
+    with pytest.raises(ValueError, match="layout"):
+        encode_observation(p, p, p, torch.rand(1, 2), 2.0, 0.1, layout="extended")
+    with pytest.raises(ValueError, match="route_radius"):
+        encode_observation(p, p, p, torch.rand(1, 2), 2.0, 0.1, layout="route")
+    with pytest.raises(ValueError, match="observation"):
+        DroneScenario(observation="heading")
 
 
 def test_a_reset_never_rewrites_data_handed_out_earlier():

@@ -1,16 +1,15 @@
-"""The heading frame: a rotation, pointing at the target; the heading observation is invariant
-and the heading actor equivariant under rotations of the whole scene; gradients pass."""
+"""The heading frame: a rotation, pointing at the target; the route observation is invariant and
+the route-frame actor equivariant under rotations of the whole scene; gradients pass."""
 
 import math
 
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.objectives import DDPGLoss
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv, encode_observation, from_frame, heading_frame, to_frame
 from safe_torchrl.models import FrameToWorld, make_actor, make_critic
-from safe_torchrl.objectives import SafeDDPGLoss
-
 
 
 def _rotation(dim, angle, dtype=torch.float64):
@@ -47,37 +46,35 @@ def test_heading_frame_is_a_rotation_whose_first_axis_points_at_the_target(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("observation", ["heading", "route"])
-def test_heading_observation_is_invariant_under_a_rotation_of_the_scene(dim, observation):
-    sc = DroneScenario(dim=dim, observation=observation)
+def test_route_observation_is_invariant_under_a_rotation_of_the_scene(dim):
+    sc = DroneScenario(dim=dim)
     s = _scene(dim, batch=64)
     q = _rotation(dim, 0.7)
     centre = 0.5 * sc.world_size
     turn = lambda x: (x - centre) @ q.T + centre  # noqa: E731  about the world's centre
-    args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, heading=True,
+    args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, layout="route",
                 route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
     obs = encode_observation(s["position"], s["velocity"], s["target"], s["obstacle_position"], **args)
     turned = encode_observation(turn(s["position"]), s["velocity"] @ q.T, turn(s["target"]),
                                 turn(s["obstacle_position"]), **args)
-    assert obs.shape[-1] == sc.observation_size == {2: 26, 3: 36}[dim] + (dim if observation == "route" else 0)
-    if observation == "route":
-        assert (obs[..., -dim] < 0.999).sum() > 5  # some routes do turn: the check covers them
+    assert obs.shape[-1] == sc.observation_size == {2: 26, 3: 36}[dim] + dim
+    assert (obs[..., -dim] < 0.999).sum() > 5  # some routes do turn: the check covers them
     torch.testing.assert_close(turned, obs)
-    # ... while the world-frame observation is not (it is what the heading frame buys)
+    # ... while the paper's world-frame observation is not (it is what the heading frame buys)
     world = encode_observation(s["position"], s["velocity"], s["target"], s["obstacle_position"], sc.world_size,
-                               sc.v_max, extended=True)
+                               sc.v_max)
     world_turned = encode_observation(turn(s["position"]), s["velocity"] @ q.T, turn(s["target"]),
-                                      turn(s["obstacle_position"]), sc.world_size, sc.v_max, extended=True)
+                                      turn(s["obstacle_position"]), sc.world_size, sc.v_max)
     assert (world - world_turned).abs().max() > 0.1
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_heading_actor_turns_its_action_with_the_scene(dim):
+def test_route_frame_actor_turns_its_action_with_the_scene(dim):
     """Exact equivariance under the world box's own symmetries (quarter turns): the box rescaling
     in FrameToWorld commutes with them."""
-    sc = DroneScenario(dim=dim, observation="heading")
+    sc = DroneScenario(dim=dim)
     torch.manual_seed(0)
-    actor, _ = make_actor(sc, "none")
+    actor, _ = make_actor(sc, "none", route_assist=None)
     q = _rotation(dim, math.pi / 2, torch.float32)
     centre = 0.5 * sc.world_size
     s = _scene(dim, dtype=torch.float32)
@@ -86,7 +83,8 @@ def test_heading_actor_turns_its_action_with_the_scene(dim):
 
     def act(state):
         obs = encode_observation(state["position"], state["velocity"], state["target"], state["obstacle_position"],
-                                 sc.world_size, sc.v_max, target_tolerance=sc.target_tolerance, heading=True)
+                                 sc.world_size, sc.v_max, "route", target_tolerance=sc.target_tolerance,
+                                 route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
         td = TensorDict({("agents", "observation"): obs, ("agents", "position"): state["position"],
                          ("agents", "target"): state["target"]}, batch_size=obs.shape[:1])
         return actor(td)["agents", "nominal_action"].detach()
@@ -113,11 +111,11 @@ def test_frame_to_world_stays_in_the_box_and_keeps_the_direction():
     torch.testing.assert_close(out[2], torch.zeros(2))
 
 
-def test_heading_losses_backpropagate_through_the_frame_and_the_shield():
-    sc = DroneScenario(observation="heading", max_steps=4)
+def test_ddpg_losses_backpropagate_through_the_frame_the_assist_and_the_shield():
+    sc = DroneScenario(max_steps=4)
     actor, _ = make_actor(sc, "hocbf")
     critic = make_critic(sc)
-    loss = SafeDDPGLoss(actor, critic, u_scale=sc.u_max)
+    loss = DDPGLoss(actor, critic)
     loss.set_keys(state_action_value=("agents", "state_action_value"), reward=("agents", "reward"),
                   done=("agents", "done"), terminated=("agents", "terminated"))
     data = MultiDroneEnv(sc, num_envs=4, seed=0).rollout(4, actor, break_when_any_done=False).reshape(-1)

@@ -10,12 +10,11 @@ from torchrl.envs.utils import check_env_specs
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv, MultiDroneParallelEnv
 
-SCENES = [DroneScenario(), DroneScenario(n_drones=4, n_obstacles=3, dim=3)]
-HEADING = [sc.replace(observation="heading") for sc in SCENES]
+SCENES = [DroneScenario(observation="paper"), DroneScenario(n_drones=4, n_obstacles=3, dim=3, observation="paper")]
 ROUTE = [sc.replace(observation="route") for sc in SCENES]
 
 
-@pytest.mark.parametrize("sc", SCENES + HEADING + ROUTE, ids=["2d", "3d", "2d-heading", "3d-heading", "2d-route", "3d-route"])
+@pytest.mark.parametrize("sc", SCENES + ROUTE, ids=["2d", "3d", "2d-route", "3d-route"])
 def test_parallel_api(sc):
     parallel_api_test(MultiDroneParallelEnv(sc, seed=0), num_cycles=150)
 

@@ -150,24 +150,23 @@ def test_invalid_inputs_fail_clearly():
         route_direction(p, t, o, R, team_radius=-1.0)
     with pytest.raises(ValueError, match="share a shape"):
         route_direction(p, t[:, :2], o, R)
-    with pytest.raises(ValueError, match="heading"):
+    with pytest.raises(ValueError, match="layout='route'"):
         encode_observation(p, p, t, o, 2.0, 0.1, route_radius=R)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_route_observation_is_the_heading_layout_plus_the_route_in_the_frame(dim):
+def test_route_observation_ends_with_the_route_in_the_heading_frame(dim):
     sc = DroneScenario(dim=dim, observation="route")
     p, t, o = _scenes(batch=8, dim=dim, m=sc.n_obstacles)
     v = torch.zeros_like(p)
-    args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, heading=True)
+    args = dict(world_size=sc.world_size, v_max=sc.v_max, target_tolerance=sc.target_tolerance, layout="route")
     obs = encode_observation(p, v, t, o, **args, route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
-    assert obs.shape[-1] == sc.observation_size == DroneScenario(dim=dim, observation="heading").observation_size + dim
-    torch.testing.assert_close(obs[..., :-dim], encode_observation(p, v, t, o, **args))
+    assert obs.shape[-1] == sc.observation_size
     route = route_direction(p, t, o, sc.route_radius, team_radius=sc.route_team_radius)
     torch.testing.assert_close(obs[..., -dim:], to_frame(heading_frame(p, t), route))
     # the discs are the safety discs the shield keeps drones out of
     assert (sc.route_radius, sc.route_team_radius) == (sc.obstacle_safety_distance, sc.team_safety_distance)
-    assert DroneScenario(observation="heading").route_radius is None
+    assert DroneScenario(observation="paper").route_radius is None
 
 
 def _fly_at_the_wall(follow_route, steps=300):
@@ -207,7 +206,7 @@ def test_the_route_frame_turns_axis_one_along_the_route():
 
     sc = DroneScenario(observation="route")
     p, t, o = (x.float() for x in _scenes(batch=64, m=2))
-    obs = encode_observation(p, torch.zeros_like(p), t, o, sc.world_size, sc.v_max, heading=True,
+    obs = encode_observation(p, torch.zeros_like(p), t, o, sc.world_size, sc.v_max, "route",
                              route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
     td = TensorDict({("agents", "frame_action"): torch.tensor([0.02, 0.0]).expand(64, 3, 2),
                      ("agents", "position"): p, ("agents", "target"): t, ("agents", "observation"): obs}, [64])
@@ -216,8 +215,6 @@ def test_the_route_frame_turns_axis_one_along_the_route():
     torch.testing.assert_close(out / out.norm(dim=-1, keepdim=True), way)  # full thrust along the route
     assert out.abs().max() <= 0.02 + 1e-7  # and inside the box
     assert (way[..., 0] * (t - p)[..., 0] + way[..., 1] * (t - p)[..., 1] < 0.999 * (t - p).norm(dim=-1)).sum() > 10
-    with pytest.raises(ValueError, match="route observation"):
-        make_actor(DroneScenario(observation="heading"), "none", action_frame="route")
-    actor, _ = make_actor(DroneScenario(observation="route"), "hocbf", action_frame="route")
+    actor, _ = make_actor(DroneScenario(observation="route"), "hocbf")
     assert isinstance(actor[2], FrameToWorld) and actor[2].route
 

@@ -1,9 +1,9 @@
-"""The shield's optional deadlock escape (``HOCBFSafetyLayer(escape_distance=ρ)``).
+"""The shield's deadlock escape (``HOCBFSafetyLayer(escape_distance=ρ)``, on by default; None: off).
 
 A CBF-QP parks a drone on the barrier when its target is straight behind an obstacle (or a
 teammate flies at it head-on): the projection removes the inward push and nothing is left. With
 the escape the same greedy controller gets home, in 2-D and 3-D, without a contact; without it
-the drone parks. Forward invariance with the escape on is in tests/test_forward_invariance.py.
+the drone parks. Forward invariance with the escape on is in tests/safety/test_forward_invariance.py.
 """
 
 import pytest
@@ -100,7 +100,7 @@ def fly_at_wall(dim, steps=400, **escape_kwargs):
     obs[0, 0, 1], obs[0, 1, 1] = 0.3, -0.3  # centres 0.6 apart: the 0.35 safety discs overlap by 0.1
     sim.position, sim.velocity, sim.target, sim.obstacle_position = pos, torch.zeros_like(pos), tgt, obs
     sim.obstacle_radius = torch.full((1, 2), 0.2)
-    layer = HOCBFSafetyLayer.from_scenario(sc, poles=(0.4, 0.4), **escape_kwargs)
+    layer = HOCBFSafetyLayer.from_scenario(sc, **escape_kwargs)
     clearance = float("inf")
     for _ in range(steps):
         shielded_pd_step(sim, layer, sc.u_max)
@@ -110,78 +110,10 @@ def fly_at_wall(dim, steps=400, **escape_kwargs):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_merged_sliding_escape_leaves_the_pocket_between_two_obstacles(dim):
-    # per disc, each escape turns the drone into the other disc: it stays in the pocket between them
-    for kwargs in (dict(), dict(escape_mode="slide"), dict(escape_merge=True)):
-        parked, clear = fly_at_wall(dim, escape_distance=0.1, **kwargs)
-        assert parked > 0.5, kwargs
+def test_the_escape_keeps_a_drone_safe_but_held_in_the_pocket_of_a_two_disc_wall(dim):
+    # disc by disc, each escape turns the drone into the other disc: it stays in the pocket between
+    # them (the route assist, not the shield, leads it out: tests/test_assist.py), never touching
+    for escape_distance in (None, 0.1):
+        parked, clear = fly_at_wall(dim, escape_distance=escape_distance)
+        assert parked > 0.5, escape_distance
         assert clear > 0
-    # the pair as one capsule, its inward push replaced: round the wall's end and home
-    home, clear = fly_at_wall(dim, escape_distance=0.1, escape_mode="slide", escape_merge=True)
-    assert home < 0.01
-    assert clear > 0
-
-
-def test_slide_replaces_the_inward_push():
-    o, r = torch.tensor([[[0.5, 0.0]]]), torch.tensor([[0.2]])
-    kw = dict(drone_radius=0.1, margin=0.05, distance=0.1)
-    p = torch.tensor([[[0.15, 0.0]]])  # on the barrier: weight 1; normal (−1, 0), tangent (0, −1)
-    into = torch.tensor([[[0.02, 0.005]]])
-    out = escape(into, p, o, r, mode="slide", **kw)
-    assert torch.allclose(out, torch.tensor([[[0.0, 0.005 - 0.02]]]))  # no inward part left
-    away = torch.tensor([[[-0.02, 0.005]]])
-    assert torch.equal(escape(away, p, o, r, mode="slide", **kw), away)
-
-
-def test_merge_acts_only_on_pairs_closer_than_the_escape_zones():
-    g = torch.Generator().manual_seed(1)
-    p = 2 * torch.rand(64, 3, 2, generator=g, dtype=torch.float64)
-    u = 0.02 * torch.randn(64, 3, 2, generator=g, dtype=torch.float64)
-    r = torch.full((64, 2), 0.2, dtype=torch.float64)
-    kw = dict(drone_radius=0.1, margin=0.05, distance=0.1, mode="slide")
-    far = torch.tensor([[0.5, 1.0], [1.41, 1.0]], dtype=torch.float64).expand(64, 2, 2)  # safety discs 0.21 apart
-    assert torch.equal(escape(u, p, far, r, merge=True, **kw), escape(u, p, far, r, **kw))
-    near = torch.tensor([[0.5, 1.0], [1.39, 1.0]], dtype=torch.float64).expand(64, 2, 2)  # 0.19 apart: one body
-    assert not torch.equal(escape(u, p, near, r, merge=True, **kw), escape(u, p, near, r, **kw))
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_merged_escape_gradients_match_finite_differences(dim):
-    g = torch.Generator().manual_seed(2)
-    o = torch.zeros(2, 2, dim, dtype=torch.float64)
-    o[:, 0, 1], o[:, 1, 1] = 0.3, -0.3
-    p = torch.tensor([-0.33, 0.05] + [0.02] * (dim - 2), dtype=torch.float64).expand(2, 1, dim).clone()
-    p[1, 0, 1] = 0.4  # near the capsule's end
-    u = (0.02 * torch.randn(2, 1, dim, generator=g, dtype=torch.float64)).abs()  # pushing +x, into the wall
-    r = torch.full((2, 2), 0.2, dtype=torch.float64)
-
-    def f(u, p):
-        return escape(u, p, o, r, 0.1, 0.05, 0.1, mode="slide", merge=True)
-
-    assert torch.autograd.gradcheck(f, (u.requires_grad_(), p.requires_grad_()))
-
-
-def test_escape_mode_is_validated():
-    with pytest.raises(ValueError, match="escape_mode"):
-        HOCBFSafetyLayer.from_scenario(DroneScenario(), escape_distance=0.1, escape_mode="push")
-
-
-def test_gradient_leak_changes_only_the_backward_pass():
-    sc = DroneScenario(n_drones=1, n_obstacles=2)
-    # in the pocket of a two-disc wall, on both barriers at once
-    p = torch.tensor([[[-((0.35 ** 2 - 0.3 ** 2) ** 0.5), 0.0]]], dtype=torch.float64)
-    o = torch.tensor([[[0.0, 0.3], [0.0, -0.3]]], dtype=torch.float64)
-    v, r = torch.zeros_like(p), torch.full((1, 2), 0.2, dtype=torch.float64)
-    outs = {}
-    for leak in (0.0, 0.25):
-        u = torch.tensor([[[0.02, 0.001]]], dtype=torch.float64, requires_grad=True)  # into the wall
-        layer = HOCBFSafetyLayer.from_scenario(sc, poles=(0.4, 0.4), gradient_leak=leak)
-        safe = layer.project(u, p, v, o, r)["action"]
-        (g,) = torch.autograd.grad(safe.sum(), u)
-        outs[leak] = safe.detach(), g
-    assert torch.equal(outs[0.0][0], outs[0.25][0])  # the same safe action ...
-    assert outs[0.0][0].abs().max() < 1e-9  # held at the vertex
-    assert outs[0.0][1].abs().max() < 1e-9  # where the QP passes no gradient
-    assert torch.allclose(outs[0.25][1], outs[0.0][1] + 0.25)  # ... and J + λI with the leak
-    with pytest.raises(ValueError, match="gradient_leak"):
-        HOCBFSafetyLayer.from_scenario(sc, gradient_leak=-1.0)

@@ -14,13 +14,10 @@ from safe_torchrl.safety import HOCBFSafetyTransform
 from safe_torchrl.testing.invariance import POLICIES, SCENES, random_policy
 
 
-# with the deadlock escape on too (tests/test_escape.py), for the policies that press into barriers,
-# where it acts: it changes only the action the QP projects
-# (and as a capsule round close obstacle pairs, its inward push replaced)
-ESCAPES = {"none": {}, "disc": dict(escape_distance=0.1),
-           "capsule_slide": dict(escape_distance=0.1, escape_mode="slide", escape_merge=True)}
-CASES = ([(policy, "none") for policy in POLICIES] + [("nearest_obstacle", "disc"), ("swarm_centre", "disc")]
-         + [("nearest_obstacle", "capsule_slide")])
+# without the deadlock escape, and with it (the default; tests/safety/test_escape.py) for the
+# policies that press into barriers, where it acts: it changes only the action the QP projects
+ESCAPES = {"none": dict(escape_distance=None), "disc": dict(escape_distance=0.1)}
+CASES = [(policy, "none") for policy in POLICIES] + [("nearest_obstacle", "disc"), ("swarm_centre", "disc")]
 
 
 @pytest.mark.parametrize("policy,escape", CASES)

@@ -12,7 +12,7 @@ from safe_torchrl.models import KEYS, make_actor, make_exploration_policy
 
 from safe_torchrl.training import make_collector
 
-SC = DroneScenario(max_steps=10, observation="extended")
+SC = DroneScenario(max_steps=10)
 
 
 def _cfg(workers, backend="local", safety="hocbf", sync=True):
