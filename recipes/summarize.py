@@ -1,15 +1,18 @@
 """Summarise a sweep into the paper's comparison: summary.json, claims.json, summary.md, figures.
 
     python recipes/maddpg_cbf.py +experiment=paper_sweep     # train (resumable)
-    python recipes/summarize.py                              # results/summary.json, results/*.png
+    python recipes/summarize.py                              # -> results/paper_sweep/
 
-Writes to ``out_dir``: ``summary.json`` ({alg: {init: {...}}}, see
-:func:`safe_torchrl.sweep.summarize`), ``claims.json`` (the paper's claims beside our numbers),
-``summary.md`` (the README table), ``fig6_reward.png``, ``fig7_train_collisions.png``,
-``fig8_test_collisions.png``, ``fig9_trajectories.png``, ``fig10_drone1.png``, and the small
-policies of ``ship_seeds`` under ``checkpoints/``. Unfinished runs are listed, not summarised.
-``inits=[unsafe]`` summarises one half of a sweep on its own (with its own ``prefix``), e.g. when
-the two halves ran in different sittings or on different machines.
+Writes to ``out_dir`` (one folder per experiment): ``summary.json`` ({alg: {init: {...}}}, see
+:func:`safe_torchrl.sweep.summarize`), ``claims.json`` ({init: the paper's claims beside our
+numbers}), ``summary.md`` (the tables), ``figures/`` — per initialisation (``si_``, ``ui_``)
+``fig6_reward.png``, ``fig7_train_collisions.png``, ``fig9_trajectories.png`` (one test round
+per algorithm, seed-0 policies) and ``fig10_drone1.png`` (MADDPG-CBF's drone 1 in it), and
+``fig8_test_collisions.png`` for all — and the small policies of ``ship_seeds`` under
+``policies/<alg>_<init>_seed<s>.pt``. Unfinished runs are listed, not summarised.
+``inits=[unsafe]`` summarises one half of a sweep (e.g. when the halves ran on different
+machines): its entries replace that half's in an existing ``summary.json``/``claims.json`` of
+``out_dir`` and the other half's are kept.
 """
 
 from __future__ import annotations
@@ -76,6 +79,27 @@ def record(run: dict, cfg: DictConfig) -> dict:
     return traj, scenario
 
 
+def curves(runs, key):
+    """{algorithm: {init: [(frames, values) per seed]}} of a logged scalar."""
+    per: dict = {}
+    for r in runs:
+        per.setdefault(r["name"], {}).setdefault(r["init"], []).append(read_curve(r["dir"], key))
+    return per
+
+
+def keep_other_inits(out: Path, summary: dict, claims: dict, inits) -> tuple:
+    """The new half's summary and claims, with the other initialisations' entries of ``out`` kept."""
+    if not (out / "summary.json").exists():
+        return summary, claims
+    old_summary = json.loads((out / "summary.json").read_text())
+    old_claims = json.loads((out / "claims.json").read_text()) if (out / "claims.json").exists() else {}
+    merged = {name: {i: v for i, v in per.items() if i not in inits} for name, per in old_summary.items()}
+    for name, per in summary.items():
+        merged.setdefault(name, {}).update(per)
+    kept = {i: c for i, c in old_claims.items() if i not in inits}
+    return {n: per for n, per in merged.items() if per}, {**kept, **claims}
+
+
 @hydra.main(config_path=".", config_name="summarize", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
@@ -88,53 +112,47 @@ def main(cfg: DictConfig) -> None:
     if not runs:
         raise SystemExit(f"no finished run with init in {inits} under {cfg.sweep_dir} ({len(pending)} unfinished)")
     summary = summarize(runs)
-    out.mkdir(parents=True, exist_ok=True)
-    p = cfg.prefix
-    (out / f"{p}summary.json").write_text(json.dumps(summary, indent=2))
     claims = {init: paper_claims(summary, init) for init in inits}
-    (out / f"{p}claims.json").write_text(json.dumps(claims, indent=2))
-    (out / f"{p}summary.md").write_text(table(summary) + "\n\n" + claims_table(claims) + "\n")
+    summary, claims = keep_other_inits(out, summary, claims, inits)
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "claims.json").write_text(json.dumps(claims, indent=2))
+    (out / "summary.md").write_text(table(summary) + "\n\n" + claims_table(claims) + "\n")
 
-    # training curves (Figs. 6, 7) and test collisions (Fig. 8)
-    def curves(key):
-        per: dict = {}
-        for r in runs:
-            per.setdefault(r["name"], {}).setdefault(r["init"], []).append(read_curve(r["dir"], key))
-        return per
-
-    plot_curves(curves("train/episode_reward_per_drone"), "episode reward per drone", out / f"{p}fig6_reward.png",
-                title="Average reward per drone during training")
-    plot_curves(curves("train/collisions_per_drone_cum"), "cumulative collisions per drone",
-                out / f"{p}fig7_train_collisions.png", title="Collisions during training (contact-steps)", log=True)
-    plot_test_collisions(summary, out / f"{p}fig8_test_collisions.png")
-
-    # one test round per algorithm (Fig. 9) and drone 1 of MADDPG-CBF (Fig. 10), seed-0 policies of
-    # SI as in the paper (UI where only UI is summarised)
-    first = {}
-    for r in sorted(runs, key=lambda r: r["seed"]):
-        first.setdefault((r["name"], r["init"]), r)
-    init = "safe" if any(r["init"] == "safe" for r in runs) else "unsafe"
-    trajectories, scenario = {}, None
-    for name in [n for n in LABELS if (n, init) in first]:
-        trajectories[name], scenario = record(first[(name, init)], cfg)
-    if trajectories:
-        plot_trajectories(trajectories, out / f"{p}fig9_trajectories.png", episode=cfg.episode,
+    # per initialisation: training curves (Figs. 6, 7), one test round per algorithm of the seed-0
+    # policies (Fig. 9) and drone 1 of MADDPG-CBF in it (Fig. 10); test collisions of all (Fig. 8)
+    for init in inits:
+        tag = "si_" if init == "safe" else "ui_"
+        these = [r for r in runs if r["init"] == init]
+        plot_curves(curves(these, "train/episode_reward_per_drone"), "episode reward per drone",
+                    figures / f"{tag}fig6_reward.png", title="Average reward per drone during training")
+        plot_curves(curves(these, "train/collisions_per_drone_cum"), "cumulative collisions per drone",
+                    figures / f"{tag}fig7_train_collisions.png", title="Collisions during training (contact-steps)",
+                    log=True)
+        first = {}
+        for r in sorted(these, key=lambda r: r["seed"]):
+            first.setdefault(r["name"], r)
+        trajectories, scenario = {}, None
+        for name in [n for n in LABELS if n in first]:
+            trajectories[name], scenario = record(first[name], cfg)
+        plot_trajectories(trajectories, figures / f"{tag}fig9_trajectories.png", episode=cfg.episode,
                           world_size=scenario.world_size,
                           title=f"Test episode {cfg.episode} (seed {cfg.eval_seed}), {'SI' if init == 'safe' else 'UI'}")
         name = "maddpg_cbf" if "maddpg_cbf" in trajectories else next(iter(trajectories))
-        plot_drone_signals(trajectories[name], out / f"{p}fig10_drone1.png", episode=cfg.episode, drone=0,
+        plot_drone_signals(trajectories[name], figures / f"{tag}fig10_drone1.png", episode=cfg.episode, drone=0,
                            u_max=scenario.u_max, dt=scenario.dt, title=f"{LABELS.get(name, name)}: drone 1")
+    plot_test_collisions(summary, figures / "fig8_test_collisions.png")
 
     # ship the small policies
-    ship = out / "checkpoints"
+    ship = out / "policies"
     for r in runs:
         if r["seed"] in cfg.ship_seeds:
             ship.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(Path(r["dir"]) / "checkpoints" / "policy.pt",
-                            ship / f"{cfg.ship_prefix}{p}{r['name']}_{r['init']}_seed{r['seed']}.pt")
+            shutil.copyfile(Path(r["dir"]) / "checkpoints" / "policy.pt", ship / f"{r['name']}_{r['init']}_seed{r['seed']}.pt")
     print(table(summary))
     print(f"{len(runs)} finished runs, {len(pending)} unfinished: {[str(d) for d in pending]}")
-    print(f"wrote {out}/{p}summary.json, {p}claims.json, {p}summary.md and figures")
+    print(f"wrote {out}/summary.json, claims.json, summary.md, figures/ and policies/")
 
 
 if __name__ == "__main__":
