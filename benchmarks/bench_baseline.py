@@ -1,17 +1,27 @@
 """The learned policy beside a greedy reference under the same shield, on the same test scenes.
 
-    python benchmarks/bench_baseline.py        # writes benchmarks/results/bench_baseline.json
+    python benchmarks/bench_baseline.py        # the shipped default policy; writes benchmarks/out/bench_baseline.json
 
-Policies, each followed by the HOCBF layer of the default recipe (100 deterministic test
+Refreshing the committed references (benchmarks/results/):
+
+    python benchmarks/bench_baseline.py --out benchmarks/results/bench_baseline.json
+    python benchmarks/bench_baseline.py --seed 2000 --episodes 200 --out benchmarks/results/bench_baseline_seed2000.json
+    python benchmarks/bench_baseline.py --seed 3000 --episodes 200 --out benchmarks/results/bench_baseline_seed3000.json
+    python benchmarks/bench_baseline.py --checkpoint results/scene_3d/policy.pt \
+        --out benchmarks/results/bench_baseline_scene_3d.json
+    python benchmarks/bench_baseline.py --checkpoint results/scene_large/policy.pt \
+        --out benchmarks/results/bench_baseline_scene_large.json
+
+Policies, each followed by the HOCBF layer of the run's own shield (100 deterministic test
 episodes, the recipe's evaluation seed 1000): GoToTargetController (every drone flies straight at
 its own target, blind to obstacles and teammates), the same with the shield's deadlock escape,
 the same controller along the route round the blocking obstacles (``route_radius``, the route
 observation's direction; with and without the escape),
-and the shipped MADDPG-CBF policy (results/checkpoints/maddpg_cbf_safe_seed0.pt) as trained and
-with the escape added at test time; a policy trained with the route assist also runs with the
-assist removed (the learned actor alone), one trained without it with the assist added. For each:
-success with its Wilson 95 % interval, collisions, slack share, and where the drones that did not
-arrive ended (failure_modes).
+and the trained MADDPG-CBF policy (by default the shipped one, results/default/policy.pt) as
+trained and with the escape added at test time; a policy trained with the route assist also runs
+with the assist removed (the learned actor alone), one trained without it with the assist added.
+For each: success with its Wilson 95 % interval, collisions, slack share, and where the drones
+that did not arrive ended (failure_modes).
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ from pathlib import Path
 from tensordict.nn import TensorDictSequential
 
 ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "benchmarks" / "out"  # git-ignored; the committed references are in benchmarks/results/
 
 from safe_torchrl.training import load_policy, shield_kwargs
 from safe_torchrl.assist import RouteAssist
@@ -74,14 +85,16 @@ def write(rows: dict, path, **meta) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "checkpoints" / "maddpg_cbf_safe_seed0.pt"))
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "default" / "policy.pt"),
+                    help="a run's checkpoint whose actor ends in the HOCBF layer (default: the shipped default policy)")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--assist", type=float, nargs=2, default=[15.0, 60.0],
                     help="(θ0, θ1) of the '+ route assist at test' row, for a policy trained without it")
     ap.add_argument("--escape", type=float, default=0.1, help="escape_distance of the '+ escape' rows, km")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_baseline.json"))
+    ap.add_argument("--out", default=str(OUT / "bench_baseline.json"),
+                    help="default benchmarks/out/bench_baseline.json; the references: benchmarks/results/bench_baseline*.json")
     args = ap.parse_args()
 
     actor, scenario, cfg = load_hocbf_policy(args.checkpoint)

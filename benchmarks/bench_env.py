@@ -1,8 +1,10 @@
 """Env-steps per second (steps × envs) of MultiDroneEnv vs the PettingZoo twin, in one run.
 
-    python benchmarks/bench_env.py            # full table, writes benchmarks/results/bench_env.json
-    python benchmarks/bench_env.py --quick    # a few seconds
+    python benchmarks/bench_env.py            # full table, writes benchmarks/out/bench_env.json
+    python benchmarks/bench_env.py --quick    # a few seconds (same file)
+    python benchmarks/bench_env.py --out benchmarks/results/bench_env.json   # refreshes the committed reference
 
+Scene: 3 drones, 2 obstacles, 2-D, the paper's observation (as the reference was measured).
 Both paths are driven the way a TorchRL collector drives them (``step_and_maybe_reset``), with a
 fixed random action so the policy costs nothing. Medians over repeats; this machine is shared
 and noisy, so read the ratios, measured side by side, rather than the absolute numbers.
@@ -21,6 +23,8 @@ from pathlib import Path
 import torch
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv, MultiDroneParallelEnv
+
+OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
 
 def steps_per_second(env, steps: int, repeats: int) -> float:
@@ -44,10 +48,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--out", default="benchmarks/results/bench_env.json")
+    parser.add_argument("--out", default=str(OUT / "bench_env.json"),
+                        help="default benchmarks/out/bench_env.json; the reference: benchmarks/results/bench_env.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    sc = DroneScenario()  # 3 drones, 2 obstacles, 2-D
+    sc = DroneScenario(observation="paper")  # 3 drones, 2 obstacles, 2-D
     batches = [1, 64, 1024] if args.quick else [1, 64, 1024, 8192]
     repeats = 3 if args.quick else 5
     rows = []

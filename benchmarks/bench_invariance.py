@@ -1,17 +1,21 @@
 """Forward invariance of the shield at scale: contacts and slack share over >= 1e6 agent-steps.
 
-    python benchmarks/bench_invariance.py            # writes benchmarks/results/bench_invariance.json
-    python benchmarks/bench_invariance.py --quick
+    python benchmarks/bench_invariance.py            # writes benchmarks/out/bench_invariance.json
+    python benchmarks/bench_invariance.py --quick    # 32 scenes per cell (same file)
+    python benchmarks/bench_invariance.py --out benchmarks/results/bench_invariance.json   # refreshes the committed reference
 
 Safe starts, nominal actions random (2× the box) or adversarial (5× thrust at the nearest
-obstacle / at the swarm's centre), 2-D and 3-D, 3 and 8 drones; the shield as a
-HOCBFSafetyTransform on MultiDroneEnv, stepped as written (ZOH, real bounds). Both ways of
-sharing a teammate pair's condition are measured side by side: ``velocity`` (the default) and
-``reciprocal`` (the paper's split), and the default with the optional deadlock escape on
-(``velocity+escape``, ``escape_distance=0.1``), and the default with faster barrier poles
-(0.3 and 0.4 /s instead of 0.2: the drones may close in on a barrier faster, so the discrete
-step's overshoot grows), and at 0.4 the escape that slides round close obstacle pairs as capsules
-(``escape_mode="slide", escape_merge=True``).
+obstacle / at the swarm's centre), 2-D and 3-D, 3 and 8 drones: the grid of
+``safe_torchrl.testing.invariance``, run with the paper's observation (the shield does not read
+it, and it is the cheapest to compute). The shield is a HOCBFSafetyTransform on MultiDroneEnv,
+stepped as written (ZOH, real bounds). Every shield starts from poles 0.2 /s without the escape
+(``BASE``: the layer's defaults when the reference was measured) and changes only what its row
+names: the two ways of sharing a teammate pair's condition, ``velocity`` and ``reciprocal`` (the
+paper's split); the deadlock escape (``+escape``, ``escape_distance=0.1``); faster poles, 0.3 and
+0.4 /s (the drones may close in on a barrier faster, so the discrete step's overshoot grows), with
+and without the escape. Poles 0.4 with the escape is the recipe's shield. Measured per cell:
+agent-steps, contacts (teammate / obstacle), the share of agent-steps whose QP needed slack, the
+largest slack and the QPs the solver did not certify; and the same summed per shield.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ from safe_torchrl.envs import MultiDroneEnv
 from safe_torchrl.safety import HOCBFSafetyTransform
 from safe_torchrl.testing.invariance import POLICIES, SCENES  # one definition of the grid
 
+#: What every row's shield has unless it says otherwise (not written into the rows).
+BASE = dict(poles=(0.2, 0.2), escape_distance=None)
 CONFIGS = {
     "velocity": dict(team_mode="velocity"),
     "velocity+escape": dict(team_mode="velocity", escape_distance=0.1),
@@ -38,10 +44,9 @@ CONFIGS = {
     "velocity+escape, poles 0.3": dict(team_mode="velocity", escape_distance=0.1, poles=(0.3, 0.3)),
     "velocity, poles 0.4": dict(team_mode="velocity", poles=(0.4, 0.4)),
     "velocity+escape, poles 0.4 (the recipe's shield)": dict(team_mode="velocity", escape_distance=0.1, poles=(0.4, 0.4)),
-    # the escape's other forms: inward push replaced, close obstacle pairs as one capsule
-    "velocity+capsule slide, poles 0.4": dict(team_mode="velocity", escape_distance=0.1, escape_mode="slide",
-                                              escape_merge=True, poles=(0.4, 0.4)),
 }
+
+OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
 
 def main() -> None:
@@ -50,7 +55,9 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=256)
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--seed", type=int, default=7)
-    parser.add_argument("--out", default="benchmarks/results/bench_invariance.json")
+    parser.add_argument("--out", default=str(OUT / "bench_invariance.json"),
+                        help="default benchmarks/out/bench_invariance.json; the reference: "
+                             "benchmarks/results/bench_invariance.json")
     args = parser.parse_args()
     torch.set_num_threads(2)
     envs = 32 if args.quick else args.envs
@@ -58,9 +65,9 @@ def main() -> None:
     print("| shield | scene | nominal | agent-steps | contacts (team/obstacle) | steps with slack | max slack |")
     print("|---|---|---|---:|---:|---:|---:|")
     for mode, (scene, policy) in itertools.product(CONFIGS, itertools.product(SCENES, POLICIES)):
-        sc = SCENES[scene].replace(max_steps=args.steps)
+        sc = SCENES[scene].replace(max_steps=args.steps, observation="paper")
         env = MultiDroneEnv(sc, num_envs=envs, seed=args.seed)
-        env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, **CONFIGS[mode]))
+        env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, **{**BASE, **CONFIGS[mode]}))
         start = time.perf_counter()
         with torch.no_grad():
             td = env.rollout(args.steps, POLICIES[policy](sc))

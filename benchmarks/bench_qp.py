@@ -1,5 +1,9 @@
 """Benchmark: exact certified QP solver vs qpth on HOCBF-shaped problems.
 
+    python benchmarks/bench_qp.py              # writes benchmarks/out/bench_qp.json (and prints the tables)
+    python benchmarks/bench_qp.py --quick      # fewer repeats, batches and problems (same file)
+    python benchmarks/bench_qp.py --out benchmarks/results/bench_qp.json   # refreshes the committed reference
+
 Measures, in one run and side by side:
 
 * median wall time (interleaved rounds, see ``time_side_by_side``) of forward
@@ -17,9 +21,6 @@ Measures, in one run and side by side:
 * the headline shape on a second, "typical" distribution (policy action inside
   the box, few barrier rows violated), since the exact solver's cost grows with
   the number of active rows and qpth's does not.
-
-Usage:  python benchmarks/bench_qp.py [--quick] [--out PATH] [--threads N]
-                                      [--max-qpth-batch B]
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from safe_torchrl.safety.qp import kkt_residual, solve_qp, solve_qp_full
 from safe_torchrl.testing.qp_problems import cvx_solve  # one cvxpy/Clarabel reference for tests and benchmark
 
 BATCHES = (1, 3, 96, 768, 3072, 12288)
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")  # git-ignored; the reference: results/
 F64 = torch.float64
 
 
@@ -338,8 +340,8 @@ def markdown(report):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="short run (fewer repeats, batches and problems)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                                 "bench_qp.json"))
+    ap.add_argument("--out", default=os.path.join(OUT, "bench_qp.json"),
+                    help="default benchmarks/out/bench_qp.json; the reference: benchmarks/results/bench_qp.json")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch.set_num_threads (default 1: these kernels are too small to gain from "
                          "intra-op threads, and on a shared machine OpenMP barriers dominate)")

@@ -1,10 +1,12 @@
 """Collection past one process, side by side in one run; and a sweep, sequential vs joblib.
 
-    python benchmarks/bench_scale.py            # writes benchmarks/results/bench_scale.json
-    python benchmarks/bench_scale.py --quick
+    python benchmarks/bench_scale.py            # writes benchmarks/out/bench_scale.json
+    python benchmarks/bench_scale.py --quick    # fewer batches and rounds, shorter sweep runs (same file)
+    python benchmarks/bench_scale.py --out benchmarks/results/bench_scale.json   # refreshes the committed reference
 
-Collection: the recipe's make_collector with the MADDPG-CBF exploration policy (the HOCBF QP runs
-in the policy, so collection is CPU-bound) on the default scene, 32 envs × 100 steps per batch:
+Collection: the recipe's make_collector with the MADDPG-CBF exploration policy of the recipe's
+default config (``bench_train.recipe_config``: its scene, networks, route assist and shield; the
+HOCBF QP runs in the policy, so collection is CPU-bound), 32 envs × 100 steps per batch:
 one process with 1 and with 2 torch threads, MultiSyncCollector with 1 and 2 worker processes
 (1 thread each), MultiAsyncCollector with 2 (``collector.sync=false``: each worker keeps
 collecting while the main process handles the other's batch), and the Ray backend with 2 remote
@@ -12,13 +14,15 @@ collectors on a local Ray instance. Frames/s is all frames over all time after t
 (one batch; two for the asynchronous collector, one per worker); the policy weights are re-sent
 every batch, as in training.
 
-Sweep: the same 4 tiny training runs (+experiment=paper_sweep, 6400 frames each) on hydra's
-basic launcher (one after the other) and on the joblib launcher with 2 jobs.
+Sweep: the same 4 tiny training runs (+experiment=paper_sweep, 6400 frames each, in a temporary
+sweep directory) on hydra's basic launcher (one after the other) and on the joblib launcher with 2
+jobs.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -32,25 +36,26 @@ import warnings
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType
 
 ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "benchmarks" / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
-from safe_torchrl.training import make_collector
-from safe_torchrl.envs import DroneScenario
-from safe_torchrl.models import make_actor, make_exploration_policy
+from bench_train import recipe_config  # the config recipes/maddpg_cbf.py runs with
+from safe_torchrl.training import build_actor, make_collector, make_scenario
+from safe_torchrl.models import make_exploration_policy
 
 
 def collection(workers: int, backend: str, threads: int, batches: int, num_envs: int = 32, sync: bool = True) -> dict:
     torch.set_num_threads(threads)
-    sc = DroneScenario(observation="extended")
+    cfg = recipe_config("seed=0", "device=cpu", "safety=hocbf", f"env.num_envs={num_envs}",
+                        f"collector.num_workers={workers}", f"collector.backend={backend}",
+                        "collector.ray_address=null", f"collector.sync={str(sync).lower()}")
+    sc = make_scenario(cfg)
     fpb = num_envs * sc.max_steps
-    cfg = OmegaConf.create({"seed": 0, "device": "cpu", "safety": "hocbf", "env": {"num_envs": num_envs},
-                            "collector": {"frames_per_batch": fpb, "num_workers": workers, "backend": backend,
-                                          "ray_address": None, "sync": sync}, "shield": {"poles": [0.2, 0.2]}})
+    cfg.collector.frames_per_batch = fpb
     torch.manual_seed(0)
-    actor, _ = make_actor(sc, "hocbf")
+    actor, _ = build_actor(cfg, sc)
     policy, _ = make_exploration_policy(actor, sc)
     collector = make_collector(cfg, sc, policy, total_frames=fpb * (batches + 1),
                                exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
@@ -118,9 +123,10 @@ def sweep(launcher: str, frames: int) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_scale.json"))
+    ap.add_argument("--out", default=str(OUT / "bench_scale.json"),
+                    help="default benchmarks/out/bench_scale.json; the reference: benchmarks/results/bench_scale.json")
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
     batches = 3 if args.quick else 8
@@ -128,11 +134,9 @@ def main() -> None:
     # (workers, backend, threads, scenes, sync)
     settings = [(1, "local", 1, 32, True), (1, "local", 2, 32, True), (2, "local", 1, 32, True),
                 (2, "local", 1, 32, False)]
-    try:
-        import ray  # noqa: F401
-
+    if importlib.util.find_spec("ray") is not None:
         settings.append((2, "ray", 1, 32, True))
-    except ImportError:
+    else:
         print("ray not installed: skipping the Ray backend (pip install -e '.[distributed]')")
     # 32 scenes is the recipe's default (each step is per-call-overhead bound); 512 and 2048 scenes
     # make each worker's step compute-bound, the setting where processes can add throughput on 2 cores

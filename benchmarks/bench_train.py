@@ -1,13 +1,15 @@
 """Training throughput for safety=none|filter|hocbf, side by side in one run.
 
-    python benchmarks/bench_train.py              # writes benchmarks/results/bench_train.json
-    python benchmarks/bench_train.py --quick
+    python benchmarks/bench_train.py              # writes benchmarks/out/bench_train.json
+    python benchmarks/bench_train.py --quick      # 2 iterations of 8 updates (same file)
+    python benchmarks/bench_train.py --out benchmarks/results/bench_train.json   # refreshes the committed reference
 
 Each variant runs the recipe's own components (MultiDroneEnv, the actor/critic builders,
 DDPGLoss, SoftUpdate, TensorDictReplayBuffer, Collector) for a few iterations with the
 default config's shapes: 32 envs, 3200 frames and 48 updates of batch 1024 per iteration, and
-the scene, networks and shield of ``recipes/maddpg_cbf.yaml`` (``--first-defaults``: the
-extended observation, 128 × 64 networks and the layer's own shield defaults it had before).
+the scene, networks and shield of the recipe's default config (``recipes/maddpg_cbf.yaml`` on
+the library's defaults, composed by hydra as ``recipes/maddpg_cbf.py`` composes it: the route
+observation and frame, the route assist, 256 × 128, poles 0.4 with the escape).
 The variants' iterations are interleaved (one of each in turn) so that all three see the same
 load on a shared machine. Reports frames/s and updates/s (medians over iterations after a
 warm-up) and the ratio of each variant's wall time to ``none``'s for the same frames.
@@ -24,36 +26,39 @@ import warnings
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-from safe_torchrl.training import action_frame, make_scenario, route_assist, shield_kwargs
+from safe_torchrl.training import build_actor, make_scenario, register_schema, shield_kwargs
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
-from safe_torchrl.models import KEYS, make_actor, make_critic, make_exploration_policy
+from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
 from safe_torchrl.safety import HOCBFSafetyTransform
 
-
-def setup(first_defaults: bool):
-    """(scenario, network sizes, shield keywords, actor keywords) of the recipe's defaults, or of its first ones."""
-    if first_defaults:
-        return DroneScenario(observation="extended"), (128, 64), {}, {"action_frame": "heading"}
-    cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "recipes" / "maddpg_cbf.yaml")
-    return (make_scenario(cfg), tuple(cfg.model.hidden), shield_kwargs(cfg),
-            {"action_frame": action_frame(cfg), "route_assist": route_assist(cfg)})
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
 
-def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int, batch: int,
-                       first_defaults: bool = False):
+def recipe_config(*overrides: str) -> DictConfig:
+    """The config ``recipes/maddpg_cbf.py`` runs with (the library's defaults, then ``maddpg_cbf.yaml``)
+    and hydra command-line ``overrides`` such as ``"safety=filter"``; the recipe's yaml is read, not imported."""
+    register_schema()
+    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
+        return compose(config_name="maddpg_cbf", overrides=list(overrides))
+
+
+def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int, batch: int):
     """Yields (collect seconds, update seconds) of each training iteration of one variant."""
     torch.manual_seed(0)
-    sc, hidden, shield, actor_kwargs = setup(first_defaults)
+    cfg = recipe_config(f"safety={safety}")
+    sc, hidden, shield = make_scenario(cfg), tuple(cfg.model.hidden), shield_kwargs(cfg)
     env = MultiDroneEnv(sc, num_envs=num_envs, seed=0)
     if safety == "filter":
         env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, **shield))
-    actor, _ = make_actor(sc, safety, hidden, layer_kwargs=shield, **actor_kwargs)
+    actor, _ = build_actor(cfg, sc)  # the recipe's actor: its networks, frame, route assist and shield
     policy, noise = make_exploration_policy(actor, sc)
     loss = DDPGLoss(actor, make_critic(sc, hidden=hidden), delay_actor=True, delay_value=True)
     loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"), done=("agents", "done"),
@@ -84,11 +89,10 @@ def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int
         collector.shutdown()
 
 
-def run_interleaved(variants, iterations: int, updates: int, num_envs: int, batch: int,
-                    first_defaults: bool = False) -> list:
+def run_interleaved(variants, iterations: int, updates: int, num_envs: int, batch: int) -> list:
     """Every variant's iterations, taken in turn (the order rotating each round), so that all are
     timed over the same stretch of a shared machine's load; medians after a warm-up iteration."""
-    gens = {s: variant_iterations(s, iterations, updates, num_envs, batch, first_defaults) for s in variants}
+    gens = {s: variant_iterations(s, iterations, updates, num_envs, batch) for s in variants}
     times = {s: [] for s in variants}
     for rnd in range(iterations + 1):
         order = variants[rnd % len(variants):] + variants[: rnd % len(variants)]
@@ -117,14 +121,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--first-defaults", action="store_true",
-                        help="time the recipe's first defaults (extended observation, 128 x 64, shield poles 0.2)")
-    parser.add_argument("--out", default="benchmarks/results/bench_train.json")
+    parser.add_argument("--out", default=str(OUT / "bench_train.json"),
+                        help="default benchmarks/out/bench_train.json; the reference: benchmarks/results/bench_train.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
     iterations, updates = (2, 8) if args.quick else (8, 48)
-    rows = run_interleaved(["none", "filter", "hocbf"], iterations, updates, 32, 1024, args.first_defaults)
+    rows = run_interleaved(["none", "filter", "hocbf"], iterations, updates, 32, 1024)
     base = rows[0]["iteration_s"]
     print("| safety | frames/s | collect frames/s | updates/s | wall time vs none |\n|---|---:|---:|---:|---:|")
     for r in rows:
@@ -133,8 +136,7 @@ def main() -> None:
               f"{r['updates_per_s']:.1f} | {r['wall_vs_none']:.2f}× |")
     result = {"benchmark": "bench_train", "torch": torch.__version__, "threads": args.threads,
               "cpu": platform.processor() or platform.machine(), "iterations": iterations,
-              "updates_per_iteration": updates, "quick": args.quick, "first_defaults": args.first_defaults,
-              "rows": rows}
+              "updates_per_iteration": updates, "quick": args.quick, "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

@@ -1,7 +1,8 @@
 """Contacts on VMAS with and without the HOCBF shield, and the margin that VMAS's discrete step needs.
 
-    python benchmarks/bench_vmas.py            # full run (~4 min on one core), writes benchmarks/results/bench_vmas.json
-    python benchmarks/bench_vmas.py --quick    # one seed, fewer steps (~20 s)
+    python benchmarks/bench_vmas.py            # full run (~4 min on one core), writes benchmarks/out/bench_vmas.json
+    python benchmarks/bench_vmas.py --quick    # one seed, fewer steps (~20 s; same file)
+    python benchmarks/bench_vmas.py --out benchmarks/results/bench_vmas.json   # refreshes the committed reference
 
 Two scenes, both TorchRL ``VmasEnv`` (group "agents", continuous actions, VMAS defaults: mass 1,
 u_range 1, u_multiplier 1, drag 0.25, dt 0.1):
@@ -56,6 +57,7 @@ from safe_torchrl.integrations.vmas import (
 )
 
 POLICIES = {"random": uniform_policy, "nearest": toward_nearest_policy, "centre": toward_centre_policy}
+OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
 
 def make_env(scene: str, num_envs: int, seed: int, transform, scenario_kwargs=None):
@@ -120,7 +122,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default="benchmarks/results/bench_vmas.json")
+    parser.add_argument("--out", default=str(OUT / "bench_vmas.json"),
+                        help="default benchmarks/out/bench_vmas.json; the reference: benchmarks/results/bench_vmas.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.quick:

@@ -1,7 +1,8 @@
 """Contacts of a *trained* IPPO policy on VMAS, with and without the HOCBF shield.
 
-    python benchmarks/bench_vmas_trained.py            # full run, writes benchmarks/results/bench_vmas_trained.json
+    python benchmarks/bench_vmas_trained.py            # full run (~4.5 min on one core), writes benchmarks/out/bench_vmas_trained.json
     python benchmarks/bench_vmas_trained.py --quick    # a smoke test (a few batches, one eval seed; writes nothing)
+    python benchmarks/bench_vmas_trained.py --out benchmarks/results/bench_vmas_trained.json   # refreshes the committed reference
 
 ``benchmarks/bench_vmas.py`` stresses the shield with random and adversarial nominal actions; here
 the nominal action comes from a policy trained to do the task. Scene: TorchRL ``VmasEnv`` on
@@ -67,6 +68,7 @@ from safe_torchrl.integrations.vmas import (
 N_AGENTS, N_OBSTACLES = 4, 4
 LOG_PROB = ("agents", "action_log_prob")
 GOAL_TOLERANCES = (0.1, 0.05)  # m; the scenario defines none (agent radius 0.1, goal marker 0.03)
+OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
 
 #: Reward kwargs of the scenario, set from the command line (they change the reward only, not the dynamics
@@ -267,7 +269,9 @@ def main() -> None:
     parser.add_argument("--no-train-shielded", dest="train_shielded", action="store_false")
     parser.add_argument("--log-every", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default="benchmarks/results/bench_vmas_trained.json")
+    parser.add_argument("--out", default=str(OUT / "bench_vmas_trained.json"),
+                        help="default benchmarks/out/bench_vmas_trained.json; the reference: "
+                             "benchmarks/results/bench_vmas_trained.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     REWARD_KWARGS.update(pos_shaping=args.pos_shaping, contact_penalty=args.contact_penalty)

@@ -1,7 +1,9 @@
 """Why the drones that fail do not get home: held at a vertex of the safe set, or still on their way.
 
-    python benchmarks/probe_held.py                       # the previous default's policy (heading_seed0.pt), test (1000) and validation (2000) scenes
-    python benchmarks/probe_held.py --checkpoint runs/X/checkpoints/last.pt
+    python benchmarks/probe_held.py       # the shipped default policy, test (1000) and validation (2000) scenes;
+                                          # writes benchmarks/out/probe_held.json
+    python benchmarks/probe_held.py --checkpoint runs/X/checkpoints/last.pt   # any run's policy (HOCBF layer)
+    python benchmarks/probe_held.py --out benchmarks/results/probe_held.json  # refreshes the committed reference
 
 For every drone not within ζ of its target at the last step of a deterministic test episode, its
 last nominal action (the actor's, before the shield) and executed safe action, in units of u_max,
@@ -9,7 +11,9 @@ and its gap to the nearest obstacle and teammate safety distances. A drone is *h
 actor still pushes (‖u_nom‖ > 0.5 u_max) and the shield lets nothing through (‖u_safe‖ < 0.05
 u_max): two barriers meet at its position, the QP's solution is their vertex, and its Jacobian
 there is zero for a whole cone of nominal actions — the actor pushes at its target and nothing
-moves. Writes benchmarks/results/probe_held.json.
+moves. Per seed: success, the drones not home, how many of them are held and by what (two
+obstacles, an obstacle and a teammate, teammates only, one obstacle, no barrier), and one row per
+drone.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "benchmarks" / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
 from bench_baseline import checkpoint_label, load_hocbf_policy, write
 from safe_torchrl.evaluation import barrier_gaps, evaluate
@@ -50,10 +55,12 @@ def failing_drones(trajectories: dict, scenario, touch: float = 0.01) -> list:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "checkpoints" / "heading_seed0.pt"))
+    ap.add_argument("--checkpoint", default=str(ROOT / "results" / "default" / "policy.pt"),
+                    help="a run's checkpoint whose actor ends in the HOCBF layer (default: the shipped default policy)")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000])
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "probe_held.json"))
+    ap.add_argument("--out", default=str(OUT / "probe_held.json"),
+                    help="default benchmarks/out/probe_held.json; the reference: benchmarks/results/probe_held.json")
     args = ap.parse_args()
     torch.set_num_threads(2)
     actor, scenario, _ = load_hocbf_policy(args.checkpoint)
