@@ -35,7 +35,8 @@ from safe_torchrl.safety import HOCBFSafetyTransform
 
 from safe_torchrl.training import RunLogger, make_scenario, register_schema, require, require_positive_ints
 
-register_schema()  # env.* and shield_kwargs.* default to the library's own values (ippo_shielded.yaml)
+# env.* and shield_kwargs.* default to the library's own values (ippo_shielded.yaml)
+register_schema(groups={"env": "env", "shield_kwargs": "shield"})
 
 LOG_PROB = ("agents", "action_log_prob")
 

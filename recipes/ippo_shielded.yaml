@@ -3,7 +3,7 @@
 #   python recipes/ippo_shielded.py shield=false    # the same PPO without the shield
 defaults:                # env.* and shield_kwargs.*: the library's own defaults (safe_torchrl/training/config.py)
   - env: library
-  - shield@shield_kwargs: library
+  - shield_kwargs: library
   - _self_
 
 seed: 0

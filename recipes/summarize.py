@@ -122,7 +122,7 @@ def main(cfg: DictConfig) -> None:
 
     # per initialisation: training curves (Figs. 6, 7), one test round per algorithm of the seed-0
     # policies (Fig. 9) and drone 1 of MADDPG-CBF in it (Fig. 10); test collisions of all (Fig. 8)
-    for init in inits:
+    for init in [i for i in inits if any(r["init"] == i for r in runs)]:
         tag = "si_" if init == "safe" else "ui_"
         these = [r for r in runs if r["init"] == init]
         plot_curves(curves(these, "train/episode_reward_per_drone"), "episode reward per drone",

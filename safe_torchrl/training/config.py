@@ -14,6 +14,7 @@ import dataclasses
 import inspect
 import typing
 from functools import partial
+from typing import Dict, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -58,13 +59,17 @@ class ModelConfig:
 SCHEMA = {"env": EnvConfig, "shield": ShieldConfig, "model": ModelConfig}
 
 
-def register_schema(name: str = "library") -> None:
+def register_schema(name: str = "library", groups: Optional[Dict[str, str]] = None) -> None:
     """Store the :data:`SCHEMA` groups in hydra's ConfigStore as ``env/library``, ``shield/library`` and
-    ``model/library``, for a yaml's ``defaults: [{env: library}, {shield: library}, {model: library}, _self_]``."""
+    ``model/library``, for a yaml's ``defaults: [{env: library}, {shield: library}, {model: library}, _self_]``.
+
+    ``groups`` maps the config groups to store to the schema's (default: all three under their own
+    names), e.g. ``{"env": "env", "shield_kwargs": "shield"}`` for a recipe whose ``shield`` key is
+    something else (the PPO recipe's on/off switch: a ``shield`` group would capture ``shield=false``)."""
     from hydra.core.config_store import ConfigStore
 
-    for group, node in SCHEMA.items():
-        ConfigStore.instance().store(group=group, name=name, node=node)
+    for group, schema in (groups or {g: g for g in SCHEMA}).items():
+        ConfigStore.instance().store(group=group, name=name, node=SCHEMA[schema])
 
 
 #: Options that earlier versions had and that were retired (docs/experiment_log.md says why), with
@@ -96,9 +101,12 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
     observation = cfg.env.get("observation", "paper")
     if observation not in ("paper", "route"):
         refuse(f"env.observation={observation!r}")
-    frame = cfg.model.pop("action_frame", "heading")  # the frame now follows the observation
-    if observation == "route" and frame != "route":
-        refuse(f"model.action_frame={frame!r} with the route observation")
+    # the frame now follows the observation; runs from before model.action_frame (and the assist)
+    # existed acted in the heading frame
+    if "action_frame" in cfg.model or "route_assist" not in cfg.model:
+        frame = cfg.model.pop("action_frame", "heading")
+        if observation == "route" and frame != "route":
+            refuse(f"model.action_frame={frame!r} with the route observation")
     cfg.model.setdefault("route_assist", None)  # runs from before the assist had none
     return cfg
 

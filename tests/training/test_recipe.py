@@ -1,6 +1,7 @@
 """recipes/maddpg_cbf.py end to end: artifacts, variants, exact resume, signals, bad config."""
 
 import json
+import re
 import os
 import shutil
 import signal
@@ -158,3 +159,29 @@ def test_recipe_runs_unchanged_on_cuda(tmp_path, safety, run):
     run(tmp_path, "device=cuda", f"safety={safety}")
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["completed"] and summary["train_collisions_per_drone"] == 0.0
+
+
+def test_saved_configs_are_upgraded_or_refused_by_name():
+    from omegaconf import OmegaConf
+
+    from safe_torchrl.training import upgrade_config
+
+    today = OmegaConf.create({"env": {"observation": "route"}, "shield": {"poles": [0.4, 0.4]},
+                              "model": {"hidden": [256, 128], "route_assist": [15, 60]}, "optim": {"gamma": 0.95}})
+    assert upgrade_config(today) == today  # a run of today's recipe is read as it is
+    before = OmegaConf.merge(today, {"model": {"action_frame": "route"}, "shield": {"escape_mode": "add",
+                                     "escape_merge": False, "gradient_leak": 0.0},
+                                     "optim": {"intervention_coef": 0.0, "saturation_coef": 0.0}})
+    assert upgrade_config(before) == today  # retired keys at the values where they did nothing are dropped
+    for change, named in [({"shield": {"gradient_leak": 0.2}}, "shield.gradient_leak=0.2"),
+                          ({"optim": {"intervention_coef": 0.3}}, "optim.intervention_coef=0.3"),
+                          ({"env": {"observation": "heading"}}, "env.observation='heading'"),
+                          ({"model": {"action_frame": "heading"}}, "model.action_frame='heading'")]:
+        with pytest.raises(ValueError, match=re.escape(named)):
+            upgrade_config(OmegaConf.merge(before, change))
+    # runs from before model.action_frame and the assist existed acted in the heading frame
+    oldest = OmegaConf.create({"env": {"observation": "route"}, "model": {"hidden": [256, 128]}})
+    with pytest.raises(ValueError, match="action_frame='heading'"):
+        upgrade_config(oldest)
+    paper = upgrade_config(OmegaConf.create({"env": {"observation": "paper"}, "model": {"hidden": [128, 64]}}))
+    assert paper.model.route_assist is None

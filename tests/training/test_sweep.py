@@ -63,9 +63,19 @@ def test_summarizer_writes_summary_claims_and_figures(tiny_sweep, tmp_path, _run
     assert summary["maddpg_cbf"]["safe"]["train_collisions_per_drone"] == 0.0  # shielded from step 0
     claims = json.loads((tmp_path / "claims.json").read_text())
     assert {c["claim"] for c in claims["safe"]} >= {"maddpg_cbf: no test collisions"}
-    for fig in ("fig6_reward", "fig7_train_collisions", "fig8_test_collisions", "fig9_trajectories", "fig10_drone1"):
-        assert (tmp_path / f"{fig}.png").read_bytes()[:8] == PNG, fig
-    assert (tmp_path / "checkpoints" / "sweep_maddpg_cbf_safe_seed0.pt").is_file()
+    for fig in ("si_fig6_reward", "si_fig7_train_collisions", "fig8_test_collisions", "si_fig9_trajectories",
+                "si_fig10_drone1"):
+        assert (tmp_path / "figures" / f"{fig}.png").read_bytes()[:8] == PNG, fig
+    assert (tmp_path / "policies" / "maddpg_cbf_safe_seed0.pt").is_file()
+    # a second half summarised into the same folder keeps the first half's entries
+    half = {name: {"unsafe": dict(per["safe"])} for name, per in summary.items()}
+    (tmp_path / "summary.json").write_text(json.dumps(half))
+    (tmp_path / "claims.json").write_text(json.dumps({"unsafe": []}))
+    _run("summarize.py", f"sweep_dir={sweep}", f"out_dir={tmp_path}", "episodes=2", "inits=[safe]")
+    merged = json.loads((tmp_path / "summary.json").read_text())
+    assert {name: set(per) for name, per in merged.items()} == {name: {"safe", "unsafe"} for name in summary}
+    assert merged["maddpg_cbf"]["safe"] == summary["maddpg_cbf"]["safe"]
+    assert set(json.loads((tmp_path / "claims.json").read_text())) == {"safe", "unsafe"}
 
 
 def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tmp_path, _run):
