@@ -4,6 +4,7 @@
 # soft QP (slack on every active step), no route assist and no deadlock escape. Everything else
 # (scene, budget, hyper-parameters) is the recipe's default. The baseline every reader asks for:
 #   python recipes/maddpg_cbf.py +experiment=paper
+#   python recipes/summarize.py sweep_dir=runs/paper out_dir=results/paper
 env:
   observation: paper
 model:
@@ -13,3 +14,8 @@ shield:
   team_mode: reciprocal
   slack_mode: soft
   escape_distance: null
+logger:
+  group: paper
+hydra:
+  run:
+    dir: runs/paper/${algorithm}_${safety}_${env.init}_s${seed}
