@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Tuple
 
@@ -17,6 +18,15 @@ __all__ = ["DroneScenario"]
 
 _INITS = ("safe", "unsafe")
 from safe_torchrl.envs.observation import LAYOUTS as _OBSERVATIONS, observation_size
+
+
+def _is_number(value) -> bool:
+    """A real number, not a bool (True would otherwise pass for 1)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _is_finite(value) -> bool:
+    return _is_number(value) and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -49,6 +59,16 @@ class DroneScenario:
         max_sampling_rounds: bound on rejection-sampling rounds before an impossible scene
             raises instead of hanging.
 
+    Raises:
+        ValueError: a field out of its range, naming it, its rule and its value: the counts
+            ``n_drones`` (≥ 1), ``n_obstacles`` (≥ 0), ``max_steps``, ``max_sampling_rounds``
+            (≥ 1) and ``dim`` (2 or 3) are ints, not bools; the lengths, times and bounds
+            ``world_size``, ``drone_radius``, ``obstacle_radius``, ``dt``, ``v_max``, ``u_max``,
+            ``target_tolerance`` are finite numbers > 0 and ``barrier_margin`` a finite number
+            ≥ 0 (numbers, not bools); ``reward_weights`` five finite weights ≥ 0;
+            ``team_bonus`` finite; ``init`` and ``observation`` one of their names; an obstacle's
+            safety disc fits in the world and the safety discs fit in its volume.
+
     Examples:
         >>> sc = DroneScenario(n_drones=4, dim=3)
         >>> round(sc.obstacle_safety_distance, 3)
@@ -56,7 +76,7 @@ class DroneScenario:
         >>> DroneScenario(dt=-1.0)
         Traceback (most recent call last):
         ...
-        ValueError: DroneScenario.dt must be > 0, got -1.0
+        ValueError: DroneScenario.dt must be a finite number > 0, got -1.0
     """
 
     n_drones: int = 3
@@ -78,8 +98,14 @@ class DroneScenario:
     max_sampling_rounds: int = 200
 
     def __post_init__(self) -> None:
-        # Frozen dataclasses still accept lists from hydra/omegaconf: normalise to a tuple.
-        object.__setattr__(self, "reward_weights", tuple(float(w) for w in self.reward_weights))
+        # Frozen dataclasses still accept lists from hydra/omegaconf: normalise to a tuple (anything
+        # but a sequence of numbers is left as given, for _validate to name).
+        try:
+            weights = tuple(self.reward_weights)
+        except TypeError:
+            weights = None
+        if weights is not None and all(_is_number(w) for w in weights):
+            object.__setattr__(self, "reward_weights", tuple(float(w) for w in weights))
         self._validate()
 
     # ------------------------------------------------------------------ validation
@@ -98,14 +124,15 @@ class DroneScenario:
         need(self.max_sampling_rounds >= 1, "max_sampling_rounds", ">= 1")
         for name in ("world_size", "drone_radius", "obstacle_radius", "dt", "v_max", "u_max",
                      "target_tolerance"):
-            value = getattr(self, name)
-            need(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, name, "> 0")
-        need(math.isfinite(self.barrier_margin) and self.barrier_margin >= 0, "barrier_margin", ">= 0")
-        need(self.init in _INITS, "init", f"one of {_INITS}")
-        need(self.observation in _OBSERVATIONS, "observation", f"one of {_OBSERVATIONS}")
-        need(len(self.reward_weights) == 5 and all(math.isfinite(w) and w >= 0 for w in self.reward_weights),
+            need(_is_finite(getattr(self, name)) and getattr(self, name) > 0, name, "a finite number > 0")
+        need(_is_finite(self.barrier_margin) and self.barrier_margin >= 0, "barrier_margin", "a finite number >= 0")
+        need(isinstance(self.init, str) and self.init in _INITS, "init", f"one of {_INITS}")
+        need(isinstance(self.observation, str) and self.observation in _OBSERVATIONS, "observation",
+             f"one of {_OBSERVATIONS}")
+        weights = self.reward_weights
+        need(isinstance(weights, tuple) and len(weights) == 5 and all(_is_finite(w) and w >= 0 for w in weights),
              "reward_weights", "five finite weights >= 0 (β1..β5)")
-        need(math.isfinite(self.team_bonus), "team_bonus", "finite")
+        need(_is_finite(self.team_bonus), "team_bonus", "a finite number")
         need(self.obstacle_safety_distance < self.world_size / 2, "obstacle_radius",
              f"small enough that an obstacle's safety disc fits in the world (< {self.world_size / 2})")
         self._check_packable()

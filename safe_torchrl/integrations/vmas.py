@@ -75,8 +75,9 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from safe_torchrl.safety.barriers import _TEAM_MODES, _check_choice, _check_poles, _check_positive, _require
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
-from safe_torchrl.safety.layer import HOCBFSafetyLayer
+from safe_torchrl.safety.layer import HOCBFSafetyLayer, _check_key
 from safe_torchrl.safety.transform import diagnostics_specs, quiet_diagnostics
 
 try:  # vmas is an optional extra: the module imports without it, its classes then say so
@@ -275,6 +276,10 @@ class VmasState(Transform):
     < sum of radii) and ``clearance_key`` [B, N, 1] (distance to the nearest surface, m; see
     :func:`clearance`).
 
+    Raises:
+        ValueError: at construction, a ``group`` that is not a non-empty str, or a key that is not a
+            str or a tuple of str (naming the argument and its value).
+
     Examples:
         >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
         >>> from torchrl.envs import TransformedEnv
@@ -299,6 +304,12 @@ class VmasState(Transform):
         out_keys_inv: Sequence[NestedKey] = (),
     ) -> None:
         _require_vmas()
+        owner = type(self).__name__
+        _require(isinstance(group, str) and bool(group), owner, "group", "a non-empty str (the agents' group)", group)
+        for name, key in dict(position_key=position_key, velocity_key=velocity_key,
+                              obstacle_position_key=obstacle_position_key, obstacle_radius_key=obstacle_radius_key,
+                              contact_key=contact_key, clearance_key=clearance_key).items():
+            _check_key(owner, name, key)
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=list(in_keys_inv), out_keys_inv=list(out_keys_inv))
         self.group = group
         self.state_keys = [_as_tuple(k) for k in (position_key, velocity_key, obstacle_position_key, obstacle_radius_key)]
@@ -442,6 +453,16 @@ class VmasShield(VmasState):
             the diagnostics live.
         **layer_kwargs: anything else for :class:`HOCBFSafetyLayer` (``max_obstacles``, ...).
 
+    Raises:
+        ValueError: at construction, naming the argument, its rule and its value: ``margin``
+            finite ≥ 0; ``poles`` two finite poles > 0; ``u_max``, ``v_max``, ``drone_radius``
+            None (read from the world) or finite > 0; ``team_mode`` one of its names; a key that
+            is not a str or a tuple of str; ``out_action_key`` among ``layer_kwargs`` (the
+            executed action goes back under ``action_key``); and anything
+            :class:`HOCBFSafetyLayer` refuses in ``layer_kwargs`` (checked now, not at the first
+            step; an unknown name is a TypeError). What is read from the world on first use is
+            checked by the layer then.
+
     Examples:
         >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
         >>> from torchrl.envs import TransformedEnv
@@ -451,6 +472,10 @@ class VmasShield(VmasState):
         >>> env.transform.layer.row_kwargs["u_max"], round(env.transform.layer.row_kwargs["v_max"], 3)
         (1.0, 0.707)
     """
+
+    #: The layer's options VmasShield changes from the layer's defaults (``layer_kwargs`` override them):
+    #: no gradient in the env, and no escape (it is tuned in km for MultiDroneEnv).
+    _LAYER_DEFAULTS = dict(differentiable=False, escape_distance=None)
 
     def __init__(
         self,
@@ -473,8 +498,26 @@ class VmasShield(VmasState):
         clearance_key: NestedKey = ("agents", "clearance"),
         **layer_kwargs,
     ) -> None:
+        _require_vmas()
+        owner = type(self).__name__
+        _check_positive(owner, "margin", margin, strict=False)
+        poles = _check_poles(owner, poles)
+        for name, value in dict(u_max=u_max, v_max=v_max, drone_radius=drone_radius).items():
+            _check_positive(owner, name, value, optional=True)
+        _check_choice(owner, "team_mode", team_mode, _TEAM_MODES)
+        for name, key in dict(action_key=action_key, safe_action_key=safe_action_key,
+                              diagnostics_key=diagnostics_key).items():
+            _check_key(owner, name, key)
+        if "out_action_key" in layer_kwargs:
+            raise ValueError(f"{owner}: out_action_key cannot be set (the executed action goes back under action_key), "
+                             f"got {layer_kwargs['out_action_key']!r}")
         super().__init__(group, position_key, velocity_key, obstacle_position_key, obstacle_radius_key, contact_key,
                          clearance_key, in_keys_inv=[action_key], out_keys_inv=[action_key])
+        # The layer's own rules for layer_kwargs, now: a layer with the overrides or stand-ins for
+        # what the world will give (only these four are read from it, each checked again then).
+        HOCBFSafetyLayer(drone_radius=1.0 if drone_radius is None else drone_radius, margin=margin,
+                         u_max=1.0 if u_max is None else u_max, v_max=1.0 if v_max is None else v_max, poles=poles,
+                         team_mode=team_mode, **{**self._LAYER_DEFAULTS, **layer_kwargs})
         self.action_key, self.safe_action_key = _as_tuple(action_key), _as_tuple(safe_action_key)
         self.diagnostics_key = (diagnostics_key,) if isinstance(diagnostics_key, str) else tuple(diagnostics_key)
         self._diag_keys = [(*self.diagnostics_key, name) for name in _DIAGNOSTICS]
@@ -510,8 +553,7 @@ class VmasShield(VmasState):
         u_max = float((x_max * self._scale).min()) if o["u_max"] is None else float(o["u_max"])
         v_max = self._reachable_speed(world, agents, self._scale * x_max) * 1.25 if o["v_max"] is None else float(o["v_max"])
         radius = max(_radius(a) for a in agents) if o["drone_radius"] is None else float(o["drone_radius"])
-        kwargs = dict(differentiable=False, escape_distance=None)  # the escape is tuned in km for MultiDroneEnv
-        kwargs.update(o["layer_kwargs"])
+        kwargs = {**self._LAYER_DEFAULTS, **o["layer_kwargs"]}
         self._layer = HOCBFSafetyLayer(
             drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],
             team_mode=o["team_mode"], action_key=self.action_key, out_action_key=self.action_key,

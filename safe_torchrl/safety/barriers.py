@@ -28,10 +28,16 @@ h ≥ 0 of relative degree 2 gives the row ḧ + k2·ḣ + k1·h ≥ −ε, writ
 Rows are padded to a fixed count with inert rows (0·z ≤ 1). The slack ε is the last variable;
 the QP is feasible for every state (ε absorbs the barrier rows, u = 0 meets the others).
 Safety in the sense of the HOCBF holds only where the optimal ε is 0.
+
+The gains must give real poles (k2² ≥ 4·k1): the guarantee is the cascade ψ = ḣ + p1·h ≥ 0,
+then h ≥ 0, which needs p1, p2 real and positive. Options that would drop barrier rows
+silently (a sensing radius ≤ 0, zero nearest neighbours/obstacles) are refused.
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Optional, Tuple
 
 import torch
@@ -41,9 +47,84 @@ __all__ = ["hocbf_rows", "row_count", "gains_from_poles"]
 
 def gains_from_poles(p1: float, p2: float) -> Tuple[float, float]:
     """(k1, k2) for the characteristic polynomial (s + p1)(s + p2); real poles p > 0 (1/s)."""
-    if not (p1 > 0 and p2 > 0):
-        raise ValueError(f"poles must be positive, got {p1}, {p2}")
+    if not (_is_finite(p1) and _is_finite(p2) and p1 > 0 and p2 > 0):
+        raise ValueError(f"poles must be finite and positive, got {p1!r}, {p2!r}")
     return p1 * p2, p1 + p2
+
+
+# ---------------------------------------------------------------------------------------------- checks
+def _is_finite(value) -> bool:
+    """A real number (not a bool), finite."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_int(value) -> bool:
+    """An integer (not a bool)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _require(ok: bool, owner: str, name: str, rule: str, value) -> None:
+    if not ok:
+        raise ValueError(f"{owner}: {name} must be {rule}, got {value!r}")
+
+
+def _check_positive(owner: str, name: str, value, *, optional: bool = False, strict: bool = True) -> None:
+    """``value`` is a finite number > 0 (≥ 0 unless ``strict``), or None where ``optional``."""
+    if optional and value is None:
+        return
+    rule = ("None or " if optional else "") + ("a finite number > 0" if strict else "a finite number >= 0")
+    _require(_is_finite(value) and (value > 0 if strict else value >= 0), owner, name, rule, value)
+
+
+def _check_count(owner: str, name: str, value) -> None:
+    """``value`` is None (no bound) or an int ≥ 1."""
+    _require(value is None or (_is_int(value) and value >= 1), owner, name, "None or an int >= 1", value)
+
+
+def _check_choice(owner: str, name: str, value, choices: tuple) -> None:
+    _require(isinstance(value, str) and value in choices, owner, name, f"one of {choices}", value)
+
+
+def _check_poles(owner: str, poles) -> Tuple[float, float]:
+    """Two finite real poles > 0 (1/s), as a tuple of floats."""
+    try:
+        pair = tuple(poles)
+    except TypeError:
+        pair = ()
+    _require(len(pair) == 2 and all(_is_finite(p) and p > 0 for p in pair), owner, "poles",
+             "two finite numbers > 0 (real poles, 1/s)", poles)
+    return float(pair[0]), float(pair[1])
+
+
+def _check_gains(owner: str, k1, k2) -> None:
+    """k1, k2 finite > 0 with real poles: k2² ≥ 4·k1 (a relative 1e-12 spares equal poles' round-off)."""
+    _check_positive(owner, "k1", k1)
+    _check_positive(owner, "k2", k2)
+    if k2 * k2 < 4 * k1 * (1 - 1e-12):
+        raise ValueError(f"{owner}: k1, k2 must give real poles (k2² >= 4·k1, the HOCBF cascade needs them), "
+                         f"got k1={k1!r}, k2={k2!r} (k2² = {k2 * k2:.6g} < 4·k1 = {4 * k1:.6g}: complex poles)")
+
+
+_TEAM_MODES = ("reciprocal", "velocity")
+
+
+def _check_row_options(owner: str, *, drone_radius, margin, u_max, v_max, k1, k2, k_v, max_neighbours,
+                       max_obstacles, sensing_radius, team_mode, team_poles) -> None:
+    """The rules of :func:`hocbf_rows`' options (shared with the layer, which names itself as ``owner``)."""
+    _check_positive(owner, "drone_radius", drone_radius)
+    _check_positive(owner, "margin", margin, strict=False)
+    _check_positive(owner, "u_max", u_max)
+    _check_positive(owner, "v_max", v_max)
+    _check_gains(owner, k1, k2)
+    _check_positive(owner, "k_v", k_v)
+    _check_count(owner, "max_neighbours", max_neighbours)
+    _check_count(owner, "max_obstacles", max_obstacles)
+    _check_positive(owner, "sensing_radius", sensing_radius, optional=True)
+    _check_choice(owner, "team_mode", team_mode, _TEAM_MODES)
+    if team_mode == "velocity":
+        if team_poles is None:
+            raise ValueError(f"{owner}: team_mode='velocity' needs team_poles=(p_slow, p_fast)")
+        _check_poles(owner, team_poles)
 
 
 def row_count(n_obstacle_rows: int, n_team_rows: int, dim: int) -> int:
@@ -93,12 +174,28 @@ def hocbf_rows(
     Returns:
         G [*B, N, m, d+1], h [*B, N, m] with m = :func:`row_count`; the last column is −1 on
         barrier rows (the slack) and 0 elsewhere.
+
+    Raises:
+        ValueError: an option out of its range (naming it, its rule and its value): radii, bounds
+            and gains must be finite and > 0 (margin ≥ 0), k1/k2 must give real poles
+            (k2² ≥ 4·k1), max_neighbours/max_obstacles None or an int ≥ 1, sensing_radius None
+            or > 0, team_poles two finite poles > 0, n_rows None or an int.
     """
-    if team_mode not in ("reciprocal", "velocity"):
-        raise ValueError(f"team_mode must be 'reciprocal' or 'velocity', got {team_mode!r}")
+    _check_row_options("hocbf_rows", drone_radius=drone_radius, margin=margin, u_max=u_max, v_max=v_max, k1=k1,
+                       k2=k2, k_v=k_v, max_neighbours=max_neighbours, max_obstacles=max_obstacles,
+                       sensing_radius=sensing_radius, team_mode=team_mode, team_poles=team_poles)
+    _require(n_rows is None or _is_int(n_rows), "hocbf_rows", "n_rows", "None or an int", n_rows)
+    return _hocbf_rows(position, velocity, obstacle_position, obstacle_radius, drone_radius=drone_radius, margin=margin,
+                       u_max=u_max, v_max=v_max, k1=k1, k2=k2, k_v=k_v, max_neighbours=max_neighbours,
+                       max_obstacles=max_obstacles, sensing_radius=sensing_radius, team_mode=team_mode,
+                       team_poles=team_poles, n_rows=n_rows)
+
+
+def _hocbf_rows(position, velocity, obstacle_position, obstacle_radius, *, drone_radius, margin, u_max, v_max, k1, k2,
+                k_v=1.0, max_neighbours=None, max_obstacles=None, sensing_radius=None, team_mode="reciprocal",
+                team_poles=None, n_rows=None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """:func:`hocbf_rows` on options already checked (the layer checks its own once, at construction)."""
     if team_mode == "velocity":
-        if team_poles is None:
-            raise ValueError("team_mode='velocity' needs team_poles=(p_slow, p_fast)")
         team_poles = (min(team_poles), max(team_poles))
     *batch, n, d = position.shape
     dtype, device = position.dtype, position.device

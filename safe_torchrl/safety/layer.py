@@ -10,7 +10,17 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from safe_torchrl.safety.barriers import _dot, gains_from_poles, hocbf_rows
+from safe_torchrl.safety.barriers import (
+    _TEAM_MODES,
+    _check_choice,
+    _check_poles,
+    _check_positive,
+    _check_row_options,
+    _dot,
+    _hocbf_rows,
+    _require,
+    gains_from_poles,
+)
 from safe_torchrl.safety.qp import solve_qp_full
 
 __all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT_ESCAPE_DISTANCE", "DIAGNOSTICS",
@@ -18,6 +28,9 @@ __all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT
 
 #: Names of the shield's diagnostics, written under the layer's ``diagnostics_key``.
 DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
+_BACKENDS = ("exact", "qpth")
+_SLACK_MODES = ("exact", "soft")
+_SOLVER_DTYPES = (torch.float32, torch.float64)
 
 #: Real poles (1/s) of s² + k2 s + k1 (k1 = 0.16, k2 = 0.8). Near a barrier a drone may close in
 #: on it at ≈ pole · h / (2‖r‖): slower poles make drones crawl near obstacles, while the braking
@@ -42,7 +55,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
     barrier row is active — the quadratic penalty has zero marginal cost at ε = 0 — so the
     barrier condition would hold only approximately at every active step; the two-stage form
     keeps ε = 0 exactly whenever a safe action exists, so ``slack > 0`` marks exactly the steps
-    where the HOCBF guarantee is given up. Gradients flow from the safe action to the nominal action (and to the
+    where the HOCBF guarantee is given up. The nominal action is first clipped into the box
+    ±u_max per axis (no action outside it can be executed), so what the QPs see, and the slack,
+    do not grow with the nominal's size; ``intervention`` is measured from the nominal as given.
+    Gradients flow from the safe action to the nominal action (and to the
     state) by implicit differentiation of the QP's KKT conditions, so a loss on the safe action
     trains the actor that produced the nominal one (paper eq. 36–38). With
     ``differentiable=False`` the safe action is returned without gradient (a plain filter).
@@ -77,6 +93,18 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             guarantee) is unchanged: only the action it projects is; ``intervention`` is still
             measured from the nominal action as given.
         differentiable: ``False`` returns the safe action without gradient (a plain filter).
+
+    Raises:
+        ValueError: at construction, an argument out of its range, naming it, its rule and its
+            value: ``drone_radius``, ``u_max``, ``v_max``, ``k_v``, ``slack_weight`` finite > 0,
+            ``margin`` finite ≥ 0; ``poles`` two finite poles > 0; ``k1``, ``k2`` both or
+            neither, finite > 0 and with real poles (k2² ≥ 4·k1: the HOCBF cascade needs them);
+            ``max_neighbours``/``max_obstacles`` None or an int ≥ 1 and ``sensing_radius`` None
+            or finite > 0 (so that no barrier row is dropped silently); ``backend``,
+            ``slack_mode``, ``team_mode`` one of their names; ``escape_distance`` None or finite
+            > 0; ``differentiable`` a bool; ``solver_dtype`` float32 or float64; every key a str
+            or a tuple of str. At call time (:meth:`project`), inputs of mismatched shapes, an
+            action dimension d other than 2 or 3, NaN/inf anywhere, or a negative obstacle radius.
 
     Examples:
         >>> import torch
@@ -124,30 +152,38 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         diagnostics_key: NestedKey = ("agents", "shield"),
     ) -> None:
         super().__init__()
+        owner = type(self).__name__
+        poles = _check_poles(owner, poles)
+        _check_choice(owner, "team_mode", team_mode, _TEAM_MODES)
         if (k1 is None) != (k2 is None):
-            raise ValueError("give both k1 and k2, or neither (then poles are used)")
+            raise ValueError(f"{owner}: give both k1 and k2, or neither (then poles are used), got k1={k1!r}, k2={k2!r}")
         if k1 is None:
             k1, k2 = gains_from_poles(*poles)
         elif team_mode == "velocity":
-            raise ValueError("team_mode='velocity' is parameterised by poles, not k1/k2")
-        for name, value in dict(k1=k1, k2=k2, k_v=k_v, slack_weight=slack_weight, u_max=u_max, v_max=v_max).items():
-            if not (value > 0):
-                raise ValueError(f"{name} must be > 0, got {value}")
-        if margin < 0 or drone_radius < 0:
-            raise ValueError(f"margin and drone_radius must be >= 0, got {margin}, {drone_radius}")
-        if backend not in ("exact", "qpth"):
-            raise ValueError(f"backend must be 'exact' or 'qpth', got {backend!r}")
-        if slack_mode not in ("exact", "soft"):
-            raise ValueError(f"slack_mode must be 'exact' or 'soft', got {slack_mode!r}")
-        if escape_distance is not None and not (escape_distance > 0):
-            raise ValueError(f"escape_distance must be None or > 0, got {escape_distance}")
+            raise ValueError(f"{owner}: team_mode='velocity' is parameterised by poles, not k1/k2")
+        team_poles = poles if team_mode == "velocity" else None
+        _check_row_options(owner, drone_radius=drone_radius, margin=margin, u_max=u_max, v_max=v_max, k1=k1, k2=k2,
+                           k_v=k_v, max_neighbours=max_neighbours, max_obstacles=max_obstacles,
+                           sensing_radius=sensing_radius, team_mode=team_mode, team_poles=team_poles)
+        _check_positive(owner, "slack_weight", slack_weight)
+        _check_choice(owner, "backend", backend, _BACKENDS)
+        _check_choice(owner, "slack_mode", slack_mode, _SLACK_MODES)
+        _check_positive(owner, "escape_distance", escape_distance, optional=True)
+        _require(isinstance(differentiable, bool), owner, "differentiable", "a bool", differentiable)
+        _require(solver_dtype in _SOLVER_DTYPES, owner, "solver_dtype", "torch.float32 or torch.float64", solver_dtype)
+        for name, key in dict(action_key=action_key, out_action_key=out_action_key, position_key=position_key,
+                              velocity_key=velocity_key, obstacle_position_key=obstacle_position_key,
+                              obstacle_radius_key=obstacle_radius_key, diagnostics_key=diagnostics_key).items():
+            _check_key(owner, name, key)
         self.slack_mode = slack_mode
         self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
             drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
-            k1=float(k1), k2=float(k2), k_v=float(k_v), max_neighbours=max_neighbours,
-            max_obstacles=max_obstacles, sensing_radius=sensing_radius,
-            team_mode=team_mode, team_poles=tuple(poles) if team_mode == "velocity" else None,
+            k1=float(k1), k2=float(k2), k_v=float(k_v),
+            max_neighbours=None if max_neighbours is None else int(max_neighbours),
+            max_obstacles=None if max_obstacles is None else int(max_obstacles),
+            sensing_radius=None if sensing_radius is None else float(sensing_radius),
+            team_mode=team_mode, team_poles=team_poles,
         )
         self.slack_weight = float(slack_weight)
         #: wall time spent in :meth:`project` so far (the recipe reports the shield's time share)
@@ -195,8 +231,11 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             nominal, position, velocity = nominal.detach(), position.detach(), velocity.detach()
         d = nominal.shape[-1]
         state = [x.to(sd) for x in (position, velocity, obstacle_position, obstacle_radius)]
-        G, h = hocbf_rows(*state, **self.row_kwargs)
-        u_nom = nominal.to(sd)
+        G, h = _hocbf_rows(*state, **self.row_kwargs)  # (options checked in __init__)
+        # Into the box first: beyond it the nominal asks for nothing executable, and a nominal far
+        # outside would otherwise drive the soft stage's slack (and the QP's round-off) with its size.
+        u_max = self.row_kwargs["u_max"]
+        u_nom = nominal.to(sd).clamp(-u_max, u_max)
         if self.escape_distance is not None:
             p, _, o, radius = state
             u_nom = escape(u_nom, p, o, radius, self.row_kwargs["drone_radius"], self.row_kwargs["margin"],
@@ -286,22 +325,37 @@ def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, 
     return out
 
 
+def _check_key(owner: str, name: str, key) -> None:
+    """A tensordict key: a non-empty str, or a non-empty tuple of them (a nested key)."""
+    flat = (key,) if isinstance(key, str) else key
+    ok = isinstance(flat, tuple) and len(flat) > 0 and all(isinstance(k, str) and k for k in flat)
+    _require(ok, owner, name, "a key (a non-empty str or a tuple of them)", key)
+
+
 def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius) -> None:
-    if position.shape != nominal.shape or velocity.shape != nominal.shape:
+    if nominal.dim() < 2 or position.shape != nominal.shape or velocity.shape != nominal.shape:
         raise ValueError(
             f"nominal action, position and velocity must share the shape [*B, N, d]; got "
             f"{tuple(nominal.shape)}, {tuple(position.shape)}, {tuple(velocity.shape)}"
         )
     batch, d = nominal.shape[:-2], nominal.shape[-1]
+    if d not in (2, 3):
+        raise ValueError(f"the safety layer needs 2-D or 3-D actions: d must be 2 or 3, got d={d} "
+                         f"(nominal action of shape {tuple(nominal.shape)})")
     if obstacle_position.shape[:-2] != batch or obstacle_position.shape[-1] != d:
         raise ValueError(f"obstacle positions must be [*B, M, {d}] with *B={tuple(batch)}, got {tuple(obstacle_position.shape)}")
     if obstacle_radius.shape != obstacle_position.shape[:-1]:
         raise ValueError(f"obstacle radii must be {tuple(obstacle_position.shape[:-1])}, got {tuple(obstacle_radius.shape)}")
     values = (("nominal action", nominal), ("position", position), ("velocity", velocity),
               ("obstacle position", obstacle_position), ("obstacle radius", obstacle_radius))
-    finite = torch.stack([torch.isfinite(x).all() for _, x in values])
-    if not bool(finite.all()):  # one host sync on the hot path; the message is built only on failure
-        name = values[int((~finite).nonzero()[0])][0]
+    # every input finite, then the radii ≥ 0 (a negative radius would shrink the safety distance)
+    ok = torch.stack([torch.isfinite(x).all() for _, x in values] + [(obstacle_radius >= 0).all()])
+    if not bool(ok.all()):  # one host sync on the hot path; the message is built only on failure
+        first = int((~ok).nonzero()[0])
+        if first == len(values):
+            raise ValueError(f"the obstacle radius given to the safety layer must be >= 0, got "
+                             f"{float(obstacle_radius.min()):.6g} (its smallest entry)")
+        name = values[first][0]
         if name == "nominal action":
             raise ValueError("the nominal action contains NaN or inf: the policy diverged (check its loss/learning rate)")
         raise ValueError(f"the {name} given to the safety layer contains NaN or inf")

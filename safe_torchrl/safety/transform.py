@@ -9,9 +9,13 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
-from safe_torchrl.safety.layer import HOCBFSafetyLayer
+from safe_torchrl.safety.layer import HOCBFSafetyLayer, _check_key
 
 __all__ = ["HOCBFSafetyTransform", "diagnostics_specs", "quiet_diagnostics"]
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
 
 
 def diagnostics_specs(keys, shape, dtype, device) -> dict:
@@ -51,6 +55,12 @@ class HOCBFSafetyTransform(Transform):
         action_key: the action the policy writes and the env reads.
         safe_action_key: where the executed (safe) action is reported.
 
+    Raises:
+        TypeError: ``layer`` is not an :class:`HOCBFSafetyLayer`.
+        ValueError: a key that is not a str or a tuple of str, or a ``safe_action_key`` equal to
+            ``action_key`` or to one of the layer's state or diagnostics keys (it would overwrite
+            them). Every other option is the layer's, validated when it is built.
+
     Examples:
         >>> import torch
         >>> from torchrl.envs.utils import check_env_specs
@@ -72,6 +82,18 @@ class HOCBFSafetyTransform(Transform):
         action_key: NestedKey = ("agents", "action"),
         safe_action_key: NestedKey = ("agents", "safe_action"),
     ) -> None:
+        owner = type(self).__name__
+        if not isinstance(layer, HOCBFSafetyLayer):
+            raise TypeError(f"{owner}: layer must be an HOCBFSafetyLayer (e.g. HOCBFSafetyLayer.from_scenario(sc)), "
+                            f"got {type(layer).__name__}")
+        _check_key(owner, "action_key", action_key)
+        _check_key(owner, "safe_action_key", safe_action_key)
+        state_names = ("position_key", "velocity_key", "obstacle_position_key", "obstacle_radius_key")
+        taken = {"action_key": action_key, **{f"the layer's {n}": k for n, k in zip(state_names, layer.state_keys)}}
+        taken.update({f"the layer's diagnostics key {name!r}": (*layer.diagnostics_key, name) for name in _DIAGNOSTICS})
+        for name, key in taken.items():
+            if _as_tuple(safe_action_key) == _as_tuple(key):
+                raise ValueError(f"{owner}: safe_action_key must differ from {name}, got {safe_action_key!r} for both")
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key, *layer.state_keys], out_keys_inv=[action_key])
         self.layer = layer
         self.action_key = action_key

@@ -236,8 +236,8 @@ def test_bad_actions_raise_before_any_state_change(action, match):
     [
         ("n_drones", 0, "n_drones must be >= 1"),
         ("dim", 4, "dim must be 2 or 3"),
-        ("dt", -0.1, "dt must be > 0"),
-        ("v_max", float("nan"), "v_max must be > 0"),
+        ("dt", -0.1, "dt must be a finite number > 0"),
+        ("v_max", float("nan"), "v_max must be a finite number > 0"),
         ("init", "random", "init must be one of"),
         ("reward_weights", (1.0, 1.0), "reward_weights"),
         ("n_drones", 2.5, "n_drones must be an int"),
@@ -248,6 +248,46 @@ def test_bad_actions_raise_before_any_state_change(action, match):
 def test_invalid_scenario_values_name_the_field(field, value, match):
     with pytest.raises(ValueError, match=match):
         DroneScenario(**{field: value})
+
+
+# (field, bad value): every numeric field finite and in range, ints not bools, numbers not bools
+SCENARIO_BAD = [
+    *[("n_drones", v) for v in (0, -1, True, 3.0, "3")],
+    *[("n_obstacles", v) for v in (-1, True, 2.0)],
+    *[("dim", v) for v in (1, 4, 0, True, 2.0)],
+    *[("max_steps", v) for v in (0, True, 100.0)],
+    *[("max_sampling_rounds", v) for v in (0, False, 1.5)],
+    *[(f, v) for f in ("world_size", "drone_radius", "obstacle_radius", "dt", "v_max", "u_max", "target_tolerance")
+      for v in (0, 0.0, -0.1, float("nan"), float("inf"), True, "1", None)],
+    *[("barrier_margin", v) for v in (-0.01, float("nan"), float("inf"), True, "0.05", None)],
+    *[("team_bonus", v) for v in (float("nan"), float("inf"), -float("inf"), True, "5", None)],
+    *[("init", v) for v in ("random", 0, None)],
+    *[("observation", v) for v in ("heading", None)],
+]
+
+
+@pytest.mark.parametrize("field, value", SCENARIO_BAD, ids=[f"{f}={v!r}" for f, v in SCENARIO_BAD])
+def test_every_bad_field_is_refused_naming_it_and_its_value(field, value):
+    with pytest.raises(ValueError) as excinfo:
+        DroneScenario(**{field: value})
+    message = str(excinfo.value)
+    assert message.startswith(f"DroneScenario.{field} must be ") and message.endswith(f"got {value!r}")
+
+
+@pytest.mark.parametrize("weights", [
+    (1.0, 1.0, 1.0, 1.0), (1.0,) * 6, (1.0, 1.0, -1.0, 1.0, 1.0), (1.0, float("nan"), 1.0, 1.0, 1.0),
+    (1.0, 1.0, 1.0, 1.0, float("inf")), (True, 1.0, 1.0, 1.0, 1.0), ("1", 1, 1, 1, 1), 1.0, None,
+])
+def test_reward_weights_are_five_finite_weights(weights):
+    with pytest.raises(ValueError, match=r"DroneScenario.reward_weights must be five finite weights >= 0") as excinfo:
+        DroneScenario(reward_weights=weights)
+    assert "got " in str(excinfo.value)
+
+
+def test_the_edges_of_each_field_are_accepted():
+    sc = DroneScenario(barrier_margin=0, n_obstacles=0, dim=3, world_size=3, reward_weights=[0, 1, 2, 3, 4],
+                       team_bonus=-5, max_steps=1, max_sampling_rounds=1)
+    assert sc.reward_weights == (0.0, 1.0, 2.0, 3.0, 4.0) and sc.barrier_margin == 0
 
 
 def test_impossible_scene_fails_fast_instead_of_hanging():

@@ -120,3 +120,52 @@ def test_rejects_what_it_cannot_shield():
         _ = env.transform.layer
     with pytest.raises(RuntimeError, match="TransformedEnv"):
         _ = VmasShield().layer
+
+
+# (argument, bad value) of VmasShield, refused at construction (before any world is read)
+SHIELD_BAD = [
+    *[("margin", v) for v in (-0.01, float("nan"), float("inf"), True, "0.01")],
+    *[("poles", v) for v in ((2.0,), (2.0, -2.0), (0.0, 2.0), (float("nan"), 2.0), (2.0, float("inf")), 2.0)],
+    *[(name, v) for name in ("u_max", "v_max", "drone_radius") for v in (0, -1.0, float("nan"), float("inf"), True)],
+    ("team_mode", "paper"),
+    ("action_key", ["agents", "action"]), ("safe_action_key", ""), ("diagnostics_key", 3),
+]
+
+
+@pytest.mark.parametrize("name, value", SHIELD_BAD, ids=[f"{n}={v!r}" for n, v in SHIELD_BAD])
+def test_shield_refuses_each_bad_argument_at_construction(name, value):
+    with pytest.raises(ValueError) as excinfo:
+        VmasShield(**{name: value})
+    message = str(excinfo.value)
+    assert message.startswith(f"VmasShield: {name} must be ") and message.endswith(f"got {value!r}")
+
+
+@pytest.mark.parametrize("name, value", [("sensing_radius", -1), ("sensing_radius", 0), ("max_neighbours", 0),
+                                         ("max_obstacles", 0), ("k_v", 0.0), ("escape_distance", -0.1),
+                                         ("slack_mode", "hard")])
+def test_shield_checks_the_layer_s_arguments_at_construction_too(name, value):
+    with pytest.raises(ValueError) as excinfo:
+        VmasShield(**{name: value})
+    message = str(excinfo.value)
+    assert message.startswith(f"HOCBFSafetyLayer: {name} must be ") and message.endswith(f"got {value!r}")
+    with pytest.raises(ValueError, match="VmasShield: out_action_key cannot be set"):
+        VmasShield(out_action_key=("agents", "other"))
+    with pytest.raises(TypeError, match="sensing_radiuss"):
+        VmasShield(sensing_radiuss=1.0)
+
+
+@pytest.mark.parametrize("name, value", [("group", ""), ("group", None), ("position_key", ("agents", 2)),
+                                         ("obstacle_radius_key", []), ("contact_key", None)])
+def test_state_refuses_bad_group_and_keys(name, value):
+    for cls in (VmasState, VmasShield):
+        with pytest.raises(ValueError) as excinfo:
+            cls(**{name: value})
+        message = str(excinfo.value)
+        assert message.startswith(f"{cls.__name__}: {name} must be ") and message.endswith(f"got {value!r}")
+
+
+def test_shield_accepts_the_edges_and_the_layer_reads_them():
+    env = obstacle_env(VmasShield(margin=0, poles=[1, 3], max_obstacles=1, sensing_radius=0.5), num_envs=2)
+    kw = env.transform.layer.row_kwargs
+    assert kw["margin"] == 0.0 and kw["team_poles"] == (1.0, 3.0) and kw["max_obstacles"] == 1
+    assert kw["sensing_radius"] == 0.5
