@@ -86,19 +86,46 @@ def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
     assert summary["completed"] is False and summary["frames"] == ckpt["state"]["frames"]
 
 
-@pytest.mark.parametrize(
-    "override, message",
-    [("algorithm=ppo", "algorithm"), ("safety=cbf", "safety"), ("env.n_drones=0", "n_drones"),
-     ("collector.frames_per_batch=81", "multiple of env.num_envs"), ("optim.gamma=1.5", "optim.gamma"),
-     ("env.flying=true", "flying"), ("+env.flying=true", "flying"), ("collector.num_workers=3", "collector.num_workers"),
-     ("collector.backend=slurm", "collector.backend"), ("resume=maybe", "resume"),
-     ("env.observation=heading", "env.observation"), ("model.action_frame=route", "action_frame"),
-     ("shield.gradient_leak=0.2", "gradient_leak"), ("optim.intervention_coef=0.3", "intervention_coef"),
-     ("env.observation=paper", "add model.route_assist=null"),
-     ("model.route_assist=[60,15]", "model.route_assist"), ("model.route_assist=[30]", "model.route_assist"),
-     ("model.route_assist=[false,true]", "model.route_assist")],
-)
-def test_bad_config_fails_at_start_with_a_clear_message(tmp_path, override, message, run):
+BAD_CONFIGS = [
+    ("algorithm=ppo", "algorithm"), ("safety=cbf", "safety"), ("env.n_drones=0", "n_drones"),
+    ("collector.frames_per_batch=81", "multiple of env.num_envs"), ("optim.gamma=1.5", "optim.gamma"),
+    ("env.flying=true", "flying"), ("+env.flying=true", "flying"), ("collector.num_workers=3", "collector.num_workers"),
+    ("collector.backend=slurm", "collector.backend"), ("resume=maybe", "resume"),
+    ("env.observation=heading", "env.observation"), ("model.action_frame=route", "action_frame"),
+    ("shield.gradient_leak=0.2", "gradient_leak"), ("optim.intervention_coef=0.3", "intervention_coef"),
+    ("env.observation=paper", "add model.route_assist=null"),
+    ("model.route_assist=[60,15]", "model.route_assist"), ("model.route_assist=[30]", "model.route_assist"),
+    ("model.route_assist=[false,true]", "model.route_assist"),
+]
+
+
+@pytest.fixture(scope="module")
+def compose_recipe():
+    """The recipe's config as ``maddpg_cbf.py`` composes it (its yaml on the library's schema), in-process."""
+    from hydra import compose, initialize_config_dir
+
+    from safe_torchrl.training import register_schema
+
+    register_schema()
+
+    def go(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
+            return compose(config_name="maddpg_cbf", overrides=[*TINY, *overrides])
+
+    return go
+
+
+@pytest.mark.parametrize("override, message", BAD_CONFIGS)
+def test_bad_config_is_refused_with_a_clear_message(override, message, compose_recipe):
+    from safe_torchrl.training import validate_config
+
+    with pytest.raises(Exception) as err:  # hydra refuses unknown keys, validate_config the rest
+        validate_config(compose_recipe(*override.split()))
+    assert message in str(err.value) + str(err.value.__cause__ or "")
+
+
+@pytest.mark.parametrize("override, message", [BAD_CONFIGS[0], BAD_CONFIGS[5], BAD_CONFIGS[14]])
+def test_the_recipe_refuses_a_bad_config_before_writing_anything(tmp_path, override, message, run):
     proc = run(tmp_path, *override.split(), check=False)
     assert proc.returncode != 0
     assert message in proc.stderr + proc.stdout
