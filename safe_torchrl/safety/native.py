@@ -1,12 +1,35 @@
-"""The exact QP backend's native CPU kernel (``qp_native.c``): build, load, call.
+"""The exact QP backend's native CPU kernel (``qp_native.c``): build, verify, load, call.
 
 The kernel is plain C99 with no dependency beyond libm and POSIX threads (a large batch is split
-over ``torch.get_num_threads()`` threads). On first use it is compiled with the
-system C compiler (``$CC``, else ``cc``; ~0.3 s) into a per-user cache
-(``$SAFE_TORCHRL_CACHE``, else ``~/.cache/safe_torchrl``), keyed by a hash of the source and
-the platform, written atomically so that parallel workers never see a partial file, and loaded
-with :mod:`ctypes`. Where no compiler is found the exact backend uses its torch implementation
-(same method, same certificate, slower on CPU): :func:`status` says which one is in use.
+over ``torch.get_num_threads()`` threads). On first use it is compiled with the system C
+compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``) and loaded with :mod:`ctypes`. Where no
+compiler is found, or the cache cannot be used safely, the exact backend uses its torch
+implementation (same method, same certificate, slower on CPU): :func:`status` says which one is
+in use, which library file, and why the kernel is off when it is.
+
+The cache and its checks:
+
+* **Directory.** ``$SAFE_TORCHRL_CACHE``, else ``~/.cache/safe_torchrl/native``, created with
+  mode 0700. It is used only if it is a directory (not a symbolic link) owned by the current
+  user with no access for group or others; otherwise it is refused with one ``RuntimeWarning``
+  and the library is built in a fresh private directory from :func:`tempfile.mkdtemp` (removed
+  at exit). There is no shared, predictable fallback path.
+* **Name.** ``qp_native-<tag>.so``, ``tag`` a SHA-256 over the source, the compiler (its path,
+  resolved path and ``--version`` output), the flags and the platform: a changed source,
+  compiler or flag set never reuses an old file.
+* **Build.** Compiled to a temporary name in the cache directory; the SHA-256 of the built file
+  goes to the sidecar ``qp_native-<tag>.so.sha256``; both are renamed into place atomically,
+  under an advisory lock (``.lock``) so that parallel builders do not interleave.
+* **Load.** The file is read and hashed, and its digest compared with the sidecar's; a missing,
+  truncated, corrupt or different file is rebuilt, never loaded. On Linux the verified bytes are
+  loaded from a private, sealed in-memory copy (``memfd``), so the code in use is exactly the
+  code that was checked, and a later change to the cache file (truncation included) cannot
+  reach the process.
+* **Answers.** None of this is taken as proof that the kernel is right: the exact backend
+  recomputes the KKT certificate of every answer the kernel returns in torch and re-solves the
+  elements that fail it (:mod:`safe_torchrl.safety._qp._native`). What stays with the file
+  checks: the gradients (the kernel's backward is not re-verified) and the fact that a loaded
+  library is native code in the process, hence loaded only from a private directory.
 
 Set ``SAFE_TORCHRL_NATIVE=0`` to disable the kernel, or use :func:`disabled` in code (the
 tests run both implementations on the same problems with it).
@@ -19,82 +42,244 @@ Example:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import hashlib
+import hmac
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
 import threading
+import warnings
 from pathlib import Path
 from typing import Optional
 
 import torch
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: builds are not serialised between processes (still atomic)
+    fcntl = None
+
 __all__ = ["available", "status", "disabled", "forward", "backward", "MAX_ROWS"]
 
-#: The kernel keeps an element's rows in stack scratch (~50 bytes a row); QPs with more rows than
-#: this go to the torch implementation.
-MAX_ROWS = 4096
+#: QPs with more rows than this go to the torch implementation. The kernel keeps the m-row
+#: scratch of an element (up to 49 bytes a row) in a heap workspace, so the limit only keeps its
+#: ``int`` row indices and that workspace (per thread) small.
+MAX_ROWS = 1 << 20
+
+#: Compiler flags; they enter the library's name. -O3 changes no arithmetic against -O2: there is
+#: no -ffast-math, and in ISO C mode (-std=c99) GCC does not contract a*b + c into an FMA.
+FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC", "-pthread")
 
 _SOURCE = Path(__file__).with_name("qp_native.c")
+_MAX_LIB_BYTES = 64 << 20  # a file larger than this is not our library
 _lock = threading.Lock()
 _lib: Optional[ctypes.CDLL] = None
 _reason: Optional[str] = None  # why the kernel is not in use (None: not tried yet, or loaded)
+_where: Optional[str] = None  # which library is in use, for status()
 _tried = False
 _disabled_depth = 0
+_memfds: list = []  # fds of the loaded in-memory copies: open for the process's life (unique names)
 
 _p = ctypes.c_void_p
 _i64, _int = ctypes.c_int64, ctypes.c_int
 
 
-def _cache_dir() -> Path:
+class _Refused(Exception):
+    """The cache directory exists but is not private to this user."""
+
+
+def _private_dir(path: Path) -> Path:
+    """``path`` as a private cache directory: created with mode 0700 if missing, else checked.
+
+    Raises :class:`_Refused` if it is a symbolic link or not a directory, belongs to another
+    user, gives group or others any access, or is not writable; ``OSError`` if it cannot be
+    created.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(FileExistsError):
+        os.mkdir(path, 0o700)  # the umask can only remove bits
+    st = os.lstat(path)
+    if stat.S_ISLNK(st.st_mode):
+        raise _Refused(f"{path} is a symbolic link")
+    if not stat.S_ISDIR(st.st_mode):
+        raise _Refused(f"{path} is not a directory")
+    if st.st_uid != os.geteuid():
+        raise _Refused(f"{path} is owned by uid {st.st_uid}, not by this user (uid {os.geteuid()})")
+    if st.st_mode & 0o077:
+        raise _Refused(f"{path} has mode {stat.S_IMODE(st.st_mode):04o}; it must be 0700 (chmod 700 it to use it)")
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise _Refused(f"{path} is not writable")
+    return path
+
+
+def _cache_dir():
+    """(directory to build and load in, why the configured cache was not used or None)."""
     env = os.environ.get("SAFE_TORCHRL_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "safe_torchrl"
-
-
-def _build() -> ctypes.CDLL:
-    src = _SOURCE.read_bytes()
-    tag = hashlib.sha256(src + platform.machine().encode() + sys.platform.encode()).hexdigest()[:16]
-    name = f"qp_native-{tag}.so"
-    for base in (_cache_dir(), Path(tempfile.gettempdir()) / f"safe_torchrl-{os.getuid()}"):
-        so = base / name
-        if so.exists():
-            return ctypes.CDLL(str(so))
-        try:
-            base.mkdir(parents=True, exist_ok=True)
-        except OSError:
-            continue
-        if os.access(base, os.W_OK):
-            break
-    else:
-        raise RuntimeError("no writable cache directory for the compiled kernel")
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if not cc:
-        raise RuntimeError("no C compiler found (set CC)")
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=base)
-    os.close(fd)
+    why = None
     try:
-        cmd = [cc, "-O2", "-std=c99", "-shared", "-fPIC", "-pthread", "-o", tmp, str(_SOURCE), "-lm"]
+        want = Path(env) if env else Path.home() / ".cache" / "safe_torchrl" / "native"
+        return _private_dir(want), None
+    except _Refused as exc:
+        why = f"cache refused: {exc}"
+        warnings.warn(f"safe_torchrl native kernel: {why}; building it in a private temporary directory instead",
+                      RuntimeWarning, stacklevel=4)
+    except (OSError, RuntimeError) as exc:  # read-only home, no home
+        why = f"cache unavailable: {type(exc).__name__}: {exc}"
+    tmp = tempfile.mkdtemp(prefix="safe_torchrl-native-")  # mode 0700, unpredictable name
+    atexit.register(shutil.rmtree, tmp, True)
+    return Path(tmp), why
+
+
+def _compiler():
+    """(compiler path, its identity: resolved path and ``--version`` output)."""
+    name = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    cc = shutil.which(name) if name else None
+    if not cc:
+        raise RuntimeError(f"no C compiler found ({'CC=' + name if name else 'cc, gcc, clang'}; set CC)")
+    done = subprocess.run([cc, "--version"], capture_output=True, timeout=60)
+    if done.returncode != 0:
+        raise RuntimeError(f"{cc} --version failed: {done.stderr.decode(errors='replace').strip()[:200]}")
+    return cc, (os.path.realpath(cc), done.stdout, done.stderr)
+
+
+def _tag(src: bytes, cc: str, ident) -> str:
+    h = hashlib.sha256()
+    for part in (src, cc, *ident, "\0".join(FLAGS), platform.machine(), sys.platform):
+        b = part if isinstance(part, bytes) else str(part).encode()
+        h.update(len(b).to_bytes(8, "little") + b)
+    return h.hexdigest()[:24]
+
+
+def _sidecar(so: Path) -> Path:
+    return so.with_name(so.name + ".sha256")
+
+
+def _read_verified(so: Path):
+    """(bytes, digest) of ``so`` if it is a regular file of this user whose SHA-256 is the one
+    its sidecar records; None if it is missing, truncated, corrupt, replaced or unrecorded."""
+    try:
+        fd = os.open(so, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if (not stat.S_ISREG(st.st_mode) or st.st_uid != os.geteuid() or not 0 < st.st_size <= _MAX_LIB_BYTES):
+            return None
+        data = f.read(_MAX_LIB_BYTES + 1)
+    try:
+        fd = os.open(_sidecar(so), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        with os.fdopen(fd, "rb") as f:
+            recorded = f.read(256).split()[0].decode("ascii")
+    except (OSError, IndexError, UnicodeDecodeError):
+        return None
+    digest = hashlib.sha256(data).hexdigest()
+    return (data, digest) if hmac.compare_digest(digest, recorded) else None
+
+
+@contextlib.contextmanager
+def _dir_lock(base: Path):
+    """Advisory lock on the cache directory: one builder at a time, across processes."""
+    if fcntl is None:
+        yield
+        return
+    fd = os.open(base / ".lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _compile(cc: str, so: Path) -> None:
+    """Build ``so`` and its sidecar: compile to a temporary name, hash, rename both into place."""
+    base = so.parent
+    fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=base)
+    os.close(fd)
+    side_tmp = tmp + ".sha256"
+    try:
+        cmd = [cc, *FLAGS, "-o", tmp, str(_SOURCE), "-lm"]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if done.returncode != 0:
             raise RuntimeError(f"compiling {_SOURCE.name} failed: {done.stderr.strip()[:500]}")
-        os.replace(tmp, so)  # atomic: concurrent builders each install a complete file
+        digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
+        with open(os.open(side_tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "w") as f:
+            f.write(f"{digest}  {so.name}\n")
+        os.replace(side_tmp, _sidecar(so))  # atomic: a reader sees the old or the new record,
+        os.replace(tmp, so)                 # and a record that does not match is rebuilt
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for path in (tmp, side_tmp):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+
+
+def _dlopen(data: bytes, so: Path) -> ctypes.CDLL:
+    """Load the verified bytes: from a sealed private memfd on Linux, else from the file."""
+    if hasattr(os, "memfd_create") and os.path.isdir("/proc/self/fd"):
+        fd = os.memfd_create("qp_native", os.MFD_CLOEXEC | getattr(os, "MFD_ALLOW_SEALING", 0))
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            if fcntl is not None and hasattr(fcntl, "F_ADD_SEALS"):
+                with contextlib.suppress(OSError):
+                    fcntl.fcntl(fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW
+                                | fcntl.F_SEAL_WRITE | fcntl.F_SEAL_SEAL)
+            lib = ctypes.CDLL(f"/proc/self/fd/{fd}")
+        except BaseException:
+            os.close(fd)
+            raise
+        _memfds.append(fd)
+        return lib
     return ctypes.CDLL(str(so))
 
 
-def _switched_off() -> bool:
-    return bool(_disabled_depth) or os.environ.get("SAFE_TORCHRL_NATIVE", "1") == "0"
+def _build():
+    """The verified kernel library: (CDLL, description for status())."""
+    src = _SOURCE.read_bytes()
+    cc, ident = _compiler()
+    base, why = _cache_dir()
+    so = base / f"qp_native-{_tag(src, cc, ident)}.so"
+    found = _read_verified(so)
+    if found is None:
+        with _dir_lock(base):
+            found = _read_verified(so)  # another process may have built it meanwhile
+            if found is None:
+                _compile(cc, so)
+                found = _read_verified(so)
+                if found is None:
+                    raise RuntimeError(f"{so} failed its SHA-256 check right after being built")
+    data, digest = found
+    lib = _bind(_dlopen(data, so))
+    where = f"{so}, sha256 {digest[:16]}"
+    return lib, where + (f"; {why}" if why else "")
+
+
+def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
+    """Declare the kernel's two entry points (a library without them raises AttributeError)."""
+    lib.sqp_forward.restype = _int
+    lib.sqp_forward.argtypes = [_i64, _int, _int, _p, _i64, _p, _p, _p, _int, _p, _p, _p, _p, _p, _int]
+    lib.sqp_backward.restype = _int
+    lib.sqp_backward.argtypes = [_i64, _int, _int, _p, _i64, _p, _p, _p, _p, _p, _p, _p, _p, _p, _p, _int]
+    return lib
+
+
+def _switched_off() -> Optional[str]:
+    if _disabled_depth:
+        return "native.disabled()"
+    if os.environ.get("SAFE_TORCHRL_NATIVE", "1") == "0":
+        return "SAFE_TORCHRL_NATIVE=0"
+    return None
 
 
 def _load() -> Optional[ctypes.CDLL]:
-    global _lib, _reason, _tried
+    global _lib, _reason, _tried, _where
     if _switched_off():
         return None
     if _tried:
@@ -102,15 +287,8 @@ def _load() -> Optional[ctypes.CDLL]:
     with _lock:
         if not _tried:
             try:
-                lib = _build()
-                lib.sqp_forward.restype = _int
-                lib.sqp_forward.argtypes = [_i64, _int, _int, _p, _i64, _p, _p, _p, _int, _int,
-                                            _p, _p, _p, _p, _p, _p, _p, _p, _int]
-                lib.sqp_backward.restype = _int
-                lib.sqp_backward.argtypes = [_i64, _int, _int, _p, _i64, _p, _p, _p, _p, _p, _p,
-                                             _p, _p, _p, _p, _int]
-                _lib = lib
-            except Exception as exc:  # no compiler, read-only home, exotic platform: torch path
+                _lib, _where = _build()
+            except Exception as exc:  # no compiler, exotic platform, failed build: torch path
                 _reason = f"{type(exc).__name__}: {exc}"
             _tried = True
     return _lib
@@ -122,11 +300,16 @@ def available() -> bool:
 
 
 def status() -> str:
-    """Which implementation the exact backend uses on CPU, and why."""
-    if _switched_off():
-        return "torch (native kernel disabled)"
+    """Which implementation the exact backend uses on CPU: the library file in use, or why not.
+
+    ``"native (compiled qp_native.c: <file>, sha256 <digest>…)"``, ``"torch (native kernel
+    disabled by …)"`` or ``"torch (native kernel unavailable: <reason>)"``.
+    """
+    off = _switched_off()
+    if off:
+        return f"torch (native kernel disabled by {off})"
     if _load() is not None:
-        return "native (compiled qp_native.c)"
+        return f"native (compiled qp_native.c: {_where})"
     return f"torch (native kernel unavailable: {_reason})"
 
 
@@ -145,33 +328,33 @@ def _ptr(t: Optional[torch.Tensor]):
     return None if t is None else ctypes.c_void_p(t.data_ptr())
 
 
-def forward(Q: torch.Tensor, shared: bool, p: torch.Tensor, G: torch.Tensor, h: torch.Tensor,
-            max_iter: int, round32: bool):
+def forward(Q: torch.Tensor, shared: bool, p: torch.Tensor, G: torch.Tensor, h: torch.Tensor, max_iter: int):
     """Solve b QPs. Q [n, n] (shared) or [b, n, n]; p [b, n]; G [b, m, n]; h [b, m]; float64.
 
-    Returns (z [b, n], lam [b, m], rows [b, n] (−1: empty slot), lam_s [b, n], res [b],
-    found [b] bool, active [b, m] bool). Raises ValueError for NaN/inf inputs or a Q that is not positive definite.
+    Returns the kernel's answer, unverified: (z [b, n], rows [b, n] (row held by each active
+    slot, −1: empty), lam_s [b, n] (slot multipliers), found [b] bool (the method ended at an
+    optimal active set)); the caller certifies it. Raises ValueError for NaN/inf inputs or a Q
+    that is not positive definite, MemoryError if the kernel's row workspace cannot be allocated.
     """
     lib = _load()
     b, n = p.shape
     m = h.shape[1]
     Q, p, G, h = (t.contiguous() for t in (Q, p, G, h))  # the kernel reads raw row-major memory
     f64 = dict(dtype=torch.float64)
-    z, lam_s, lam = torch.empty(b, n, **f64), torch.empty(b, n, **f64), torch.empty(b, m, **f64)
-    rows = torch.empty(b, n, dtype=torch.int64)
-    res, bad = torch.empty(b, **f64), torch.zeros(1, dtype=torch.int64)
-    # bool tensors are one byte of 0/1 per element: the kernel writes them directly
-    found, active = torch.empty(b, dtype=torch.bool), torch.empty(b, m, dtype=torch.bool)
+    z, lam_s = torch.empty(b, n, **f64), torch.empty(b, n, **f64)
+    rows, bad = torch.empty(b, n, dtype=torch.int64), torch.zeros(1, dtype=torch.int64)
+    found = torch.empty(b, dtype=torch.bool)  # one byte of 0/1 per element: the kernel writes it
     rc = lib.sqp_forward(b, n, m, _ptr(Q), 0 if shared else n * n, _ptr(p), _ptr(G), _ptr(h), int(max_iter),
-                         int(round32), _ptr(z), _ptr(lam), _ptr(rows), _ptr(lam_s), _ptr(res), _ptr(found),
-                         _ptr(active), _ptr(bad), torch.get_num_threads())
+                         _ptr(z), _ptr(rows), _ptr(lam_s), _ptr(found), _ptr(bad), torch.get_num_threads())
     if rc == 1:
         raise ValueError("QP inputs contain NaN or inf (in Q, p, G or h)")
     if rc == 2:
         raise ValueError("Q must be symmetric positive definite (Cholesky factorisation failed)")
+    if rc == 4:
+        raise MemoryError(f"qp_native.sqp_forward: no memory for the workspace of {m} rows")
     if rc != 0:
         raise RuntimeError(f"qp_native.sqp_forward returned {rc}")
-    return z, lam, rows, lam_s, res, found, active
+    return z, rows, lam_s, found
 
 
 def backward(Q: torch.Tensor, shared: bool, G: torch.Tensor, rows: torch.Tensor, z: torch.Tensor,

@@ -6,8 +6,10 @@
  * The torch implementation in qp.py runs the same method over the whole batch at once and is
  * bound by per-op overhead (~85 small torch ops per active-set step); here every element is
  * solved to completion in a few hundred flops, so a batch costs what its arithmetic costs.
- * The torch path stays the reference, the GPU path and this kernel's fallback: qp.py re-solves
- * every element this kernel does not certify.
+ * The torch path stays the reference, the GPU path and this kernel's fallback. Nothing this
+ * kernel returns is taken on trust: the Python side (safety/_qp/_native.py) recomputes the KKT
+ * certificate of every answer from the inputs and re-solves in torch every element that fails
+ * it, so the kernel returns the answer only (z and the slots of its active set), no certificate.
  *
  * Method per element (qp.py's module docstring has the derivations):
  *   1. Whitening: Q = LLᵀ, ĝᵢ = L⁻¹gᵢ, ẑ₀ = −L⁻¹p; rows scaled to unit norm. The QP becomes the
@@ -18,14 +20,19 @@
  *      independent, so |S| ≤ n. H and N⁺ come from a twice-orthogonalised Gram–Schmidt QR of
  *      the active rows, Ĝ_Sᵀ = U R (N⁺ = R⁻¹Uᵀ, H = I − UUᵀ), recomputed when S changes: it
  *      never forms ĜĜᵀ, so nearly dependent rows keep their accuracy.
- *   3. Finish: (ẑ, λ_S) from S in one shot, one step of iterative refinement on the KKT system
- *      of S in the original coordinates, then the KKT certificate of qp.kkt_residual.
+ *   3. Finish: (ẑ, λ_S) from S in one shot, then one step of iterative refinement on the KKT
+ *      system of S in the original coordinates.
  * Backward: [a; b] = K⁻¹[v; v_λ,S] with K = [[Q, G_Sᵀ], [G_S, 0]] (implicit differentiation at
  * the active set), solved with the same factors.
+ *
+ * Memory: per-element scratch of fixed size (NMAX) lives on the stack; everything that grows
+ * with the number of rows m (the whitened rows, up to 49 bytes a row) lives in one heap
+ * workspace per thread and call, so any m works from a thread with a small stack.
  */
 #include <math.h>
 #include <pthread.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define NMAX 4
@@ -35,7 +42,7 @@
 static const double EPS = 2.220446049250313e-16;
 static const double TINY = 2.2250738585072014e-308;
 
-/* max without fmax's NaN handling (inputs are checked finite; the certificate re-checks) */
+/* max without fmax's NaN handling (inputs are checked finite; the caller certifies the answer) */
 #define MAXD(a, b) ((a) > (b) ? (a) : (b))
 /* Every helper is inlined into the per-n specialisations below, so that the loops over the
  * n ≤ 4 coordinates have constant trip counts and unroll. */
@@ -206,63 +213,6 @@ static int all_finite(int64_t len, const double *x)
     return 1;
 }
 
-/* qp.kkt_residual for one element (Qs symmetric; lam dense over the m rows). */
-INLINE double certificate(int n, int m, const double *Qs, const double *p, const double *G,
-                          const double *h, const double *z, const double *lam)
-{
-    double stat = 0.0, sz = 0.0, qn = 0.0, pn = 0.0, gl = 0.0, zmax = 0.0;
-    double gtl[NMAX], agl[NMAX];
-    for (int t = 0; t < n; ++t) {
-        gtl[t] = 0.0;
-        agl[t] = 0.0;
-        zmax = MAXD(zmax, fabs(z[t]));
-        pn = MAXD(pn, fabs(p[t]));
-    }
-    double hmax = 0.0, gmax = 0.0, lmax = 0.0, rscale = 0.0, prim = 0.0, dual = 0.0, comp = 0.0;
-    for (int i = 0; i < m; ++i) {
-        const double *g = G + (int64_t)i * n;
-        double s = -h[i], sc = fabs(h[i]);
-        for (int t = 0; t < n; ++t) {
-            gtl[t] += g[t] * lam[i];
-            agl[t] += fabs(g[t]) * fabs(lam[i]);
-            gmax = MAXD(gmax, fabs(g[t]));
-            s += g[t] * z[t];
-            sc += fabs(g[t]) * fabs(z[t]);
-        }
-        hmax = MAXD(hmax, fabs(h[i]));
-        lmax = MAXD(lmax, fabs(lam[i]));
-        rscale = MAXD(rscale, sc);
-        prim = MAXD(prim, s);
-        dual = MAXD(dual, -lam[i]);
-        comp = MAXD(comp, fabs(lam[i] * s));
-    }
-    double zref = zmax;
-    if (m > 0)
-        zref = MAXD(zref, hmax / (gmax > TINY ? gmax : TINY));
-    for (int r = 0; r < n; ++r) {
-        double qz = 0.0, aqz = 0.0, rowsum = 0.0;
-        for (int t = 0; t < n; ++t) {
-            qz += Qs[r * n + t] * z[t];
-            aqz += fabs(Qs[r * n + t]) * fabs(z[t]);
-            rowsum += fabs(Qs[r * n + t]);
-        }
-        stat = MAXD(stat, fabs(qz + p[r] + gtl[r]));
-        sz = MAXD(sz, aqz);
-        qn = MAXD(qn, rowsum);
-        gl = MAXD(gl, agl[r]);
-    }
-    double sscale = sz + qn * zref + pn + gl;
-    double res = stat / (sscale > TINY ? sscale : TINY);
-    if (m > 0) {
-        rscale = rscale > TINY ? rscale : TINY;
-        double lscale = lmax > TINY ? lmax : TINY;
-        res = MAXD(res, MAXD(prim, 0.0) / rscale);
-        res = MAXD(res, MAXD(dual, 0.0) / lscale);
-        res = MAXD(res, comp / (lscale * rscale));
-    }
-    return isfinite(res) ? res : NAN; /* overflow: never certified */
-}
-
 /* Whitened unit rows of the slots: Gs[s] = L⁻¹g / ‖L⁻¹g‖, D[s] = ‖L⁻¹g‖. */
 INLINE void slot_rows(int n, int k, const double *Li, const double *G, const int64_t *rows,
                       double Gs[NMAX][NMAX], double *D)
@@ -330,38 +280,48 @@ static int split_batch(range_fn fn, int n, const void *args, int64_t b, int thre
 
 typedef struct {
     int64_t b;
-    int m, max_iter, round32;
+    int m, max_iter;
     const double *Q, *p, *G, *h;
     int64_t q_stride;
-    double *z, *lam, *lam_s, *res;
+    double *z, *lam_s;
     int64_t *rows;
-    uint8_t *found, *active;
+    uint8_t *found;
 } fwd_args;
 
 INLINE int forward_range(const int n, const fwd_args *A, int64_t e0, int64_t e1, int64_t *bad)
 {
-    const int m = A->m, max_iter = A->max_iter, round32 = A->round32;
+    const int m = A->m, max_iter = A->max_iter;
     const int64_t q_stride = A->q_stride;
     const double *Q = A->Q, *p = A->p, *G = A->G, *h = A->h;
-    double *z = A->z, *lam = A->lam, *lam_s = A->lam_s, *res = A->res;
+    double *z = A->z, *lam_s = A->lam_s;
     int64_t *rows = A->rows;
-    uint8_t *found = A->found, *active = A->active;
+    uint8_t *found = A->found;
     const double ftol = 64.0 * EPS, dtol = 3.666852862501036e-11 /* eps^(2/3) */, dtol2 = dtol * dtol;
     double Qs[NMAX * NMAX] = {0}, L[NMAX * NMAX] = {0}, Li[NMAX * NMAX] = {0};
     const double *Qprev = NULL;
+    /* m-row scratch, reused by every element of the range: Gn [m, n], Hn [m], Inv [m], inS [m] */
+    double *Gn = (double *)malloc(sizeof(double) * (size_t)m * (size_t)(n + 2) + (size_t)m);
+    if (!Gn) {
+        *bad = e0;
+        return 4;
+    }
+    double *Hn = Gn + (size_t)m * n, *Inv = Hn + m;
+    char *inS = (char *)(Inv + m);
+    int rc = 0;
     for (int64_t e = e0; e < e1; ++e) {
         const double *Qe = Q + e * q_stride, *pe = p + e * n, *Ge = G + e * m * n, *he = h + e * m;
-        double *ze = z + e * n, *le = lam + e * m, *lse = lam_s + e * n;
+        double *ze = z + e * n, *lse = lam_s + e * n;
         int64_t *re = rows + e * n;
         if (Qe != Qprev) {
             if (factor(n, Qe, Qs, L, Li)) { /* L⁻¹: whitening the m rows needs no division */
                 *bad = e;
-                return 2;
+                rc = 2;
+                break;
             }
             Qprev = Qe;
         }
         /* 1. whitening: ẑ₀ and the unit rows (inert all-zero rows keep ĥ = h) */
-        double z0[NMAX], x[NMAX], Gn[m * n], Hn[m], Inv[m];
+        double z0[NMAX], x[NMAX];
         limul(n, Li, pe, z0);
         double zmax = 0.0, hmax = 0.0;
         for (int t = 0; t < n; ++t) {
@@ -392,7 +352,6 @@ INLINE int forward_range(const int n, const fwd_args *A, int64_t e0, int64_t e1,
          * degenerate vertex their rounding noise could otherwise exceed the threshold and cycle. */
         int k = 0, steps = 0, ok = 0;
         int64_t srow[NMAX];
-        char inS[m];
         memset(inS, 0, (size_t)m);
         double slam[NMAX], Gs[NMAX][NMAX], U[NMAX][NMAX], R[NMAX][NMAX];
         for (;;) {
@@ -504,32 +463,19 @@ INLINE int forward_range(const int n, const fwd_args *A, int64_t e0, int64_t e1,
         kkt_solve(n, k, Li, U, R, D, r1, r2, dz, dl);
         for (int u = 0; u < n; ++u)
             ze[u] += dz[u];
-        memset(le, 0, sizeof(double) * m);
-        memset(active + e * m, 0, (size_t)m);
         for (int s = 0; s < NMAX && s < n; ++s) {
             if (s < k) {
                 lse[s] = MAXD(lse[s] + dl[s], 0.0);
                 re[s] = srow[s];
-                le[srow[s]] = lse[s];
-                active[e * m + srow[s]] = 1;
             } else {
                 lse[s] = 0.0;
                 re[s] = -1;
             }
         }
         found[e] = (uint8_t)ok;
-        if (round32) {
-            double zr[NMAX], lr[m];
-            for (int t = 0; t < n; ++t)
-                zr[t] = (double)(float)ze[t];
-            for (int i = 0; i < m; ++i)
-                lr[i] = (double)(float)le[i];
-            res[e] = certificate(n, m, Qs, pe, Ge, he, zr, lr);
-        } else {
-            res[e] = certificate(n, m, Qs, pe, Ge, he, ze, le);
-        }
     }
-    return 0;
+    free(Gn);
+    return rc;
 }
 
 static int forward_n(int n, const void *args, int64_t e0, int64_t e1, int64_t *bad)
@@ -545,24 +491,22 @@ static int forward_n(int n, const void *args, int64_t e0, int64_t e1, int64_t *b
 
 /*
  * Forward. Q: [n, n] when q_stride == 0 (one Q for the batch) or [b, n, n]; p [b, n],
- * G [b, m, n], h [b, m], all row-major float64. Outputs: z [b, n], lam [b, m] (dense),
- * rows [b, n] (row held by each active slot, −1 when empty), lam_s [b, n] (slot multipliers),
- * active [b, m] (0/1: the row is in the final active set), res [b] (certificate, on the answer
- * rounded to float32 when round32), found [b] (the method ended at an optimal active set).
- * The batch is split over `threads` POSIX threads. Returns 0, 1 (NaN/inf input), 2 (Q not
- * positive definite; *bad is the element) or 3 (n out of range).
+ * G [b, m, n], h [b, m], all row-major float64. Outputs: z [b, n], rows [b, n] (row held by
+ * each active slot, −1 when empty), lam_s [b, n] (slot multipliers), found [b] (the method
+ * ended at an optimal active set). No certificate: the caller computes it. The batch is split
+ * over `threads` POSIX threads. Returns 0, 1 (NaN/inf input), 2 (Q not positive definite; *bad
+ * is the element), 3 (n or m out of range) or 4 (no memory for the m-row workspace).
  */
 int sqp_forward(int64_t b, int n, int m, const double *Q, int64_t q_stride, const double *p,
-                const double *G, const double *h, int max_iter, int round32, double *z,
-                double *lam, int64_t *rows, double *lam_s, double *res, uint8_t *found, uint8_t *active,
-                int64_t *bad, int threads)
+                const double *G, const double *h, int max_iter, double *z, int64_t *rows,
+                double *lam_s, uint8_t *found, int64_t *bad, int threads)
 {
-    if (n < 1 || n > NMAX)
+    if (n < 1 || n > NMAX || m < 1)
         return 3;
     if (!all_finite(q_stride ? b * n * n : n * n, Q) || !all_finite(b * n, p) ||
         !all_finite(b * m * n, G) || !all_finite(b * m, h))
         return 1;
-    const fwd_args A = {b, m, max_iter, round32, Q, p, G, h, q_stride, z, lam, lam_s, res, rows, found, active};
+    const fwd_args A = {b, m, max_iter, Q, p, G, h, q_stride, z, lam_s, rows, found};
     return split_batch(forward_n, n, &A, b, threads, bad);
 }
 

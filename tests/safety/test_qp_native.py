@@ -1,16 +1,19 @@
 """The exact backend's compiled CPU kernel (safe_torchrl.safety.native).
 
 Accuracy against cvxpy, gradcheck, inert/repeated rows and infeasibility run through the kernel
-in tests/test_qp.py (the ``path`` fixture); here: what is particular to the kernel — it is
+in tests/safety/test_qp.py (the ``path`` fixture); here: what is particular to the kernel — it is
 built and used where a C compiler exists, it agrees with the torch implementation answer by
 answer and gradient by gradient, its thread split changes nothing, uncertified answers fall
-back to torch, and building it is safe from a fresh cache and from parallel processes.
+back to torch, and building it is safe from a fresh cache and from parallel processes. What the
+kernel is not trusted with (its cache, its library file, its answers, its stack) is tested in
+tests/safety/test_kernel_trust.py.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import stat
 import subprocess
 import sys
 
@@ -116,7 +119,7 @@ def test_uncertified_kernel_answers_fall_back_to_torch(monkeypatch):
 
     def spy(*args):
         out = real(*args)
-        calls.append(int((~out[5]).sum()))
+        calls.append(int((~out[3]).sum()))  # (z, rows, lam_s, found)
         return out
 
     monkeypatch.setattr(native, "forward", spy)
@@ -157,10 +160,16 @@ def test_fresh_cache_parallel_builds_and_opt_out(tmp_path):
     for (out, err), p in zip(outs, procs):
         assert p.returncode == 0, err
         assert out.startswith("native") and "[[1.0, 0.0]]" in out
-    files = list((tmp_path / "cache").iterdir())  # one complete kernel, no temporary left behind
-    assert len(files) == 1 and files[0].name.startswith("qp_native-") and files[0].suffix == ".so"
+    cache = tmp_path / "cache"
+    assert stat.S_IMODE(cache.stat().st_mode) == 0o700  # created private
+    # one complete kernel and the record of its digest, the lock, no temporary left behind
+    names = sorted(p.name for p in cache.iterdir())
+    assert len(names) == 3 and names[0] == ".lock", names
+    so, side = names[1], names[2]
+    assert so.startswith("qp_native-") and so.endswith(".so") and side == so + ".sha256"
+    assert all(so in out for out, _ in outs)  # status() names the library in use
     off = _python(code, {**env, "SAFE_TORCHRL_NATIVE": "0"})
-    assert off.returncode == 0 and off.stdout.startswith("torch (native kernel disabled)")
+    assert off.returncode == 0 and off.stdout.startswith("torch (native kernel disabled by SAFE_TORCHRL_NATIVE=0)")
     broken = _python(code, {"SAFE_TORCHRL_CACHE": str(tmp_path / "other"), "CC": "/nonexistent/cc"})
     assert broken.returncode == 0 and broken.stdout.startswith("torch (native kernel unavailable")
 

@@ -3,7 +3,9 @@
 :func:`kkt_residual` is the public form (inputs ``[*B, ...]`` as for
 :func:`~safe_torchrl.safety.qp.solve_qp`, any dense λ); :func:`_residual` is
 the same measure on the solvers' batch-last data for slot-supported
-multipliers (λ ≥ 0 by construction, so the dual term is zero).  An answer is
+multipliers (λ ≥ 0 by construction, so the dual term is zero; with
+``signed=True`` it takes any sign and the dual term is included, for answers
+that were not computed here, such as the compiled kernel's).  An answer is
 certified when the residual is at most the threshold of
 :mod:`~safe_torchrl.safety._qp._tolerances`.
 """
@@ -62,23 +64,38 @@ def kkt_residual(Q, p, G, h, z, lam) -> torch.Tensor:
     return torch.where(torch.isnan(stat + prim + dual + comp), math.nan, res)
 
 
-def _residual(P: _Problem, GS: torch.Tensor, rows: torch.Tensor, z: torch.Tensor, lam_s: torch.Tensor) -> torch.Tensor:
-    """:func:`kkt_residual` for slot-supported multipliers, batch-last (fast path)."""
+def _residual(P: _Problem, GS: torch.Tensor, rows: torch.Tensor, z: torch.Tensor, lam_s: torch.Tensor,
+              signed: bool = False) -> torch.Tensor:
+    """:func:`kkt_residual` for slot-supported multipliers, batch-last (fast path).
+
+    Reads P.n, P.dtype, P.shared, P.Q (symmetric part), P.p, P.G and P.h only.  GS [n, slot, b]
+    holds the slots' rows, ``rows`` [slot, b] their indices, lam_s [slot, b] their multipliers
+    (an empty slot has multiplier 0).  ``signed=False`` relies on λ ≥ 0; ``signed=True`` makes no
+    assumption on λ's sign and adds the dual term, so that the value is :func:`kkt_residual`'s
+    for any multipliers.
+    """
     n = P.n
     tiny = torch.finfo(P.dtype).tiny
     az = z.abs()
+    al = lam_s.abs() if signed else lam_s
+    ah = P.h.abs()
     Gtl = (GS * lam_s.unsqueeze(0)).sum(1)
     stat = (_qmul(P, z) + P.p + Gtl).abs().amax(0)
-    zref = torch.maximum(az.amax(0), P.h.abs().amax(0) / P.G.abs().amax(0).amax(0).clamp_min(tiny))
+    gmax = torch.maximum(P.G.amax((0, 1)), -P.G.amin((0, 1)))  # max |G_ik| without forming |G|
+    zref = torch.maximum(az.amax(0), ah.amax(0) / gmax.clamp_min(tiny))
     qnorm = P.Q.abs().sum(1).amax(0)
     sscale = (_qmul(P, z, True).amax(0) + qnorm * zref + P.p.abs().amax(0)
-              + (GS.abs() * lam_s.unsqueeze(0)).sum(1).amax(0))
+              + (GS.abs() * al.unsqueeze(0)).sum(1).amax(0))
     slack = torch.addcmul(-P.h, P.G[0], z[0])
-    rscale = torch.addcmul(P.h.abs(), P.G[0].abs(), az[0])
+    rscale = torch.addcmul(ah, P.G[0].abs(), az[0])
     for k in range(1, n):
         slack.addcmul_(P.G[k], z[k])
         rscale.addcmul_(P.G[k].abs(), az[k])
     rscale = rscale.amax(0).clamp_min(tiny)
-    prim = slack.clamp_min(0).amax(0) / rscale
-    comp = (lam_s * slack.gather(0, rows)).abs().amax(0) / (lam_s.amax(0).clamp_min(tiny) * rscale)
-    return torch.maximum(torch.maximum(stat / sscale.clamp_min(tiny), prim), comp)
+    prim = slack.amax(0).clamp_min(0) / rscale
+    lscale = al.amax(0).clamp_min(tiny)
+    comp = (lam_s * slack.gather(0, rows)).abs().amax(0) / (lscale * rscale)
+    res = torch.maximum(torch.maximum(stat / sscale.clamp_min(tiny), prim), comp)
+    if signed:
+        res = torch.maximum(res, (-lam_s).amax(0).clamp_min(0) / lscale)
+    return res
