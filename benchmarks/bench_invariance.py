@@ -8,12 +8,12 @@ Safe starts, nominal actions random (2× the box) or adversarial (5× thrust at 
 obstacle / at the swarm's centre), 2-D and 3-D, 3 and 8 drones: the grid of
 ``safe_torchrl.testing.invariance``, run with the paper's observation (the shield does not read
 it, and it is the cheapest to compute). The shield is a HOCBFSafetyTransform on MultiDroneEnv,
-stepped as written (ZOH, real bounds). Every shield starts from poles 0.2 /s without the escape
-(``BASE``: the layer's defaults when the reference was measured) and changes only what its row
-names: the two ways of sharing a teammate pair's condition, ``velocity`` and ``reciprocal`` (the
+stepped as written (ZOH, real bounds). Every shield starts from the continuous-time rows at poles
+0.2 /s without the escape (``BASE``: the layer's defaults when the reference was measured) and
+changes only what its row names: the discrete-time rows (today's default); the two ways of sharing a teammate pair's condition, ``velocity`` and ``reciprocal`` (the
 paper's split); the deadlock escape (``+escape``, ``escape_distance=0.1``); faster poles, 0.3 and
 0.4 /s (the drones may close in on a barrier faster, so the discrete step's overshoot grows), with
-and without the escape. Poles 0.4 with the escape is the recipe's shield. Measured per cell:
+and without the escape. The discrete rows at poles 0.4 with the escape are the recipe's shield. Measured per cell:
 agent-steps, contacts (teammate / obstacle), the share of agent-steps whose QP needed slack, the
 largest slack and the QPs the solver did not certify; and the same summed per shield.
 """
@@ -34,7 +34,7 @@ from safe_torchrl.safety import HOCBFSafetyTransform
 from safe_torchrl.testing.invariance import POLICIES, SCENES  # one definition of the grid
 
 #: What every row's shield has unless it says otherwise (not written into the rows).
-BASE = dict(poles=(0.2, 0.2), escape_distance=None)
+BASE = dict(poles=(0.2, 0.2), escape_distance=None, rows="continuous")
 CONFIGS = {
     "velocity": dict(team_mode="velocity"),
     "velocity+escape": dict(team_mode="velocity", escape_distance=0.1),
@@ -43,7 +43,10 @@ CONFIGS = {
     "velocity, poles 0.3": dict(team_mode="velocity", poles=(0.3, 0.3)),
     "velocity+escape, poles 0.3": dict(team_mode="velocity", escape_distance=0.1, poles=(0.3, 0.3)),
     "velocity, poles 0.4": dict(team_mode="velocity", poles=(0.4, 0.4)),
-    "velocity+escape, poles 0.4 (the recipe's shield)": dict(team_mode="velocity", escape_distance=0.1, poles=(0.4, 0.4)),
+    "velocity+escape, poles 0.4 (the recipe's shield before the discrete rows)": dict(
+        team_mode="velocity", escape_distance=0.1, poles=(0.4, 0.4)),
+    "discrete rows": dict(rows="discrete"),
+    "discrete rows+escape, poles 0.4 (the recipe's shield)": dict(rows="discrete", escape_distance=0.1, poles=(0.4, 0.4)),
 }
 
 OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/

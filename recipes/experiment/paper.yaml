@@ -1,7 +1,8 @@
 # @package _global_
 # The paper's own form of MADDPG-CBF: its observation (eq. 20-24), 128 x 64 networks, the actor
-# acting in the world frame, its reciprocal split of each teammate pair's condition, its single
-# soft QP (slack on every active step), no route assist and no deadlock escape. Everything else
+# acting in the world frame, its continuous-time HOCBF rows with their reciprocal split of each
+# teammate pair's condition, its single soft QP (slack on every active step), no route assist and
+# no deadlock escape. Everything else
 # (scene, budget, hyper-parameters) is the recipe's default. The baseline every reader asks for:
 #   python recipes/maddpg_cbf.py +experiment=paper
 #   python recipes/summarize.py sweep_dir=runs/paper out_dir=results/paper
@@ -11,6 +12,7 @@ model:
   hidden: [128, 64]
   route_assist: null
 shield:
+  rows: continuous
   team_mode: reciprocal
   slack_mode: soft
   escape_distance: null

@@ -475,7 +475,7 @@ class VmasShield(VmasState):
 
     #: The layer's options VmasShield changes from the layer's defaults (``layer_kwargs`` override them):
     #: no gradient in the env, and no escape (it is tuned in km for MultiDroneEnv).
-    _LAYER_DEFAULTS = dict(differentiable=False, escape_distance=None)
+    _LAYER_DEFAULTS = dict(differentiable=False, escape_distance=None, rows="continuous")
 
     def __init__(
         self,

@@ -36,13 +36,14 @@ silently (a sensing radius ≤ 0, zero nearest neighbours/obstacles) are refused
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from typing import Optional, Tuple
 
 import torch
 
-__all__ = ["hocbf_rows", "row_count", "gains_from_poles"]
+__all__ = ["hocbf_rows", "row_count", "gains_from_poles", "continuous_margin_needed"]
 
 
 def gains_from_poles(p1: float, p2: float) -> Tuple[float, float]:
@@ -198,7 +199,7 @@ def _hocbf_rows(position, velocity, obstacle_position, obstacle_radius, *, drone
     if team_mode == "velocity":
         team_poles = (min(team_poles), max(team_poles))
     *batch, n, d = position.shape
-    dtype, device = position.dtype, position.device
+    device = position.device
     rows_G, rows_h = [], []
 
     # obstacle rows
@@ -246,17 +247,21 @@ def _hocbf_rows(position, velocity, obstacle_position, obstacle_radius, *, drone
         rows_G.append(G)
         rows_h.append(bound)
 
-    # speed row, no slack
-    zeros = position.new_zeros(*batch, n, 1)
+    return _with_speed_and_box(rows_G, rows_h, velocity, u_max=u_max, v_max=v_max, k_v=k_v, n_rows=n_rows)
+
+
+def _with_speed_and_box(rows_G, rows_h, velocity, *, u_max, v_max, k_v, n_rows) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The barrier rows followed by the speed row and the 2·d box rows (neither has slack; u = 0 meets
+    both, and so does braking), padded with inert rows (0·z ≤ 1) to ``n_rows``."""
+    *batch, n, d = velocity.shape
+    dtype, device = velocity.dtype, velocity.device
+    zeros = velocity.new_zeros(*batch, n, 1)
     rows_G.append(torch.cat([2 * velocity, zeros], dim=-1).unsqueeze(-2))
     rows_h.append((k_v * (v_max**2 - _dot(velocity, velocity)).clamp_min(0)).unsqueeze(-1))
-
-    # box rows, no slack
     eye_d = torch.eye(d, dtype=dtype, device=device)
     box = torch.cat([torch.cat([eye_d, -eye_d]), torch.zeros(2 * d, 1, dtype=dtype, device=device)], dim=-1)
     rows_G.append(box.expand(*batch, n, 2 * d, d + 1))
-    rows_h.append(position.new_full((*batch, n, 2 * d), u_max))
-
+    rows_h.append(velocity.new_full((*batch, n, 2 * d), u_max))
     G, h = torch.cat(rows_G, dim=-2), torch.cat(rows_h, dim=-1)
     if n_rows is not None:
         pad = n_rows - G.shape[-2]
@@ -304,3 +309,58 @@ def _slack_rows(r, dist2, delta, bound, sensing_radius) -> Tuple[torch.Tensor, t
         far = (dist2.sqrt() - delta > sensing_radius).unsqueeze(-1)
         G, bound = G.masked_fill(far, 0.0), bound.masked_fill(far.squeeze(-1), 1.0)
     return G, bound
+
+
+_PHASES = 64
+
+
+def _head_on_overshoot(delta: float, *, dt: float, v_lim: float, u_lim: float, k1: float, k2: float) -> float:
+    """How far past the barrier (δ − smallest centre distance, km) the sampled head-on approach goes.
+
+    One radial coordinate ρ at full inward thrust, projected each period onto the continuous-time row
+    u ≥ −(2ρ̇² + 2k2·ρρ̇ + k1(ρ² − δ²))/(2ρ) and the box |u| ≤ u_lim, held for dt (ZOH), speed clamped to
+    v_lim, from full speed far out; the worst of :data:`_PHASES` starts spread over one period's travel
+    (where the samples fall against the barrier matters). ``inf`` where it reaches the centre.
+    """
+    far = delta + 2 * v_lim**2 / u_lim + 10 * v_lim * dt
+    return max(_approach(far + v_lim * dt * k / _PHASES, delta, dt=dt, v_lim=v_lim, u_lim=u_lim, k1=k1, k2=k2)
+               for k in range(_PHASES))
+
+
+def _approach(rho: float, delta: float, *, dt, v_lim, u_lim, k1, k2) -> float:
+    rate = -v_lim
+    lowest = rho
+    for _ in range(20000):
+        bound = -(2 * rate * rate + 2 * k2 * rho * rate + k1 * (rho * rho - delta * delta)) / (2 * rho)
+        u = min(max(-u_lim, bound), u_lim)
+        rho, rate = rho + rate * dt + 0.5 * dt * dt * u, max(-v_lim, min(v_lim, rate + dt * u))
+        if rho <= 0:
+            return math.inf
+        lowest = min(lowest, rho)
+        if rate >= -1e-9 * v_lim:  # turned back or come to rest
+            break
+    return delta - lowest
+
+
+@functools.lru_cache(maxsize=256)
+def continuous_margin_needed(drone_radius: float, *, dt: float, v_max: float, u_max: float, k1: float,
+                             k2: float) -> float:
+    """The smallest margin (km) with which the continuous-time rows, sampled every ``dt``, keep a
+    head-on approach out of contact: a drone at full speed at an obstacle of any radius (the worst is
+    radius 0) and two drones at each other (relative speed and thrust doubled; both team splits give
+    the same radial row). Necessary, not sufficient: sliding along a barrier and crowds can go
+    deeper (the discrete-time rows have the guarantee). ``inf`` where no margin helps.
+    """
+    cases = [(drone_radius, v_max, u_max), (2 * drone_radius, 2 * v_max, 2 * u_max)]  # (contact distance, speed, thrust)
+    need = 0.0
+    for contact, v_lim, u_lim in cases:
+        margin = 0.0
+        for _ in range(50):  # the overshoot shrinks as δ grows: iterate m ← overshoot(contact + m)
+            over = _head_on_overshoot(contact + margin, dt=dt, v_lim=v_lim, u_lim=u_lim, k1=k1, k2=k2)
+            if not math.isfinite(over) or over <= margin * (1 + 1e-9):
+                break
+            margin = over
+        if not math.isfinite(over):
+            return math.inf
+        need = max(need, margin)
+    return need

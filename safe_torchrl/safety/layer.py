@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Optional
 
@@ -19,8 +20,10 @@ from safe_torchrl.safety.barriers import (
     _dot,
     _hocbf_rows,
     _require,
+    continuous_margin_needed,
     gains_from_poles,
 )
+from safe_torchrl.safety.discrete import StepModel, decay_from_pole, discrete_rows
 from safe_torchrl.safety.qp import solve_qp_full
 
 __all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT_ESCAPE_DISTANCE", "DIAGNOSTICS",
@@ -30,6 +33,7 @@ __all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT
 DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
 _BACKENDS = ("exact", "qpth")
 _SLACK_MODES = ("exact", "soft")
+_ROWS = ("discrete", "continuous")
 _SOLVER_DTYPES = (torch.float32, torch.float64)
 
 #: Real poles (1/s) of s² + k2 s + k1 (k1 = 0.16, k2 = 0.8). Near a barrier a drone may close in
@@ -46,8 +50,10 @@ DEFAULT_SLACK_WEIGHT = 1e6
 class HOCBFSafetyLayer(TensorDictModuleBase):
     """Projects a nominal action onto the HOCBF-safe set (paper eq. 32–35), differentiably.
 
-    For every drone it projects the nominal action onto the rows of
-    :func:`~safe_torchrl.safety.barriers.hocbf_rows` and writes the safe action and the
+    For every drone it projects the nominal action onto its barrier rows — by default the
+    discrete-time rows of :func:`~safe_torchrl.safety.discrete.discrete_rows` (the paper's
+    HOCBF on stopping segments, exact for the held action), or the paper's continuous-time
+    :func:`~safe_torchrl.safety.barriers.hocbf_rows` — and writes the safe action and the
     shield's diagnostics. ``slack_mode="exact"`` (default) first solves the hard QP
     min ½‖u − u_nom‖² s.t. every row with ε = 0, and only where that is infeasible (no action in
     the box meets every barrier) the paper's soft QP min ½‖u − u_nom‖² + ½K_ε ε². The soft QP
@@ -93,6 +99,18 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             guarantee) is unchanged: only the action it projects is; ``intervention`` is still
             measured from the nominal action as given.
         differentiable: ``False`` returns the safe action without gradient (a plain filter).
+        rows: "discrete" (default) — rows exact for the step as simulated
+            (:mod:`safe_torchrl.safety.discrete`): a certified action keeps every sampled position
+            out of contact for any ``dt``, poles and margin ≥ 0, and the hard QP stays feasible from
+            every state of the invariant set, whatever ``u_max``; or "continuous" — the paper's
+            continuous-time rows (:mod:`safe_torchrl.safety.barriers`), whose sampled safety rests
+            on the margin: with ``dt`` given, a margin below
+            :func:`~safe_torchrl.safety.barriers.continuous_margin_needed` (what a head-on approach
+            needs; necessary, not sufficient) is refused with the number.
+        dt: the control period (s) of a zero-order hold; ``from_scenario`` passes the scene's.
+            rows="discrete" needs it (or ``step_model``).
+        step_model: a :class:`~safe_torchrl.safety.discrete.StepModel` for another action-affine
+            step (instead of ``dt``).
 
     Raises:
         ValueError: at construction, an argument out of its range, naming it, its rule and its
@@ -102,7 +120,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             ``max_neighbours``/``max_obstacles`` None or an int ≥ 1 and ``sensing_radius`` None
             or finite > 0 (so that no barrier row is dropped silently); ``backend``,
             ``slack_mode``, ``team_mode`` one of their names; ``escape_distance`` None or finite
-            > 0; ``differentiable`` a bool; ``solver_dtype`` float32 or float64; every key a str
+            > 0; ``differentiable`` a bool; ``solver_dtype`` float32 or float64; ``rows`` one of
+            its names, ``dt`` None or finite > 0, and rows="discrete" with neither ``dt`` nor
+            ``step_model``; every key a str
             or a tuple of str. At call time (:meth:`project`), inputs of mismatched shapes, an
             action dimension d other than 2 or 3, NaN/inf anywhere, or a negative obstacle radius.
 
@@ -143,6 +163,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         escape_distance: Optional[float] = DEFAULT_ESCAPE_DISTANCE,
         differentiable: bool = True,
         solver_dtype: torch.dtype = torch.float64,
+        rows: str = "discrete",
+        dt: Optional[float] = None,
+        step_model: Optional[StepModel] = None,
         action_key: NestedKey = ("agents", "nominal_action"),
         out_action_key: NestedKey = ("agents", "action"),
         position_key: NestedKey = ("agents", "position"),
@@ -171,6 +194,28 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         _check_positive(owner, "escape_distance", escape_distance, optional=True)
         _require(isinstance(differentiable, bool), owner, "differentiable", "a bool", differentiable)
         _require(solver_dtype in _SOLVER_DTYPES, owner, "solver_dtype", "torch.float32 or torch.float64", solver_dtype)
+        _check_choice(owner, "rows", rows, _ROWS)
+        _check_positive(owner, "dt", dt, optional=True)
+        _require(step_model is None or isinstance(step_model, StepModel), owner, "step_model", "None or a StepModel",
+                 step_model)
+        if rows == "discrete" and dt is None and step_model is None:
+            raise ValueError(f"{owner}: rows='discrete' needs the control period: pass dt (s) for a zero-order hold "
+                             f"(from_scenario does) or step_model; rows='continuous' gives the paper's rows instead")
+        if step_model is None and dt is not None:
+            step_model = StepModel.zoh(float(dt))
+        if rows == "continuous" and dt is not None:
+            need = continuous_margin_needed(float(drone_radius), dt=float(dt), v_max=float(v_max), u_max=float(u_max),
+                                            k1=float(k1), k2=float(k2))
+            if not math.isfinite(need):
+                raise ValueError(
+                    f"{owner}: rows='continuous' cannot keep a head-on approach out of contact at dt={dt} with "
+                    f"k1={k1:.6g}, k2={k2:.6g}, v_max={v_max}, u_max={u_max}, whatever the margin; take slower poles, "
+                    f"a shorter dt or rows='discrete'")
+            if margin < need:
+                raise ValueError(
+                    f"{owner}: margin must be >= {need:.6g} for rows='continuous' at dt={dt} with k1={k1:.6g}, "
+                    f"k2={k2:.6g}, v_max={v_max}, u_max={u_max} (below it a head-on approach at full speed touches), "
+                    f"got {margin!r}; raise the margin, take slower poles or use rows='discrete'")
         for name, key in dict(action_key=action_key, out_action_key=out_action_key, position_key=position_key,
                               velocity_key=velocity_key, obstacle_position_key=obstacle_position_key,
                               obstacle_radius_key=obstacle_radius_key, diagnostics_key=diagnostics_key).items():
@@ -186,6 +231,17 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             team_mode=team_mode, team_poles=team_poles,
         )
         self.slack_weight = float(slack_weight)
+        self.rows_mode = rows
+        #: the step the discrete rows are exact for (None: continuous-time rows only)
+        self.step_model = step_model
+        if step_model is not None:
+            slow = 0.5 * (k2 - math.sqrt(max(k2 * k2 - 4 * k1, 0.0)))  # the slow pole of s² + k2·s + k1
+            self.discrete_kwargs = dict(
+                drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
+                step=step_model, gamma=decay_from_pole(slow, step_model.beta_u), k_v=float(k_v),
+                max_neighbours=self.row_kwargs["max_neighbours"], max_obstacles=self.row_kwargs["max_obstacles"],
+                sensing_radius=self.row_kwargs["sensing_radius"],
+            )
         #: wall time spent in :meth:`project` so far (the recipe reports the shield's time share)
         self.solve_seconds = 0.0
         self.backend, self.differentiable, self.solver_dtype = backend, bool(differentiable), solver_dtype
@@ -199,15 +255,25 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "HOCBFSafetyLayer":
-        """A layer with the scene's radii, margin and bounds; any other argument by keyword."""
+        """A layer with the scene's radii, margin, bounds and period; any other argument by keyword."""
         base = dict(
             drone_radius=scenario.drone_radius, margin=scenario.barrier_margin,
-            u_max=scenario.u_max, v_max=scenario.v_max,
+            u_max=scenario.u_max, v_max=scenario.v_max, dt=scenario.dt,
         )
         base.update(kwargs)
         return cls(**base)
 
     # ------------------------------------------------------------------ math
+    def rows(self, position, velocity, obstacle_position, obstacle_radius):
+        """(G, h) of every drone's QP, [*B, N, m, d+1] and [*B, N, m], for the layer's rows and options."""
+        _check_inputs(position, position, velocity, obstacle_position, obstacle_radius)
+        return self._rows(position, velocity, obstacle_position, obstacle_radius)
+
+    def _rows(self, position, velocity, obstacle_position, obstacle_radius):
+        if self.rows_mode == "discrete":
+            return discrete_rows(position, velocity, obstacle_position, obstacle_radius, **self.discrete_kwargs)
+        return _hocbf_rows(position, velocity, obstacle_position, obstacle_radius, **self.row_kwargs)
+
     def project(
         self,
         nominal: torch.Tensor,
@@ -231,7 +297,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             nominal, position, velocity = nominal.detach(), position.detach(), velocity.detach()
         d = nominal.shape[-1]
         state = [x.to(sd) for x in (position, velocity, obstacle_position, obstacle_radius)]
-        G, h = _hocbf_rows(*state, **self.row_kwargs)  # (options checked in __init__)
+        G, h = self._rows(*state)
         # Into the box first: beyond it the nominal asks for nothing executable, and a nominal far
         # outside would otherwise drive the soft stage's slack (and the QP's round-off) with its size.
         u_max = self.row_kwargs["u_max"]

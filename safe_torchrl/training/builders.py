@@ -42,12 +42,18 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained"):
                       layer_kwargs=shield_kwargs(cfg), route_assist=blend)
 
 
-def load_policy(path, device: str = "cpu", assist="as_trained"):
+def load_policy(path, device: str = "cpu", assist="as_trained", shield=None):
     """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained
-    (``assist``: see :func:`build_actor`)."""
+    (``assist``: see :func:`build_actor`), or with the shield options in ``shield`` (a mapping,
+    e.g. ``{"rows": "discrete"}``) changed; the returned config says which."""
     ckpt = load(path)
     cfg = upgrade_config(OmegaConf.create(ckpt["config"]))
     cfg.device = device
+    if shield:
+        unknown = sorted(set(shield) - set(cfg.shield))
+        if unknown:
+            raise ValueError(f"unknown shield.* keys {unknown}; the run's shield has {sorted(cfg.shield)}")
+        cfg.shield = OmegaConf.merge(cfg.shield, OmegaConf.create(dict(shield)))
     scenario = make_scenario(cfg)
     actor, _ = build_actor(cfg, scenario, assist)
     actor.load_state_dict(ckpt["actor"])

@@ -28,8 +28,9 @@ __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
 
-#: Layer arguments a config does not set: the scene's (from ``env``), the keys, the dtype.
-_NOT_SHIELD_CONFIG = {"drone_radius", "margin", "u_max", "v_max", "k1", "k2", "differentiable", "solver_dtype"}
+#: Layer arguments a config does not set: the scene's (from ``env``: radii, margin, bounds, period), the keys, the dtype.
+_NOT_SHIELD_CONFIG = {"drone_radius", "margin", "u_max", "v_max", "dt", "step_model", "k1", "k2", "differentiable",
+                      "solver_dtype"}
 
 
 def _shield_fields():
@@ -108,6 +109,8 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         if observation == "route" and frame != "route":
             refuse(f"model.action_frame={frame!r} with the route observation")
     cfg.model.setdefault("route_assist", None)  # runs from before the assist had none
+    if "shield" in cfg and "rows" not in cfg.shield:  # runs from before the discrete-time rows used the paper's
+        cfg.shield.rows = "continuous"
     return cfg
 
 

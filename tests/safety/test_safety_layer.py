@@ -41,9 +41,8 @@ def test_without_slack_every_barrier_row_holds_and_box_is_respected():
     out = layer(td)
     u = out["agents", "action"].double()
     assert (u.abs() <= SC.u_max * (1 + 1e-6)).all()
-    G, h = hocbf_rows(td["agents", "position"].double(), td["agents", "velocity"].double(),
-                      td["obstacles", "position"].double(), td["obstacles", "radius"].double(),
-                      **layer.row_kwargs)
+    G, h = layer.rows(td["agents", "position"].double(), td["agents", "velocity"].double(),
+                      td["obstacles", "position"].double(), td["obstacles", "radius"].double())
     slack = out["agents", "shield", "slack"].double()
     lhs = (G[..., :-1] * u.unsqueeze(-2)).sum(-1) + G[..., -1] * slack
     assert (lhs <= h + 1e-6).all()  # every row holds with the reported slack

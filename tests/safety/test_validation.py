@@ -35,6 +35,8 @@ LAYER_BAD = [
     *[("max_obstacles", v) for v in (0, -3, 1.0, False)],
     *[("sensing_radius", v) for v in (-1, 0, 0.0, -0.5, NAN, INF, True, "1")],
     *[("escape_distance", v) for v in (0, 0.0, -0.1, NAN, INF)],
+    *[("dt", v) for v in (0, -0.5, NAN, INF, True, "0.5")],
+    ("rows", "sampled"), ("rows", None), ("step_model", 0.5),
     ("backend", "osqp"), ("backend", None),
     ("slack_mode", "hard"), ("slack_mode", 1),
     ("team_mode", "paper"), ("team_mode", None),
@@ -93,7 +95,7 @@ def test_the_edges_of_each_rule_are_accepted():
     for p in (0.4, 0.3, 0.1, 1.7, 1e-3):
         HOCBFSafetyLayer.from_scenario(SC, team_mode="reciprocal", k1=p * p, k2=2 * p)
     HOCBFSafetyLayer.from_scenario(SC, team_mode="reciprocal", k1=0.04, k2=0.4)
-    layer = HOCBFSafetyLayer(drone_radius=1, margin=0, u_max=1, v_max=2, poles=[1, 2], k_v=1, slack_weight=10,
+    layer = HOCBFSafetyLayer(drone_radius=1, margin=0, u_max=1, v_max=2, dt=1, poles=[1, 2], k_v=1, slack_weight=10,
                              max_neighbours=1, max_obstacles=1, sensing_radius=1e-3, escape_distance=None)
     assert layer.row_kwargs["team_poles"] == (1.0, 2.0) and layer.row_kwargs["max_neighbours"] == 1
     assert all(isinstance(layer.row_kwargs[k], float) for k in ("drone_radius", "margin", "u_max", "sensing_radius"))
@@ -206,7 +208,7 @@ def test_a_huge_nominal_gives_its_clip_s_answer_slack_included(dim, options, dty
         # intervention is still measured from the nominal as given
         torch.testing.assert_close(out["intervention"], (out["action"] - nominal).norm(dim=-1, keepdim=True))
     # and every row holds with the reported slack, the action inside the box
-    G, h = hocbf_rows(*[s.double() for s in state], **layer.row_kwargs)
+    G, h = layer.rows(*[s.double() for s in state])
     u, slack = out["action"].double(), out["slack"].double()
     assert bool((u.abs() <= sc.u_max * (1 + 1e-6)).all())
     assert bool(((G[..., :-1] * u.unsqueeze(-2)).sum(-1) + G[..., -1] * slack <= h + 1e-6).all())
@@ -255,7 +257,7 @@ def test_a_validated_layer_never_drops_a_barrier_row_silently(dim):
             refused += 1
             continue
         layer = HOCBFSafetyLayer.from_scenario(sc, **options)
-        G, _ = hocbf_rows(p, v, o, R, **layer.row_kwargs)
+        G, _ = layer.rows(p, v, o, R)
         k_o, k_t = min(obstacles or m, m), min(neighbours or n - 1, n - 1)
         assert G.shape[-2] == row_count(k_o, k_t, dim)
         live = (G[..., :k_o + k_t, :] != 0).any(-1)  # [B, N, k_o + k_t]

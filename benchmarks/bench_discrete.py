@@ -1,0 +1,154 @@
+"""The shield in discrete time: contacts, slack and clearance over a grid of periods, poles and brakes.
+
+    python benchmarks/bench_discrete.py            # writes benchmarks/out/bench_discrete.json
+    python benchmarks/bench_discrete.py --quick    # 8 scenes per cell, continuous rows only on one period
+    python benchmarks/bench_discrete.py --out benchmarks/results/bench_discrete.json   # the committed reference
+
+Margin 0 (the paper has none), from the env's safe starts, with nominal actions random (2× the
+box) or adversarial (5× thrust at the nearest obstacle / at the swarm's centre). The grid:
+dt ∈ {0.25, 0.5, 1, 2} s × poles ∈ {0.2, 0.4, 1} /s × u_max ∈ {0.02, 0.005} km/s² × scenes
+(2-D 3 drones / 2 obstacles, 2-D and 3-D 8 drones / 6 obstacles in a 3 km world) × nominal.
+Each cell runs the discrete-time rows (the default) at margin 0, and the paper's continuous-time
+rows at margin 0 and at the scene's default 0.05 km, side by side on the same scenes (a
+continuous-time cell whose margin is below what a head-on approach needs is refused at
+construction and counted as such). Measured per cell: agent-steps, contact-steps (teammate or obstacle),
+contact-steps while the shield read healthy (slack 0 and certified), the share of agent-steps
+whose QP needed slack, uncertified QPs, the smallest sampled clearance (centre distance minus
+contact distance, km) and the smallest clearance between samples (the held action's path at
+16 points per step) beside its bound −√d·u_max·dt²/8.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import platform
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+from safe_torchrl.safety import HOCBFSafetyTransform
+from safe_torchrl.testing.invariance import POLICIES
+
+DTS = (0.25, 0.5, 1.0, 2.0)
+POLES = (0.2, 0.4, 1.0)
+U_MAX = (0.02, 0.005)
+SCENES = {
+    "2d_n3_m2": dict(),
+    "2d_n8_m6": dict(n_drones=8, n_obstacles=6, world_size=3.0),
+    "3d_n8_m6": dict(n_drones=8, n_obstacles=6, world_size=3.0, dim=3),
+}
+#: (rows, margin km): the discrete rows at margin 0, the paper's continuous rows at 0 and at the scene's default 0.05
+ROWS = {"discrete": ("discrete", 0.0), "continuous": ("continuous", 0.0), "continuous, margin 0.05": ("continuous", 0.05)}
+OUT = Path(__file__).resolve().parent / "out"
+
+
+def clearances(td, sc: DroneScenario, substeps: int = 16):
+    """(sampled, between samples) smallest clearance over the rollout, km."""
+    p, v = td["agents", "position"], td["agents", "velocity"]  # [B, T, N, d]
+    u = td["next", "agents", "safe_action"]
+    o, R = td["obstacles", "position"], td["obstacles", "radius"]  # [B, T, M, d], [B, T, M]
+    out = []
+    for s in ((1.0,), torch.linspace(0, 1, substeps + 1)[1:].tolist()):
+        worst = math.inf
+        for frac in s:
+            t = frac * sc.dt
+            q = p + v * t + 0.5 * t * t * u
+            team = (q.unsqueeze(-2) - q.unsqueeze(-3)).norm(dim=-1)
+            n = q.shape[-2]
+            team = team + torch.eye(n) * 1e9
+            worst = min(worst, float(team.min()) - 2 * sc.drone_radius)
+            if o.shape[-2]:
+                obs = (q.unsqueeze(-2) - o.unsqueeze(-3)).norm(dim=-1) - R.unsqueeze(-2) - sc.drone_radius
+                worst = min(worst, float(obs.min()))
+        out.append(worst)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--envs", type=int, default=24)
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--out", default=str(OUT / "bench_discrete.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    envs = 8 if args.quick else args.envs
+    cells = list(itertools.product(DTS, POLES, U_MAX, SCENES, POLICIES, ROWS))
+    if args.quick:
+        cells = [c for c in cells if c[-1] == "discrete" or c[0] == 0.5]
+    refused = []
+    rows = []
+    start_all = time.perf_counter()
+    for dt, pole, u_max, scene, policy, mode in tqdm(cells, desc="cells"):
+        kind, margin = ROWS[mode]
+        sc = DroneScenario(**SCENES[scene], dt=dt, u_max=u_max, barrier_margin=margin, max_steps=args.steps,
+                           observation="paper")
+        try:
+            shield = HOCBFSafetyTransform.from_scenario(sc, rows=kind, poles=(pole, pole), escape_distance=None,
+                                                        differentiable=False)
+        except ValueError as err:  # the continuous rows' margin check: recorded, not run
+            refused.append({"rows": mode, "dt": dt, "poles": pole, "u_max": u_max, "scene": scene, "policy": policy,
+                            "refused": str(err)})
+            continue
+        env = MultiDroneEnv(sc, num_envs=envs, seed=args.seed).append_transform(shield)
+        start = time.perf_counter()
+        with torch.no_grad():
+            td = env.rollout(args.steps, POLICIES[policy](sc))
+        info, shield = td["next", "agents", "info"], td["next", "agents", "shield"]
+        contact = (info["collision_team"] | info["collision_obstacle"]).squeeze(-1)
+        slack = shield["slack"].squeeze(-1) > 0
+        healthy = ~slack & shield["qp_ok"].squeeze(-1)
+        sampled, between = clearances(td, sc)
+        rows.append({
+            "rows": mode, "dt": dt, "poles": pole, "u_max": u_max, "scene": scene, "policy": policy,
+            "agent_steps": contact.numel(), "contact_steps": int(contact.sum()),
+            "contact_steps_healthy": int((contact & healthy).sum()), "slack_share": float(slack.float().mean()),
+            "qp_not_ok": int((~shield["qp_ok"]).sum()), "min_clearance": sampled, "min_clearance_between": between,
+            "between_bound": -math.sqrt(sc.dim) * u_max * dt * dt / 8, "seconds": time.perf_counter() - start,
+        })
+    summary = {}
+    print("\n| rows | dt (s) | agent-steps | contact-steps | of them healthy | slack share | uncertified | "
+          "min clearance (km) | between samples (km) | its bound (km) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for mode, dt in itertools.product(ROWS, DTS):
+        sel = [r for r in rows if r["rows"] == mode and r["dt"] == dt]
+        n_refused = sum(r["rows"] == mode and r["dt"] == dt for r in refused)
+        if not sel:
+            if n_refused:
+                print(f"| {mode} | {dt} | refused at construction ({n_refused} cells) | | | | | | | |")
+            continue
+        steps = sum(r["agent_steps"] for r in sel)
+        s = summary.setdefault(mode, {})[str(dt)] = {
+            "agent_steps": steps, "contact_steps": sum(r["contact_steps"] for r in sel),
+            "contact_steps_healthy": sum(r["contact_steps_healthy"] for r in sel),
+            "slack_share": sum(r["slack_share"] * r["agent_steps"] for r in sel) / steps,
+            "qp_not_ok": sum(r["qp_not_ok"] for r in sel), "min_clearance": min(r["min_clearance"] for r in sel),
+            "min_clearance_between": min(r["min_clearance_between"] for r in sel),
+            "between_bound": min(r["between_bound"] for r in sel), "cells_refused": n_refused,
+        }
+        print(f"| {mode} | {dt} | {steps:,} | {s['contact_steps']:,} | {s['contact_steps_healthy']:,} | "
+              f"{s['slack_share']:.3%} | {s['qp_not_ok']} | {s['min_clearance']:.2e} | "
+              f"{s['min_clearance_between']:.2e} | {s['between_bound']:.2e} |"
+              + (f" ({n_refused} cells refused at construction)" if n_refused else ""))
+    for mode in summary:
+        total = {k: sum(v[k] for v in summary[mode].values()) for k in ("agent_steps", "contact_steps",
+                                                                           "contact_steps_healthy", "qp_not_ok")}
+        print(f"{mode}: {total['agent_steps']:,} agent-steps, {total['contact_steps']:,} contact-steps "
+              f"({total['contact_steps_healthy']:,} while healthy), {total['qp_not_ok']} uncertified")
+    out = {"benchmark": "bench_discrete", "envs": envs, "steps": args.steps, "seed": args.seed, "quick": args.quick,
+           "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+           "seconds": time.perf_counter() - start_all, "summary": summary, "rows": rows, "refused": refused}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

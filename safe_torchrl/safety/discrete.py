@@ -1,0 +1,324 @@
+"""Discrete-time barrier rows: exact for the step as simulated (stopping segments).
+
+The continuous-time HOCBF rows of :mod:`safe_torchrl.safety.barriers` constrain ḧ at the sample
+instant, while the simulator (like a flight controller) holds the action for a period. These
+rows constrain the *next sampled state* instead, for any step that is affine in the action:
+
+    p⁺ = p + α_v·v + α_u·u,      v⁺ = β_v·v + β_u·u,   then possibly v⁺ ← λ·v⁺ with λ ∈ (0, 1]
+
+(zero-order hold: α_v = dt, α_u = ½dt², β_v = 1, β_u = dt; the speed clamp is the λ).
+
+**Barrier.** Each drone's *stopping segment* is S(p, v) = [p, p + c·v]: where it can come to
+rest by braking, with c = :meth:`StepModel.segment_gain` chosen so that the braking action
+u_b = −a·v/‖v‖, a = min(u_max, β_v‖v‖/β_u), keeps the next segment inside the current one
+(S(x⁺) ⊆ S(x)) for every speed up to ``v_max``. The barrier of a drone and an obstacle ball
+B(o, δ) is H = dist(S, o) − δ; of two drones H = dist(S_i, S_j) − δ_t. H ≥ 0 keeps the segments,
+hence the sampled positions, apart by δ.
+
+**Rows.** With n the unit normal of the closest points (from the other body towards the drone),
+m_i = min over S_i of nᵀq (the smaller of its two endpoints), M_j = max over the other body of
+nᵀq (nᵀo for an obstacle) and g = m_i − M_j − δ (= H for that n), drone i asks that its next
+segment not come nearer along n than its share of a decay:
+
+    min over S(x⁺) of nᵀq ≥ m_i − σ·γ·g,     σ = 1 (obstacle) or ½ (each drone of a pair),
+
+two linear conditions in u_i (the two endpoints of S(x⁺), both affine in u: p⁺ and p⁺ + c·v⁺),
+written as one row nᵀu_i ≥ β with β the larger of the two bounds. γ = 1 − exp(−p·dt) maps the
+slow pole p of the continuous-time design to the discrete decay.
+
+**Guarantee** (docs/design/safety_layer.md#discrete-time-rows gives the proof):
+
+* *Invariance.* If every row holds, g(x⁺) ≥ (1 − γ)·g(x) for the same n, and H(x⁺) ≥ g(x⁺),
+  so H ≥ 0 is kept at every sample: no sampled contact, for every dt, pole and margin ≥ 0.
+  The speed clamp only shortens S(x⁺) towards p⁺, which keeps the rows.
+* *Recursive feasibility.* Where every H ≥ 0, the braking action u_b meets every row at once
+  (S(x⁺) ⊆ S(x)), lies in the box and meets the speed row, so the hard QP is feasible from every
+  such state, whatever u_max > 0: a weak brake only lengthens the segment.
+* *Between samples* the path lies within ‖u‖·dt²/8 of the chord p → p⁺, which lies in the half
+  space the rows keep, so the clearance between samples is at least δ − √d·u_max·dt²/8.
+
+Both drones of a pair build their rows from the same numbers (the pair's closest points are
+computed with the lower index first), so they agree on n and on g.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import torch
+
+from safe_torchrl.safety.barriers import _dot, _nearest, _take, _with_speed_and_box
+
+__all__ = ["StepModel", "discrete_rows", "stopping_barriers", "decay_from_pole", "ROUNDING_GUARD"]
+
+#: Relative guard added to every safety distance (δ·(1 + guard)): the env integrates in float32,
+#: so a drone resting on its barrier can read a hair inside it after a step (~1e-7 km). Within the
+#: guard a row asks only "no nearer", which braking always meets; 1e-4·δ is 3 cm at δ = 0.3 km.
+ROUNDING_GUARD = 1e-4
+
+
+@dataclass(frozen=True)
+class StepModel:
+    """An action-affine step p⁺ = p + α_v·v + α_u·u, v⁺ = β_v·v + β_u·u (then a speed clamp).
+
+    Examples:
+        >>> StepModel.zoh(0.5)
+        StepModel(alpha_v=0.5, alpha_u=0.125, beta_v=1.0, beta_u=0.5)
+        >>> round(StepModel.zoh(0.5).segment_gain(v_max=0.1, u_max=0.02), 6)
+        4.75
+    """
+
+    alpha_v: float
+    alpha_u: float
+    beta_v: float
+    beta_u: float
+
+    def __post_init__(self) -> None:
+        for name in ("alpha_v", "alpha_u", "beta_v", "beta_u"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
+                raise ValueError(f"StepModel.{name} must be a finite number, got {value!r}")
+        if not (self.alpha_v >= 0 and self.alpha_u > 0 and 0 < self.beta_v <= 1 and self.beta_u > 0):
+            raise ValueError(f"StepModel needs alpha_v >= 0, alpha_u > 0, 0 < beta_v <= 1, beta_u > 0, got {self}")
+
+    @classmethod
+    def zoh(cls, dt: float) -> "StepModel":
+        """The exact zero-order-hold double integrator with period ``dt`` (the drone env's step)."""
+        if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
+        return cls(alpha_v=float(dt), alpha_u=0.5 * float(dt) ** 2, beta_v=1.0, beta_u=float(dt))
+
+    def segment_gain(self, v_max: float, u_max: float) -> float:
+        """The smallest c with S(x⁺) ⊆ S(x) under braking for every speed s ≤ ``v_max``.
+
+        Braking at a = u_max (s ≥ β_u·u_max/β_v) moves the segment's far end by
+        α_v·s − α_u·a + c·(β_v·s − β_u·a) − c·s ≤ 0, i.e. c ≥ (α_v·s − α_u·a)/((1 − β_v)·s + β_u·a),
+        increasing in s, so taken at v_max; the last step (a = β_v·s/β_u, to rest) needs
+        c ≥ α_v − α_u·β_v/β_u. (ZOH: c = max(v_max/u_max − dt/2, dt/2).)
+        """
+        s, a = float(v_max), float(u_max)
+        last = self.alpha_v - self.alpha_u * self.beta_v / self.beta_u
+        full = (self.alpha_v * s - self.alpha_u * a) / ((1.0 - self.beta_v) * s + self.beta_u * a)
+        return max(full, last, 0.0)
+
+
+def decay_from_pole(pole: float, dt: float) -> float:
+    """γ = 1 − exp(−pole·dt) ∈ (0, 1): the discrete decay of a continuous pole over one period."""
+    return -math.expm1(-float(pole) * float(dt))
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+def _unit(w: torch.Tensor, dist: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+    """w/‖w‖, or the unit ``fallback`` direction where w vanishes (bodies on top of each other)."""
+    tiny = torch.finfo(w.dtype).eps
+    fb_norm = fallback.norm(dim=-1, keepdim=True)
+    e1 = torch.zeros_like(fallback)
+    e1[..., 0] = 1.0
+    fallback = torch.where(fb_norm > tiny, fallback / fb_norm.clamp_min(tiny), e1)
+    return torch.where(dist.unsqueeze(-1) > tiny, w / dist.clamp_min(tiny).unsqueeze(-1), fallback)
+
+
+def _point_segment(p: torch.Tensor, D: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
+    """Closest point of the segment [p, p + D] to o (all [..., d])."""
+    a = _dot(D, D)
+    s = (-_dot(p - o, D) / a.clamp_min(torch.finfo(p.dtype).tiny)).clamp(0.0, 1.0)
+    s = torch.where(a > 0, s, torch.zeros_like(s))
+    return p + s.unsqueeze(-1) * D
+
+
+def _segment_segment(p1, D1, p2, D2) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Closest points (q1, q2) of the segments [p1, p1 + D1] and [p2, p2 + D2] (all [..., d]).
+
+    The clamped two-parameter minimisation (Ericson, Real-Time Collision Detection §5.1.9):
+    parallel or degenerate segments take s = 0 and the matching t.
+    """
+    tiny = torch.finfo(p1.dtype).tiny
+    r = p1 - p2
+    a, e, b = _dot(D1, D1), _dot(D2, D2), _dot(D1, D2)
+    c, f = _dot(D1, r), _dot(D2, r)
+    a_s, e_s = a.clamp_min(tiny), e.clamp_min(tiny)
+    denom = a * e - b * b
+    general = denom > 1e-12 * a * e
+    s = torch.where(general, ((b * f - c * e) / denom.clamp_min(tiny)).clamp(0.0, 1.0), torch.zeros_like(a))
+    t = (b * s + f) / e_s
+    s = torch.where(t < 0, (-c / a_s).clamp(0.0, 1.0), torch.where(t > 1, ((b - c) / a_s).clamp(0.0, 1.0), s))
+    t = t.clamp(0.0, 1.0)
+    a0, e0 = a <= 0, e <= 0
+    s = torch.where(a0, torch.zeros_like(s), torch.where(e0, (-c / a_s).clamp(0.0, 1.0), s))
+    t = torch.where(a0, (f / e_s).clamp(0.0, 1.0), torch.where(e0, torch.zeros_like(t), t))
+    return p1 + s.unsqueeze(-1) * D1, p2 + t.unsqueeze(-1) * D2
+
+
+def _extent(n: torch.Tensor, p: torch.Tensor, D: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(min, max) of nᵀq over the segment [p, p + D]: its two endpoints."""
+    a, b = _dot(n, p), _dot(n, p + D)
+    return torch.minimum(a, b), torch.maximum(a, b)
+
+
+# ---------------------------------------------------------------------------------------------- rows
+def _obstacle_terms(position, reach, obstacle_position, delta):
+    """n, m_i, g for every drone × obstacle ([*B, N, M, d], [*B, N, M], [*B, N, M])."""
+    p, D = position.unsqueeze(-2), reach.unsqueeze(-2)  # [*B, N, 1, d]
+    o = obstacle_position.unsqueeze(-3)  # [*B, 1, M, d]
+    q = _point_segment(p, D, o)
+    w = q - o
+    n = _unit(w, w.norm(dim=-1), p - o)
+    m_i, _ = _extent(n, p, D)
+    return n, m_i, m_i - _dot(n, o) - delta
+
+
+def _team_terms(position, reach, other, delta):
+    """n, m_i, g for drone i and each teammate other[..., i, k] ([*B, N, K, d], [*B, N, K] ×2).
+
+    The pair's closest points are computed with its lower-index drone first, so both drones of a
+    pair get the same numbers (n of opposite signs) and split one margin.
+    """
+    *batch, n_drones, d = position.shape
+    k = other.shape[-1]
+    gather = lambda x: _take(x.unsqueeze(-3).expand(*batch, n_drones, n_drones, d), other)  # noqa: E731
+    p_i, D_i = position.unsqueeze(-2).expand(*batch, n_drones, k, d), reach.unsqueeze(-2).expand(*batch, n_drones, k, d)
+    p_j, D_j = gather(position), gather(reach)
+    me = torch.arange(n_drones, device=position.device).unsqueeze(-1)
+    first = (me < other).unsqueeze(-1)  # drone i is the pair's lower index
+    lo = [torch.where(first, x, y) for x, y in ((p_i, p_j), (D_i, D_j))]
+    hi = [torch.where(first, y, x) for x, y in ((p_i, p_j), (D_i, D_j))]
+    q_lo, q_hi = _segment_segment(lo[0], lo[1], hi[0], hi[1])
+    w = q_lo - q_hi
+    n_lo = _unit(w, w.norm(dim=-1), lo[0] - hi[0])
+    n = torch.where(first, n_lo, -n_lo)
+    m_i, _ = _extent(n, p_i, D_i)
+    _, M_j = _extent(n, p_j, D_j)
+    return n, m_i, m_i - M_j - delta
+
+
+def _row(n, m_i, g, share, gamma, tolerance, position, velocity, *, step: StepModel, c: float):
+    """(G, h) of nᵀu ≥ β (as −nᵀu − ε ≤ −β): S(x⁺) no nearer along n than m_i − share·γ·g.
+
+    Within ``tolerance`` inside the barrier (float rounding of the last step, not a real
+    violation) the decay term is dropped: "no nearer", which braking meets; deeper inside
+    (an unsafe start) the row asks to recover at the rate γ, which may need slack.
+    """
+    g = torch.where(g > -tolerance, g.clamp_min(0.0), g)
+    floor = m_i - share * gamma * g
+    p, v = position.unsqueeze(-2), velocity.unsqueeze(-2)
+    near = _dot(n, p + step.alpha_v * v)  # p⁺ without the action
+    far = _dot(n, p + (step.alpha_v + c * step.beta_v) * v)  # p⁺ + c·v⁺ without the action
+    beta = torch.maximum((floor - near) / step.alpha_u, (floor - far) / (step.alpha_u + c * step.beta_u))
+    G = torch.cat([-n, -torch.ones_like(beta).unsqueeze(-1)], dim=-1)
+    return G, -beta
+
+
+def _sense(G, h, centre_distance, delta, sensing_radius):
+    if sensing_radius is None:
+        return G, h
+    far = centre_distance - delta > sensing_radius
+    return G.masked_fill(far.unsqueeze(-1), 0.0), h.masked_fill(far, 1.0)
+
+
+def stopping_barriers(position, velocity, obstacle_position, obstacle_radius, *, drone_radius: float, margin: float,
+                      c: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """H of every drone and obstacle [*B, N, M] and of every ordered pair [*B, N, N−1] (teammates
+    in index order, self left out): the distance between stopping segments minus the safety distance.
+
+    With δ_k = r_d + R_k + margin and δ_t = 2·r_d + margin (without the rounding guard). H ≥ 0
+    everywhere is the set the discrete rows keep invariant.
+    """
+    reach = c * velocity
+    n_drones = position.shape[-2]
+    delta_o = drone_radius + obstacle_radius.unsqueeze(-2) + margin
+    _, _, g_o = _obstacle_terms(position, reach, obstacle_position, delta_o)
+    if n_drones > 1:
+        other = _others(n_drones, position.device).expand(*position.shape[:-2], n_drones, n_drones - 1)
+        _, _, g_t = _team_terms(position, reach, other, 2 * drone_radius + margin)
+    else:
+        g_t = position.new_zeros(*position.shape[:-2], n_drones, 0)
+    return g_o, g_t
+
+
+_OTHERS: dict = {}
+
+
+def _others(n: int, device) -> torch.Tensor:
+    """[N, N−1]: each drone's teammates in index order."""
+    key = (n, str(device))
+    if key not in _OTHERS:
+        ar = torch.arange(n, device=device)
+        _OTHERS[key] = torch.stack([torch.cat([ar[:i], ar[i + 1:]]) for i in range(n)]) if n > 1 else ar.new_zeros(n, 0)
+    return _OTHERS[key]
+
+
+def discrete_rows(
+    position: torch.Tensor,
+    velocity: torch.Tensor,
+    obstacle_position: torch.Tensor,
+    obstacle_radius: torch.Tensor,
+    *,
+    drone_radius: float,
+    margin: float,
+    u_max: float,
+    v_max: float,
+    step: StepModel,
+    gamma: float,
+    k_v: float = 1.0,
+    max_neighbours: Optional[int] = None,
+    max_obstacles: Optional[int] = None,
+    sensing_radius: Optional[float] = None,
+    n_rows: Optional[int] = None,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(G, h) of every drone's safety QP with the discrete-time rows (the module docstring).
+
+    Same layout as :func:`~safe_torchrl.safety.barriers.hocbf_rows`: obstacle rows, teammate
+    rows, the speed row, 2·d box rows, then inert padding to ``n_rows``; G [*B, N, m, d+1],
+    h [*B, N, m]; the last column is −1 on barrier rows (the slack, in units of acceleration).
+    Options are assumed checked (the layer checks them once, at construction).
+    """
+    *batch, n, d = position.shape
+    device = position.device
+    c = step.segment_gain(v_max, u_max)
+    reach = c * velocity
+    guard = 1.0 + ROUNDING_GUARD
+    rows_G, rows_h = [], []
+    row = lambda terms, share, delta: _row(*terms, share, gamma, ROUNDING_GUARD * delta, position, velocity,  # noqa: E731
+                                           step=step, c=c)
+
+    if obstacle_position.shape[-2] > 0:
+        delta = (drone_radius + obstacle_radius.unsqueeze(-2) + margin) * guard  # [*B, 1, M]
+        m = obstacle_position.shape[-2]
+        if max_obstacles is not None and max_obstacles < m:
+            dist2 = _dot(position.unsqueeze(-2) - obstacle_position.unsqueeze(-3),
+                         position.unsqueeze(-2) - obstacle_position.unsqueeze(-3))
+            idx = _nearest(dist2, max_obstacles)  # [*B, N, k]
+            o = _take(obstacle_position.unsqueeze(-3).expand(*batch, n, m, d), idx)  # [*B, N, k, d]
+            delta = delta.expand(*batch, n, m).gather(-1, idx)
+            p, D = position.unsqueeze(-2), reach.unsqueeze(-2)
+            q = _point_segment(p, D, o)
+            w = q - o
+            nrm = _unit(w, w.norm(dim=-1), p - o)
+            m_i, _ = _extent(nrm, p, D)
+            terms = (nrm, m_i, m_i - _dot(nrm, o) - delta)
+            centre = (position.unsqueeze(-2) - o).norm(dim=-1)
+        else:
+            terms = _obstacle_terms(position, reach, obstacle_position, delta)
+            centre = (position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)).norm(dim=-1)
+        G, h = row(terms, 1.0, delta)
+        G, h = _sense(G, h, centre, delta, sensing_radius)
+        rows_G.append(G)
+        rows_h.append(h)
+
+    if n > 1:
+        if max_neighbours is None or max_neighbours >= n - 1:
+            other = _others(n, device).expand(*batch, n, n - 1)
+        else:
+            offset = position.unsqueeze(-2) - position.unsqueeze(-3)
+            dist2 = _dot(offset, offset).masked_fill(torch.eye(n, dtype=torch.bool, device=device), float("inf"))
+            other = _nearest(dist2, max_neighbours)
+        delta_t = (2 * drone_radius + margin) * guard
+        G, h = row(_team_terms(position, reach, other, delta_t), 0.5, delta_t)
+        centre = (position.unsqueeze(-2) - _take(position.unsqueeze(-3).expand(*batch, n, n, d), other)).norm(dim=-1)
+        G, h = _sense(G, h, centre, delta_t, sensing_radius)
+        rows_G.append(G)
+        rows_h.append(h)
+
+    return _with_speed_and_box(rows_G, rows_h, velocity, u_max=u_max, v_max=v_max, k_v=k_v, n_rows=n_rows)
