@@ -1,7 +1,8 @@
-"""The HOCBF safety layer: exact differentiable QP, barrier rows, TensorDict module, transform."""
+"""The HOCBF safety layer: exact differentiable QP, barrier rows (discrete- and continuous-time), TensorDict module, transform."""
 
 from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
-from safe_torchrl.safety.barriers import gains_from_poles, hocbf_rows, row_count
+from safe_torchrl.safety.barriers import continuous_margin_needed, gains_from_poles, hocbf_rows, row_count
+from safe_torchrl.safety.discrete import StepModel, discrete_rows, stopping_barriers
 from safe_torchrl.safety.layer import DEFAULT_ESCAPE_DISTANCE, DEFAULT_POLES, DEFAULT_SLACK_WEIGHT, HOCBFSafetyLayer
 from safe_torchrl.safety.transform import HOCBFSafetyTransform
 
@@ -12,6 +13,10 @@ __all__ = [
     "solve_qp_full",
     "gains_from_poles",
     "hocbf_rows",
+    "continuous_margin_needed",
+    "StepModel",
+    "discrete_rows",
+    "stopping_barriers",
     "row_count",
     "DEFAULT_POLES",
     "DEFAULT_ESCAPE_DISTANCE",
