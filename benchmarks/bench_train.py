@@ -10,7 +10,9 @@ default config's shapes: 32 envs, 3200 frames and 48 updates of batch 1024 per i
 the scene, networks and shield of the recipe's default config (``recipes/maddpg_cbf.yaml`` on
 the library's defaults, composed by hydra as ``recipes/maddpg_cbf.py`` composes it: the route
 observation and frame, the route assist, 256 × 128, poles 0.4 with the escape).
-The variants' iterations are interleaved (one of each in turn) so that all three see the same
+Variants: no shield, the shield in the env (``filter``), the shield ending the actor (``hocbf``,
+the default discrete-time rows) and the same with the paper's continuous-time rows.
+The variants' iterations are interleaved (one of each in turn) so that all of them see the same
 load on a shared machine. Reports frames/s and updates/s (medians over iterations after a
 warm-up) and the ratio of each variant's wall time to ``none``'s for the same frames.
 """
@@ -50,10 +52,20 @@ def recipe_config(*overrides: str) -> DictConfig:
         return compose(config_name="maddpg_cbf", overrides=list(overrides))
 
 
-def variant_iterations(safety: str, iterations: int, updates: int, num_envs: int, batch: int):
+#: variant → the recipe's command-line overrides
+VARIANTS = {
+    "none": ["safety=none"],
+    "filter": ["safety=filter"],
+    "hocbf": ["safety=hocbf"],
+    "hocbf, continuous rows": ["safety=hocbf", "shield.rows=continuous"],
+}
+
+
+def variant_iterations(variant: str, iterations: int, updates: int, num_envs: int, batch: int):
     """Yields (collect seconds, update seconds) of each training iteration of one variant."""
     torch.manual_seed(0)
-    cfg = recipe_config(f"safety={safety}")
+    cfg = recipe_config(*VARIANTS[variant])
+    safety = cfg.safety
     sc, hidden, shield = make_scenario(cfg), tuple(cfg.model.hidden), shield_kwargs(cfg)
     env = MultiDroneEnv(sc, num_envs=num_envs, seed=0)
     if safety == "filter":
@@ -127,7 +139,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
     iterations, updates = (2, 8) if args.quick else (8, 48)
-    rows = run_interleaved(["none", "filter", "hocbf"], iterations, updates, 32, 1024)
+    rows = run_interleaved(list(VARIANTS), iterations, updates, 32, 1024)
     base = rows[0]["iteration_s"]
     print("| safety | frames/s | collect frames/s | updates/s | wall time vs none |\n|---|---:|---:|---:|---:|")
     for r in rows:

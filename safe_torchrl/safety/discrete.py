@@ -110,29 +110,30 @@ def decay_from_pole(pole: float, dt: float) -> float:
 
 
 # ---------------------------------------------------------------------------------------------- geometry
-def _unit(w: torch.Tensor, dist: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
-    """w/‖w‖, or the unit ``fallback`` direction where w vanishes (bodies on top of each other)."""
-    tiny = torch.finfo(w.dtype).eps
-    fb_norm = fallback.norm(dim=-1, keepdim=True)
-    e1 = torch.zeros_like(fallback)
-    e1[..., 0] = 1.0
-    fallback = torch.where(fb_norm > tiny, fallback / fb_norm.clamp_min(tiny), e1)
-    return torch.where(dist.unsqueeze(-1) > tiny, w / dist.clamp_min(tiny).unsqueeze(-1), fallback)
+def _norm(w: torch.Tensor) -> torch.Tensor:
+    return _dot(w, w).sqrt()
+
+
+def _unit(w: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+    """w/‖w‖, or ``fallback``/‖fallback‖ where w vanishes (bodies whose segments cross: an unsafe
+    start); zero where both vanish (two drones at one point), which leaves that row to the slack."""
+    tiny = torch.finfo(w.dtype).tiny
+    w = torch.where((_dot(w, w) > tiny).unsqueeze(-1), w, fallback)
+    return w / _norm(w).clamp_min(tiny).unsqueeze(-1)
 
 
 def _point_segment(p: torch.Tensor, D: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
-    """Closest point of the segment [p, p + D] to o (all [..., d])."""
-    a = _dot(D, D)
-    s = (-_dot(p - o, D) / a.clamp_min(torch.finfo(p.dtype).tiny)).clamp(0.0, 1.0)
-    s = torch.where(a > 0, s, torch.zeros_like(s))
+    """Closest point of the segment [p, p + D] to o (all [..., d]); p itself where D = 0."""
+    s = (-_dot(p - o, D) / _dot(D, D).clamp_min(torch.finfo(p.dtype).tiny)).clamp(0.0, 1.0)
     return p + s.unsqueeze(-1) * D
 
 
 def _segment_segment(p1, D1, p2, D2) -> Tuple[torch.Tensor, torch.Tensor]:
     """Closest points (q1, q2) of the segments [p1, p1 + D1] and [p2, p2 + D2] (all [..., d]).
 
-    The clamped two-parameter minimisation (Ericson, Real-Time Collision Detection §5.1.9):
-    parallel or degenerate segments take s = 0 and the matching t.
+    The clamped two-parameter minimisation (Ericson, Real-Time Collision Detection §5.1.9), with
+    parallel or degenerate segments starting from the point of the first closest to p2. A zero D
+    makes its own numerators vanish, so no case needs a branch of its own.
     """
     tiny = torch.finfo(p1.dtype).tiny
     r = p1 - p2
@@ -140,31 +141,26 @@ def _segment_segment(p1, D1, p2, D2) -> Tuple[torch.Tensor, torch.Tensor]:
     c, f = _dot(D1, r), _dot(D2, r)
     a_s, e_s = a.clamp_min(tiny), e.clamp_min(tiny)
     denom = a * e - b * b
-    general = denom > 1e-12 * a * e
-    s = torch.where(general, ((b * f - c * e) / denom.clamp_min(tiny)).clamp(0.0, 1.0), torch.zeros_like(a))
+    on_line = (-c / a_s).clamp(0.0, 1.0)
+    s = torch.where(denom > 1e-12 * a * e, ((b * f - c * e) / denom.clamp_min(tiny)).clamp(0.0, 1.0), on_line)
     t = (b * s + f) / e_s
-    s = torch.where(t < 0, (-c / a_s).clamp(0.0, 1.0), torch.where(t > 1, ((b - c) / a_s).clamp(0.0, 1.0), s))
+    s = torch.where(t < 0, on_line, torch.where(t > 1, ((b - c) / a_s).clamp(0.0, 1.0), s))
     t = t.clamp(0.0, 1.0)
-    a0, e0 = a <= 0, e <= 0
-    s = torch.where(a0, torch.zeros_like(s), torch.where(e0, (-c / a_s).clamp(0.0, 1.0), s))
-    t = torch.where(a0, (f / e_s).clamp(0.0, 1.0), torch.where(e0, torch.zeros_like(t), t))
     return p1 + s.unsqueeze(-1) * D1, p2 + t.unsqueeze(-1) * D2
 
 
 def _extent(n: torch.Tensor, p: torch.Tensor, D: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """(min, max) of nᵀq over the segment [p, p + D]: its two endpoints."""
-    a, b = _dot(n, p), _dot(n, p + D)
+    a = _dot(n, p)
+    b = a + _dot(n, D)
     return torch.minimum(a, b), torch.maximum(a, b)
 
 
 # ---------------------------------------------------------------------------------------------- rows
-def _obstacle_terms(position, reach, obstacle_position, delta):
-    """n, m_i, g for every drone × obstacle ([*B, N, M, d], [*B, N, M], [*B, N, M])."""
-    p, D = position.unsqueeze(-2), reach.unsqueeze(-2)  # [*B, N, 1, d]
-    o = obstacle_position.unsqueeze(-3)  # [*B, 1, M, d]
+def _obstacle_terms(p, D, o, delta):
+    """n, m_i, g for drones p, D [*B, N, 1 or k, d] and obstacles o [*B, 1 or N, M or k, d]."""
     q = _point_segment(p, D, o)
-    w = q - o
-    n = _unit(w, w.norm(dim=-1), p - o)
+    n = _unit(q - o, p - o)
     m_i, _ = _extent(n, p, D)
     return n, m_i, m_i - _dot(n, o) - delta
 
@@ -176,21 +172,21 @@ def _team_terms(position, reach, other, delta):
     pair get the same numbers (n of opposite signs) and split one margin.
     """
     *batch, n_drones, d = position.shape
-    k = other.shape[-1]
-    gather = lambda x: _take(x.unsqueeze(-3).expand(*batch, n_drones, n_drones, d), other)  # noqa: E731
-    p_i, D_i = position.unsqueeze(-2).expand(*batch, n_drones, k, d), reach.unsqueeze(-2).expand(*batch, n_drones, k, d)
-    p_j, D_j = gather(position), gather(reach)
-    me = torch.arange(n_drones, device=position.device).unsqueeze(-1)
-    first = (me < other).unsqueeze(-1)  # drone i is the pair's lower index
-    lo = [torch.where(first, x, y) for x, y in ((p_i, p_j), (D_i, D_j))]
-    hi = [torch.where(first, y, x) for x, y in ((p_i, p_j), (D_i, D_j))]
-    q_lo, q_hi = _segment_segment(lo[0], lo[1], hi[0], hi[1])
-    w = q_lo - q_hi
-    n_lo = _unit(w, w.norm(dim=-1), lo[0] - hi[0])
-    n = torch.where(first, n_lo, -n_lo)
-    m_i, _ = _extent(n, p_i, D_i)
-    _, M_j = _extent(n, p_j, D_j)
-    return n, m_i, m_i - M_j - delta
+    me = torch.arange(n_drones, device=position.device).unsqueeze(-1).expand_as(other)
+    first = me < other  # drone i is the pair's lower index
+    lo, hi = torch.minimum(me, other), torch.maximum(me, other)
+    both = torch.cat([position, reach], dim=-1)  # one gather for the start and the reach of each
+    at = lambda idx: _take(both.unsqueeze(-3).expand(*batch, n_drones, n_drones, 2 * d), idx)  # noqa: E731
+    seg_lo, seg_hi = at(lo), at(hi)
+    p_lo, D_lo, p_hi, D_hi = seg_lo[..., :d], seg_lo[..., d:], seg_hi[..., :d], seg_hi[..., d:]
+    q_lo, q_hi = _segment_segment(p_lo, D_lo, p_hi, D_hi)
+    sign = first.to(position.dtype) * 2 - 1
+    n_lo = _unit(q_lo - q_hi, p_lo - p_hi)
+    lo_min, lo_max = _extent(n_lo, p_lo, D_lo)
+    hi_min, hi_max = _extent(n_lo, p_hi, D_hi)
+    gap = lo_min - hi_max  # along n_lo the lower drone is above: g is the same seen from either side
+    m_i = torch.where(first, lo_min, -hi_max)  # min over S_i of nᵀq with n = ±n_lo
+    return n_lo * sign.unsqueeze(-1), m_i, gap - delta
 
 
 def _row(n, m_i, g, share, gamma, tolerance, position, velocity, *, step: StepModel, c: float):
@@ -211,8 +207,7 @@ def _row(n, m_i, g, share, gamma, tolerance, position, velocity, *, step: StepMo
 
 
 def _sense(G, h, centre_distance, delta, sensing_radius):
-    if sensing_radius is None:
-        return G, h
+    """Inert rows (0·z ≤ 1) for bodies whose surface is farther than the sensing radius."""
     far = centre_distance - delta > sensing_radius
     return G.masked_fill(far.unsqueeze(-1), 0.0), h.masked_fill(far, 1.0)
 
@@ -228,7 +223,7 @@ def stopping_barriers(position, velocity, obstacle_position, obstacle_radius, *,
     reach = c * velocity
     n_drones = position.shape[-2]
     delta_o = drone_radius + obstacle_radius.unsqueeze(-2) + margin
-    _, _, g_o = _obstacle_terms(position, reach, obstacle_position, delta_o)
+    _, _, g_o = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacle_position.unsqueeze(-3), delta_o)
     if n_drones > 1:
         other = _others(n_drones, position.device).expand(*position.shape[:-2], n_drones, n_drones - 1)
         _, _, g_t = _team_terms(position, reach, other, 2 * drone_radius + margin)
@@ -286,24 +281,15 @@ def discrete_rows(
     if obstacle_position.shape[-2] > 0:
         delta = (drone_radius + obstacle_radius.unsqueeze(-2) + margin) * guard  # [*B, 1, M]
         m = obstacle_position.shape[-2]
+        o = obstacle_position.unsqueeze(-3)  # [*B, 1, M, d]
         if max_obstacles is not None and max_obstacles < m:
-            dist2 = _dot(position.unsqueeze(-2) - obstacle_position.unsqueeze(-3),
-                         position.unsqueeze(-2) - obstacle_position.unsqueeze(-3))
-            idx = _nearest(dist2, max_obstacles)  # [*B, N, k]
-            o = _take(obstacle_position.unsqueeze(-3).expand(*batch, n, m, d), idx)  # [*B, N, k, d]
+            offset = position.unsqueeze(-2) - o
+            idx = _nearest(_dot(offset, offset), max_obstacles)  # [*B, N, k]
+            o = _take(o.expand(*batch, n, m, d), idx)  # [*B, N, k, d]
             delta = delta.expand(*batch, n, m).gather(-1, idx)
-            p, D = position.unsqueeze(-2), reach.unsqueeze(-2)
-            q = _point_segment(p, D, o)
-            w = q - o
-            nrm = _unit(w, w.norm(dim=-1), p - o)
-            m_i, _ = _extent(nrm, p, D)
-            terms = (nrm, m_i, m_i - _dot(nrm, o) - delta)
-            centre = (position.unsqueeze(-2) - o).norm(dim=-1)
-        else:
-            terms = _obstacle_terms(position, reach, obstacle_position, delta)
-            centre = (position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)).norm(dim=-1)
-        G, h = row(terms, 1.0, delta)
-        G, h = _sense(G, h, centre, delta, sensing_radius)
+        G, h = row(_obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), o, delta), 1.0, delta)
+        if sensing_radius is not None:
+            G, h = _sense(G, h, _norm(position.unsqueeze(-2) - o), delta, sensing_radius)
         rows_G.append(G)
         rows_h.append(h)
 
@@ -316,8 +302,9 @@ def discrete_rows(
             other = _nearest(dist2, max_neighbours)
         delta_t = (2 * drone_radius + margin) * guard
         G, h = row(_team_terms(position, reach, other, delta_t), 0.5, delta_t)
-        centre = (position.unsqueeze(-2) - _take(position.unsqueeze(-3).expand(*batch, n, n, d), other)).norm(dim=-1)
-        G, h = _sense(G, h, centre, delta_t, sensing_radius)
+        if sensing_radius is not None:
+            centre = _norm(position.unsqueeze(-2) - _take(position.unsqueeze(-3).expand(*batch, n, n, d), other))
+            G, h = _sense(G, h, centre, delta_t, sensing_radius)
         rows_G.append(G)
         rows_h.append(h)
 
