@@ -73,6 +73,9 @@ def make_env(scene: str, num_envs: int, seed: int, transform, scenario_kwargs=No
 
 def run(scene: str, policy: str, shield: bool, seed: int, num_envs: int, steps: int, scenario_kwargs=None,
         **shield_kwargs) -> dict:
+    # the continuous-time rows, whose margin this sweep measures (the discrete-time ones need none:
+    # tests/integrations/test_vmas_discrete.py)
+    shield_kwargs = {"rows": "continuous", **shield_kwargs}
     env = make_env(scene, num_envs, seed, VmasShield(**shield_kwargs) if shield else VmasState(), scenario_kwargs)
     torch.manual_seed(seed)
     pol = uniform_policy(env, seed=seed) if policy == "random" else POLICIES[policy](env)

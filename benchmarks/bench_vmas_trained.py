@@ -80,7 +80,7 @@ REWARD_KWARGS: dict = {}
 def make_env(num_envs: int, seed: int, shield: bool, max_steps: int):
     base = VmasEnv(ObstacleNavigationScenario(), num_envs=num_envs, seed=seed, max_steps=max_steps,
                    n_agents=N_AGENTS, n_obstacles=N_OBSTACLES, **REWARD_KWARGS)
-    return TransformedEnv(base, VmasShield() if shield else VmasState())
+    return TransformedEnv(base, VmasShield(rows="continuous") if shield else VmasState())  # as its reference ran
 
 
 def make_modules(env, hidden: list):

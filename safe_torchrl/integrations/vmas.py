@@ -19,35 +19,27 @@ The rows on VMAS's update
 -------------------------
 VMAS (``World.step`` / ``_integrate_state``) turns the action ``x`` into a force ``F = x·μ``
 (μ = ``u_multiplier``, ``|x_c| ≤ u_range``) and integrates, per step of ``dt`` with ``S``
-substeps, ``v ← (1 − c)·v`` once (c = ``drag``), then S times ``v ← v + (F/m)·dt/S``
-(then the ``max_speed`` / ``v_range`` clamps), ``p ← p + v·dt/S``. That is the semi-implicit
-Euler discretisation of ``ṗ = v, v̇ = a − β(t)·v`` with ``a = F/m`` and a braking coefficient
-``β ≥ 0`` (β = c/dt for the drag; linear friction and the speed clamps are also of this form:
-they only ever shrink ``v``).
+substeps, ``v ← (1 − c)·v`` once (c = ``drag``), then S times ``v ← v + (F/m)·dt/S`` (then the
+``max_speed`` / ``v_range`` clamps), ``p ← p + v·dt/S``, and clamps positions into ±``x_semidim``,
+±``y_semidim``. The shield works in ``a = F/m`` with the box ``|a_c| ≤ u_range·μ/m``.
 
-Derived: the shield works in ``a = F/m``, with the box ``|a_c| ≤ u_range·μ/m`` (exactly VMAS's
-bound), and keeps the double-integrator rows of :func:`~safe_torchrl.safety.hocbf_rows`
-unchanged, because these rows, evaluated with ``v̇ = a``, are valid HOCBF rows of the braked
-dynamics for *every* β(t) ≥ 0:
+* ``rows="discrete"`` (default): with a held, the substeps add up to the action-affine step
+  v⁺ = (1 − c)·v + dt·a, p⁺ = p + dt(1 − c)·v + dt²(S + 1)/(2S)·a
+  (:meth:`~safe_torchrl.safety.discrete.StepModel.semi_implicit`), for which the discrete-time
+  rows are exact: no sampled contact for any dt, S, drag and margin ≥ 0. The world bounds are
+  walls (barrier rows on the stopping segment), so no agent reaches VMAS's position clamp.
+  Gravity, linear friction, a per-axis ``v_range`` clamp, a ``max_speed`` clamp inside several
+  substeps and unequal drags are outside that step and refused by name.
+* ``rows="continuous"``: the double-integrator HOCBF rows in ``a``, valid for the braked dynamics
+  ṗ = v, v̇ = a − β(t)·v for every β ≥ 0 (drag, friction and the speed clamps only shrink v:
+  ψ̇ + (p₂ + β)ψ ≥ β·p₁·h ≥ 0); the ``margin`` absorbs the step (measured in
+  ``docs/design/vmas.md``, ``benchmarks/bench_vmas.py``); world bounds are not modelled.
 
-* obstacle, h = ‖r‖² − δ², ψ = ḣ + p₁h: the row is ḧ_a + k₂ḣ + k₁h ≥ 0 with ḧ_a = 2‖v‖² + 2rᵀa.
-  The true ḧ = ḧ_a − β·ḣ, so ψ̇ + (p₂ + β)ψ ≥ β·p₁·h ≥ 0 while h ≥ 0: ψ ≥ 0 and then h ≥ 0
-  stay invariant (the braking only adds decay);
-* teammate (``team_mode="velocity"``), ψ_i = 2rᵀv_i + ½p_s·h: the true ψ̇_i is the row's minus
-  2β_i·rᵀv_i, so ψ̇_i + (p_f + β_i)ψ_i ≥ ½β_i·p_s·h ≥ 0; the neighbour's acceleration (and so its
-  drag) never enters the row;
-* speed: 2vᵀv̇ = 2vᵀa − 2β‖v‖² ≤ 2vᵀa, so the row in ``a`` is conservative.
-
-So drag needs no row change (it is not subtracted; it is known braking the certificate ignores).
-What is left is the discretisation — the action is held for ``dt`` and integrated by
-semi-implicit Euler — which the ``margin`` (added to every contact distance) absorbs; its
-measurement, as a function of the margin, the poles and the step, is in ``docs/design/vmas.md``
-(``benchmarks/bench_vmas.py``).
-
-Not covered: world bounds (``x_semidim``/``y_semidim`` clamp positions, not forces: walls are
-no barrier here), action noise (``u_noise``), movable landmarks (ignored), non-holonomic agents
-(rejected). Agents of different radii share the largest radius; non-spherical static landmarks
-are enclosed by their circumscribed circle; the box is the smallest over agents.
+Agents with ``collide=False`` get no rows and are left out of the contact count; agents moved by an
+``action_script`` are refused (no row bounds a script). Not covered: action noise (``u_noise``),
+movable landmarks (ignored), non-holonomic agents (rejected). Agents of different radii share the
+largest radius; non-spherical static landmarks are enclosed by their circumscribed circle; the box
+is the smallest over agents.
 
 Examples:
     >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
@@ -77,6 +69,7 @@ from torchrl.envs.transforms import Transform
 
 from safe_torchrl.safety.barriers import _TEAM_MODES, _check_choice, _check_poles, _check_positive, _require
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
+from safe_torchrl.safety.discrete import StepModel
 from safe_torchrl.safety.layer import HOCBFSafetyLayer, _check_key
 from safe_torchrl.safety.transform import diagnostics_specs, quiet_diagnostics
 
@@ -106,8 +99,9 @@ __all__ = [
     "DEFAULT_POLES",
 ]
 
-#: Added to every contact distance; covers the gap left by the discrete step (see the module docstring;
-#: benchmarks/bench_vmas.py sweeps it). In metres of VMAS's world (agents r = 0.1).
+#: Added to every contact distance, in metres of VMAS's world (agents r = 0.1): a buffer for the
+#: discrete-time rows (exact at 0); what the continuous-time rows need to cover the step
+#: (benchmarks/bench_vmas.py sweeps it).
 DEFAULT_MARGIN = 0.01
 #: Poles (1/s) of the rows in a = F/m, chosen on VMAS's defaults (a_max = 1 m/s², drag 0.25, dt 0.1):
 #: faster poles intervene less but need slack in crowds and give up more of the margin
@@ -128,13 +122,13 @@ class ObstacleNavigationScenario(BaseScenario):
     Every entity (agent, obstacle, goal) spawns at least ``agent_radius + obstacle_radius +
     spawn_clearance`` from every other one, at rest, in ``[-spawn_half_width, spawn_half_width]²``:
     a safe start for a shield whose ``margin`` is at most ``spawn_clearance``. Obstacles are
-    ``Landmark(shape=Sphere(R), collide=True, movable=False)``; goals do not collide. The world is
-    unbounded (walls would be no barrier for the shield).
+    ``Landmark(shape=Sphere(R), collide=True, movable=False)``; goals do not collide.
 
     Scenario kwargs (pass them to ``VmasEnv``): ``n_agents`` (4), ``n_obstacles`` (4),
     ``agent_radius`` (0.1), ``obstacle_radius`` (0.15), ``spawn_half_width`` (1.0),
     ``spawn_clearance`` (0.05), ``mass`` (1.0), ``u_multiplier`` (1.0), ``u_range`` (1.0),
-    ``drag`` (VMAS's 0.25), ``dt`` (0.1), ``substeps`` (1), ``pos_shaping`` (1.0),
+    ``drag`` (VMAS's 0.25), ``dt`` (0.1), ``substeps`` (1), ``world_semidim`` (None: unbounded;
+    a number bounds the world to ±it, where VMAS clamps positions), ``pos_shaping`` (1.0),
     ``contact_penalty`` (-1.0).
 
     Observation per agent: own position and velocity, goal offset, obstacle offsets (2M),
@@ -156,11 +150,14 @@ class ObstacleNavigationScenario(BaseScenario):
         drag = kwargs.pop("drag", None)
         dt = float(kwargs.pop("dt", 0.1))
         substeps = int(kwargs.pop("substeps", 1))
+        semidim = kwargs.pop("world_semidim", None)
         self.pos_shaping = float(kwargs.pop("pos_shaping", 1.0))
         self.contact_penalty = float(kwargs.pop("contact_penalty", -1.0))
         ScenarioUtils.check_kwargs_consumed(kwargs)
 
         world_kwargs = dict(dt=dt, substeps=substeps)
+        if semidim is not None:  # VMAS clamps positions at ±semidim
+            world_kwargs.update(x_semidim=float(semidim), y_semidim=float(semidim))
         if drag is not None:
             world_kwargs["drag"] = float(drag)
         world = World(batch_dim, device, **world_kwargs)
@@ -225,7 +222,8 @@ def _radius(entity) -> float:
 def world_state(world) -> dict:
     """The shield's view of a VMAS world: plain tensors, agents in ``world.agents`` order.
 
-    Returns a dict with ``position``, ``velocity`` [B, N, 2], ``agent_radius`` [N],
+    Returns a dict with ``position``, ``velocity`` [B, N, 2], ``agent_radius`` [N], ``collide``
+    [N] (bool: the agent collides; VMAS lets the others pass through everything),
     ``obstacle_position`` [B, M, 2] and ``obstacle_radius`` [B, M].
     """
     agents, obstacles = world.agents, _obstacles(world)
@@ -238,23 +236,27 @@ def world_state(world) -> dict:
         obstacle_position = position.new_zeros(b, 0, 2)
     obstacle_radius = torch.tensor([_radius(o) for o in obstacles], dtype=position.dtype, device=dev).expand(b, -1)
     agent_radius = torch.tensor([_radius(a) for a in agents], dtype=position.dtype, device=dev)
-    return dict(position=position, velocity=velocity, agent_radius=agent_radius,
+    collide = torch.tensor([bool(a.collide) for a in agents], device=dev)
+    return dict(position=position, velocity=velocity, agent_radius=agent_radius, collide=collide,
                 obstacle_position=obstacle_position, obstacle_radius=obstacle_radius)
 
 
 def clearance(world, state: Optional[dict] = None) -> torch.Tensor:
     """[B, N]: each agent's distance to the nearest other body's surface, minus its own radius.
 
-    Negative means contact (centre distance < sum of radii); ``inf`` where there is no other body.
+    Negative means contact (centre distance < sum of radii); ``inf`` where there is no other body,
+    and for an agent that does not collide (nor does any body count it).
     """
     s = world_state(world) if state is None else state
     p, r = s["position"], s["agent_radius"]
     n = p.shape[-2]
+    collide = s.get("collide", torch.ones(n, dtype=torch.bool, device=p.device))
     gap = torch.cdist(p, p) - (r.unsqueeze(-1) + r.unsqueeze(-2))
-    gap = gap.masked_fill(torch.eye(n, dtype=torch.bool, device=p.device), float("inf"))
+    apart = torch.eye(n, dtype=torch.bool, device=p.device) | ~(collide.unsqueeze(-1) & collide.unsqueeze(-2))
+    gap = gap.masked_fill(apart, float("inf"))
     if s["obstacle_position"].shape[-2] > 0:
         gap_o = torch.cdist(p, s["obstacle_position"]) - (r.view(1, n, 1) + s["obstacle_radius"].unsqueeze(-2))
-        gap = torch.cat([gap, gap_o], dim=-1)
+        gap = torch.cat([gap, gap_o.masked_fill(~collide.view(1, n, 1), float("inf"))], dim=-1)
     return gap.amin(-1)
 
 
@@ -326,6 +328,13 @@ class VmasState(Transform):
         env = getattr(base, "_env", None)
         if env is None or not hasattr(env, "world"):
             raise TypeError(f"{type(self).__name__} needs a torchrl VmasEnv/VmasWrapper underneath, got {type(base).__name__}")
+        scripted = [a.name for a in env.world.agents if getattr(a, "action_script", None) is not None]
+        if scripted:
+            raise ValueError(
+                f"{type(self).__name__}: agents {scripted} move by an action_script, which no row can bound (a pair's "
+                "guarantee needs both bodies to brake on the shield's rows); give them no script so that the policy "
+                "(and the shield) drives them, or make them static landmarks (collide=True, movable=False), which "
+                "the shield treats as obstacles")
         group_map = getattr(base, "group_map", {})
         names = [a.name for a in env.world.agents]
         if self.group not in group_map or list(group_map[self.group]) != names:
@@ -425,14 +434,54 @@ def toward_centre_policy(env, action_key: NestedKey = ("agents", "action")):
     return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[action_key])
 
 
+# ---------------------------------------------------------------------------------------------- the step
+def _step_model(world, agents) -> StepModel:
+    """VMAS's semi-implicit step as a :class:`StepModel`, where the discrete rows are exact for it.
+
+    Exact when nothing but the action and the drag moves the agents between samples: no gravity,
+    no linear friction, no per-axis ``v_range`` clamp, and a ``max_speed`` clamp only with one
+    substep (it then scales v⁺ towards 0, which the rows allow for); one drag for every agent.
+    Anything else is refused by name, with rows='continuous' as the way out.
+    """
+    def refuse(what: str):
+        raise ValueError(f"VmasShield: rows='discrete' are exact for VMAS's step only without {what}; "
+                         "pass rows='continuous' (the continuous-time rows, whose margin absorbs the step)")
+
+    if bool(torch.as_tensor(world._gravity).ne(0).any()):
+        refuse(f"gravity (world gravity {tuple(torch.as_tensor(world._gravity).tolist())})")
+    drags = set()
+    for a in agents:
+        if not a.collide:
+            continue
+        friction = a.linear_friction if a.linear_friction is not None else world._linear_friction
+        if float(friction) != 0.0:
+            refuse(f"linear friction ({a.name}: {float(friction)})")
+        if a.v_range is not None:
+            refuse(f"a per-axis v_range clamp ({a.name}: {a.v_range})")
+        if a.max_speed is not None and world._substeps > 1:
+            refuse(f"a max_speed clamp inside substeps ({a.name}: max_speed {a.max_speed}, {world._substeps} substeps)")
+        drags.add(float(a.drag if a.drag is not None else world._drag))
+    if len(drags) > 1:
+        refuse(f"different drags ({sorted(drags)})")
+    return StepModel.semi_implicit(float(world.dt), int(world._substeps), drags.pop() if drags else 0.0)
+
+
+def _bounds(world):
+    """VMAS's world bounds (it clamps the centre at ±x_semidim, ±y_semidim) as barrier walls, or None."""
+    x, y = world._x_semidim, world._y_semidim
+    if x is None and y is None:
+        return None
+    return tuple(None if b is None else (-float(b), float(b)) for b in (x, y))
+
+
 # ---------------------------------------------------------------------------------------------- shield
 class VmasShield(VmasState):
     """Shields a VMAS env: every holonomic agent's force is projected onto the HOCBF-safe set.
 
     On the inverse path (policy → VMAS) it reads the state keys written by :class:`VmasState`
     at the previous reset/step, maps the action to an acceleration ``a = x·μ/m`` per agent and
-    axis, projects it with :meth:`HOCBFSafetyLayer.project` (double-integrator rows in ``a``,
-    valid for VMAS's drag/friction dynamics — see the module docstring), maps it back
+    axis, projects it with :meth:`HOCBFSafetyLayer.project` (rows exact for VMAS's step — see the
+    module docstring), maps it back
     ``x = a·m/μ`` and clips it into ``±u_range`` (VMAS asserts the range; the clip only removes
     solver round-off). Action dims past the first two (rotation torque, communication) pass
     through. The policy's own action stays in the data; what VMAS executed is
@@ -448,7 +497,10 @@ class VmasShield(VmasState):
         margin: added to every contact distance (m); see :data:`DEFAULT_MARGIN`.
         poles: poles of the rows (1/s); see :data:`DEFAULT_POLES`.
         u_max, v_max, drone_radius: override what is read from the world.
-        team_mode: ``"velocity"`` (default) or ``"reciprocal"`` (see :mod:`safe_torchrl.safety.barriers`).
+        team_mode: ``"velocity"`` (default) or ``"reciprocal"`` (see :mod:`safe_torchrl.safety.barriers`;
+            the continuous-time rows only).
+        rows: ``"discrete"`` (default; exact for VMAS's step, world bounds as walls) or
+            ``"continuous"`` (see the module docstring).
         action_key, safe_action_key, diagnostics_key: where the action, the executed action and
             the diagnostics live.
         **layer_kwargs: anything else for :class:`HOCBFSafetyLayer` (``max_obstacles``, ...).
@@ -458,7 +510,8 @@ class VmasShield(VmasState):
             finite ≥ 0; ``poles`` two finite poles > 0; ``u_max``, ``v_max``, ``drone_radius``
             None (read from the world) or finite > 0; ``team_mode`` one of its names; a key that
             is not a str or a tuple of str; ``out_action_key`` among ``layer_kwargs`` (the
-            executed action goes back under ``action_key``); and anything
+            executed action goes back under ``action_key``); ``dt``, ``step_model`` or ``bounds``
+            among ``layer_kwargs`` (read from the world); and anything
             :class:`HOCBFSafetyLayer` refuses in ``layer_kwargs`` (checked now, not at the first
             step; an unknown name is a TypeError). What is read from the world on first use is
             checked by the layer then.
@@ -475,7 +528,7 @@ class VmasShield(VmasState):
 
     #: The layer's options VmasShield changes from the layer's defaults (``layer_kwargs`` override them):
     #: no gradient in the env, and no escape (it is tuned in km for MultiDroneEnv).
-    _LAYER_DEFAULTS = dict(differentiable=False, escape_distance=None, rows="continuous")
+    _LAYER_DEFAULTS = dict(differentiable=False, escape_distance=None)
 
     def __init__(
         self,
@@ -486,6 +539,7 @@ class VmasShield(VmasState):
         v_max: Optional[float] = None,
         drone_radius: Optional[float] = None,
         team_mode: str = "velocity",
+        rows: str = "discrete",
         group: str = "agents",
         action_key: NestedKey = ("agents", "action"),
         safe_action_key: NestedKey = ("agents", "safe_action"),
@@ -505,6 +559,10 @@ class VmasShield(VmasState):
         for name, value in dict(u_max=u_max, v_max=v_max, drone_radius=drone_radius).items():
             _check_positive(owner, name, value, optional=True)
         _check_choice(owner, "team_mode", team_mode, _TEAM_MODES)
+        _check_choice(owner, "rows", rows, ("discrete", "continuous"))
+        for name in ("step_model", "dt", "bounds"):
+            if name in layer_kwargs:
+                raise ValueError(f"{owner}: {name} is read from the VMAS world, got {layer_kwargs[name]!r}")
         for name, key in dict(action_key=action_key, safe_action_key=safe_action_key,
                               diagnostics_key=diagnostics_key).items():
             _check_key(owner, name, key)
@@ -517,15 +575,17 @@ class VmasShield(VmasState):
         # what the world will give (only these four are read from it, each checked again then).
         HOCBFSafetyLayer(drone_radius=1.0 if drone_radius is None else drone_radius, margin=margin,
                          u_max=1.0 if u_max is None else u_max, v_max=1.0 if v_max is None else v_max, poles=poles,
-                         team_mode=team_mode, **{**self._LAYER_DEFAULTS, **layer_kwargs})
+                         team_mode=team_mode, rows=rows, step_model=StepModel.zoh(1.0) if rows == "discrete" else None,
+                         **{**self._LAYER_DEFAULTS, **layer_kwargs})
         self.action_key, self.safe_action_key = _as_tuple(action_key), _as_tuple(safe_action_key)
         self.diagnostics_key = (diagnostics_key,) if isinstance(diagnostics_key, str) else tuple(diagnostics_key)
         self._diag_keys = [(*self.diagnostics_key, name) for name in _DIAGNOSTICS]
         self._options = dict(margin=float(margin), poles=tuple(poles), u_max=u_max, v_max=v_max,
-                             drone_radius=drone_radius, team_mode=team_mode, layer_kwargs=layer_kwargs)
+                             drone_radius=drone_radius, team_mode=team_mode, rows=rows, layer_kwargs=layer_kwargs)
         self._layer: Optional[HOCBFSafetyLayer] = None
         self._scale: Optional[torch.Tensor] = None  # [N, 2]: a = x · scale
         self._x_max: Optional[torch.Tensor] = None  # [N, 2]: |x| ≤ x_max
+        self._colliding: Optional[torch.Tensor] = None  # indices of the agents that collide (None: all)
 
     # ------------------------------------------------------------------ the scene, read once
     @property
@@ -552,11 +612,16 @@ class VmasShield(VmasState):
         o = self._options
         u_max = float((x_max * self._scale).min()) if o["u_max"] is None else float(o["u_max"])
         v_max = self._reachable_speed(world, agents, self._scale * x_max) * 1.25 if o["v_max"] is None else float(o["v_max"])
-        radius = max(_radius(a) for a in agents) if o["drone_radius"] is None else float(o["drone_radius"])
+        radius = max((_radius(a) for a in agents if a.collide), default=_radius(agents[0])) \
+            if o["drone_radius"] is None else float(o["drone_radius"])
         kwargs = {**self._LAYER_DEFAULTS, **o["layer_kwargs"]}
+        if o["rows"] == "discrete":
+            kwargs.update(step_model=_step_model(world, agents), bounds=_bounds(world))
+        collide = [i for i, a in enumerate(agents) if a.collide]
+        self._colliding = None if len(collide) == len(agents) else torch.tensor(collide, dtype=torch.long, device=dev)
         self._layer = HOCBFSafetyLayer(
             drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],
-            team_mode=o["team_mode"], action_key=self.action_key, out_action_key=self.action_key,
+            team_mode=o["team_mode"], rows=o["rows"], action_key=self.action_key, out_action_key=self.action_key,
             position_key=self.state_keys[0], velocity_key=self.state_keys[1],
             obstacle_position_key=self.state_keys[2], obstacle_radius_key=self.state_keys[3],
             diagnostics_key=self.diagnostics_key, **kwargs,
@@ -596,8 +661,19 @@ class VmasShield(VmasState):
         position, velocity, obstacle_position, obstacle_radius = self._state(tensordict)
         scale, x_max = self._scale.to(action.device), self._x_max.to(action.device)
         nominal = action[..., :2].clamp(-x_max, x_max) * scale
-        out = layer.project(nominal, position.to(nominal.dtype), velocity.to(nominal.dtype),
-                            obstacle_position.to(nominal.dtype), obstacle_radius.to(nominal.dtype))
+        position, velocity = position.to(nominal.dtype), velocity.to(nominal.dtype)
+        obstacles = (obstacle_position.to(nominal.dtype), obstacle_radius.to(nominal.dtype))
+        if self._colliding is None:
+            out = layer.project(nominal, position, velocity, *obstacles)
+        else:  # agents that do not collide pass through everything: no rows, their action as given
+            idx = self._colliding.to(action.device)
+            part = layer.project(nominal.index_select(-2, idx), position.index_select(-2, idx),
+                                 velocity.index_select(-2, idx), *obstacles)
+            out = quiet_diagnostics(list(_DIAGNOSTICS), (*nominal.shape[:-1], 1), nominal.dtype, nominal.device)
+            out["action"] = nominal.clone()
+            for name, value in part.items():
+                out[name] = out[name].index_copy(-2, idx, value.to(out[name].dtype))
+            out["intervention"] = (out["action"] - nominal).norm(dim=-1, keepdim=True)
         safe_xy = (out.pop("action") / scale).clamp(-x_max, x_max)
         safe = torch.cat([safe_xy, action[..., 2:]], dim=-1) if action.shape[-1] > 2 else safe_xy
         tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps the policy's action

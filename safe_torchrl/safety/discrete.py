@@ -90,6 +90,21 @@ class StepModel:
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
         return cls(alpha_v=float(dt), alpha_u=0.5 * float(dt) ** 2, beta_v=1.0, beta_u=float(dt))
 
+    @classmethod
+    def semi_implicit(cls, dt: float, substeps: int = 1, drag: float = 0.0) -> "StepModel":
+        """VMAS's step: v ← (1 − drag)·v once, then ``substeps`` times v ← v + u·dt/S, p ← p + v·dt/S.
+
+        That is v⁺ = (1 − c)·v + dt·u and p⁺ = p + dt·(1 − c)·v + dt²·(S + 1)/(2S)·u.
+        """
+        zoh = cls.zoh(dt)  # (checks dt)
+        if not (isinstance(substeps, int) and not isinstance(substeps, bool) and substeps >= 1):
+            raise ValueError(f"substeps must be an int >= 1, got {substeps!r}")
+        if not (isinstance(drag, (int, float)) and not isinstance(drag, bool) and 0 <= drag < 1):
+            raise ValueError(f"drag must be a number in [0, 1), got {drag!r}")
+        keep = 1.0 - float(drag)
+        return cls(alpha_v=zoh.alpha_v * keep, alpha_u=zoh.beta_u**2 * (substeps + 1) / (2 * substeps), beta_v=keep,
+                   beta_u=zoh.beta_u)
+
     def segment_gain(self, v_max: float, u_max: float) -> float:
         """The smallest c with S(x⁺) ⊆ S(x) under braking for every speed s ≤ ``v_max``.
 
@@ -260,14 +275,18 @@ def discrete_rows(
     max_neighbours: Optional[int] = None,
     max_obstacles: Optional[int] = None,
     sensing_radius: Optional[float] = None,
+    bounds: Optional[Tuple[Tuple[float, float], ...]] = None,
     n_rows: Optional[int] = None,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """(G, h) of every drone's safety QP with the discrete-time rows (the module docstring).
 
     Same layout as :func:`~safe_torchrl.safety.barriers.hocbf_rows`: obstacle rows, teammate
-    rows, the speed row, 2·d box rows, then inert padding to ``n_rows``; G [*B, N, m, d+1],
-    h [*B, N, m]; the last column is −1 on barrier rows (the slack, in units of acceleration).
-    Options are assumed checked (the layer checks them once, at construction).
+    rows, then with ``bounds`` (per axis, (low, high) or None, for the drone's centre) two wall
+    rows per bounded axis, the speed row, 2·d box rows, then inert padding to ``n_rows``;
+    G [*B, N, m, d+1], h [*B, N, m]; the last column is −1 on barrier rows (the slack, in units
+    of acceleration). A wall is a half-space the stopping segment must stay in, with the same
+    row (share 1), so braking meets it too. Options are assumed checked (the layer checks them
+    once, at construction).
     """
     *batch, n, d = position.shape
     device = position.device
@@ -308,4 +327,22 @@ def discrete_rows(
         rows_G.append(G)
         rows_h.append(h)
 
+    if bounds is not None:
+        if len(bounds) != d:
+            raise ValueError(f"bounds must give (low, high) or None for each of the {d} axes, got {bounds!r}")
+        for axis, bound in enumerate(bounds):
+            if bound is None:
+                continue
+            for side, wall in ((1.0, bound[0]), (-1.0, bound[1])):  # n = +e (stay above low), −e (below high)
+                if wall is None:
+                    continue
+                nrm = position.new_zeros(d)
+                nrm[axis] = side
+                nrm = nrm.expand(*batch, n, 1, d)
+                p, D = position.unsqueeze(-2), reach.unsqueeze(-2)
+                m_i, _ = _extent(nrm, p, D)
+                level = side * float(wall) + ROUNDING_GUARD * (abs(float(wall)) + 1.0)  # nᵀq ≥ this, guarded
+                G, h = row((nrm, m_i, m_i - level), 1.0, abs(float(wall)) + 1.0)
+                rows_G.append(G)
+                rows_h.append(h)
     return _with_speed_and_box(rows_G, rows_h, velocity, u_max=u_max, v_max=v_max, k_v=k_v, n_rows=n_rows)

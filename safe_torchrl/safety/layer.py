@@ -110,7 +110,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         dt: the control period (s) of a zero-order hold; ``from_scenario`` passes the scene's.
             rows="discrete" needs it (or ``step_model``).
         step_model: a :class:`~safe_torchrl.safety.discrete.StepModel` for another action-affine
-            step (instead of ``dt``).
+            step (instead of ``dt``), e.g. ``StepModel.semi_implicit`` (VMAS).
+        bounds: per axis, None or (low, high) (either may be None): walls the drone's centre must
+            stay within, as barrier rows on its stopping segment (rows="discrete" only).
 
     Raises:
         ValueError: at construction, an argument out of its range, naming it, its rule and its
@@ -166,6 +168,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         rows: str = "discrete",
         dt: Optional[float] = None,
         step_model: Optional[StepModel] = None,
+        bounds: Optional[tuple] = None,
         action_key: NestedKey = ("agents", "nominal_action"),
         out_action_key: NestedKey = ("agents", "action"),
         position_key: NestedKey = ("agents", "position"),
@@ -201,6 +204,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         if rows == "discrete" and dt is None and step_model is None:
             raise ValueError(f"{owner}: rows='discrete' needs the control period: pass dt (s) for a zero-order hold "
                              f"(from_scenario does) or step_model; rows='continuous' gives the paper's rows instead")
+        bounds = _check_bounds(owner, bounds)
+        if bounds is not None and rows != "discrete":
+            raise ValueError(f"{owner}: bounds are rows of the discrete-time barrier: give rows='discrete', got rows={rows!r}")
         if step_model is None and dt is not None:
             step_model = StepModel.zoh(float(dt))
         if rows == "continuous" and dt is not None:
@@ -240,7 +246,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
                 drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
                 step=step_model, gamma=decay_from_pole(slow, step_model.beta_u), k_v=float(k_v),
                 max_neighbours=self.row_kwargs["max_neighbours"], max_obstacles=self.row_kwargs["max_obstacles"],
-                sensing_radius=self.row_kwargs["sensing_radius"],
+                sensing_radius=self.row_kwargs["sensing_radius"], bounds=bounds,
             )
         #: wall time spent in :meth:`project` so far (the recipe reports the shield's time share)
         self.solve_seconds = 0.0
@@ -389,6 +395,30 @@ def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, 
         inward = (-_dot(u, normal)).clamp_min(0.0)
         out = out + ((weight * inward).unsqueeze(-1) * _tangent(normal)).sum(-2)
     return out
+
+
+def _check_bounds(owner: str, bounds):
+    """None, or per axis (2 or 3 of them) None or (low, high) with each None or finite and low < high."""
+    if bounds is None:
+        return None
+    rule = "None or, per axis (2 or 3), None or (low, high): finite numbers (or None) with low < high"
+    try:
+        axes = tuple(None if b is None else tuple(b) for b in bounds)
+    except TypeError:
+        axes = ()
+    def fine(b):
+        if b is None:
+            return True
+        if len(b) != 2 or not all(v is None or _is_number(v) for v in b):
+            return False
+        lo, hi = b
+        return lo is None or hi is None or lo < hi
+    _require(len(axes) in (2, 3) and all(fine(b) for b in axes), owner, "bounds", rule, bounds)
+    return tuple(None if b is None else tuple(None if v is None else float(v) for v in b) for b in axes)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _check_key(owner: str, name: str, key) -> None:

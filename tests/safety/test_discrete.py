@@ -174,3 +174,34 @@ def test_the_continuous_margin_it_asks_for_keeps_a_head_on_approach_apart(radius
     sc = DroneScenario(n_drones=1, n_obstacles=1, barrier_margin=need, dt=0.5)
     layer = HOCBFSafetyLayer.from_scenario(sc, rows="continuous", poles=(1.0, 1.0), escape_distance=None)
     assert _head_on_closest(layer, radius) >= sc.drone_radius + radius
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_walls_keep_the_drones_inside_from_any_push(dim):
+    """bounds: drones pushed at full thrust at the walls (and at each other) stop inside, without slack."""
+    sc = DroneScenario(n_drones=4, n_obstacles=0, dim=dim, dt=1.0, barrier_margin=0.0)
+    walls = tuple((0.0, 2.0) for _ in range(dim))
+    layer = HOCBFSafetyLayer.from_scenario(sc, bounds=walls, escape_distance=None)
+    g = torch.Generator().manual_seed(0)
+    corners = torch.tensor([[0, 0, 0], [1, 0, 1], [0, 1, 1], [1, 1, 0]], dtype=torch.float64)[:, :dim]
+    p = 0.6 + 0.8 * corners + 0.1 * torch.rand(32, 4, dim, generator=g, dtype=torch.float64)  # apart, inside
+    v = torch.zeros_like(p)
+    push = torch.randn(32, 4, dim, generator=g, dtype=torch.float64).sign() * sc.u_max * 5
+    o, R = torch.zeros(32, 0, dim, dtype=torch.float64), torch.zeros(32, 0, dtype=torch.float64)
+    for _ in range(120):
+        out = layer.project(push, p, v, o, R)
+        assert (out["slack"] == 0).all()
+        p, v = integrate(p, v, out["action"], sc.dt, sc.v_max)
+        assert bool(((p >= 0) & (p <= 2)).all())
+    assert float(p.max()) > 1.99 and float(p.min()) < 0.01  # they did reach the walls
+
+
+@pytest.mark.parametrize("bounds", [((0, 2),), ((0, 2), (1, 1)), ((0, 2), (0, float("nan"))), "ab", ((0, 1, 2), None)])
+def test_bad_bounds_are_refused(bounds):
+    with pytest.raises(ValueError, match="HOCBFSafetyLayer: bounds must be"):
+        HOCBFSafetyLayer.from_scenario(DroneScenario(), bounds=bounds)
+
+
+def test_bounds_need_the_discrete_rows():
+    with pytest.raises(ValueError, match="bounds are rows of the discrete-time barrier"):
+        HOCBFSafetyLayer.from_scenario(DroneScenario(), rows="continuous", bounds=((0, 2), (0, 2)))
