@@ -28,3 +28,29 @@ def test_the_quickstart_runs_and_the_reckless_policy_never_touches_an_obstacle(r
 
 def test_the_readme_stays_a_users_page(repo_root):
     assert len((repo_root / "README.md").read_text().splitlines()) <= 250
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a markdown heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower().replace("`", ""))
+    return text.replace(" ", "-")
+
+
+def test_every_relative_link_in_the_docs_resolves(repo_root):
+    """README.md, results/ and docs/: each relative link names a file of the repository, and each
+    #anchor into a markdown file one of its headings."""
+    pages = [repo_root / "README.md", *(repo_root / "docs").rglob("*.md"), *(repo_root / "results").rglob("*.md")]
+    broken = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+            if re.match(r"[a-z]+://", target) or target.startswith("mailto:"):
+                continue
+            path, _, anchor = target.partition("#")
+            file = page if not path else (page.parent / path).resolve()
+            if not file.exists():
+                broken.append(f"{page.relative_to(repo_root)}: {target} (no such file)")
+            elif anchor and file.suffix == ".md":
+                anchors = {_anchor(h) for h in re.findall(r"^#+ (.+)$", file.read_text(), re.M)}
+                if anchor not in anchors:
+                    broken.append(f"{page.relative_to(repo_root)}: {target} (no such heading)")
+    assert not broken, "\n".join(broken)

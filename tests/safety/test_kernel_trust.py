@@ -207,11 +207,32 @@ def _with_library(monkeypatch, lib, where):
     monkeypatch.setattr(native, "_tried", True)
 
 
+@pytest.fixture(scope="module")
+def built_cache(tmp_path_factory):
+    """A private cache holding a freshly built, recorded library: copied by each test that damages
+    one, so that only the rebuild under test compiles."""
+    cache = tmp_path_factory.mktemp("template") / "cache"
+    before = os.environ.get("SAFE_TORCHRL_CACHE")
+    os.environ["SAFE_TORCHRL_CACHE"] = str(cache)
+    try:
+        native._build()
+    finally:
+        if before is None:
+            del os.environ["SAFE_TORCHRL_CACHE"]
+        else:
+            os.environ["SAFE_TORCHRL_CACHE"] = before
+    return cache
+
+
+def _copy_cache(template: Path, to: Path) -> Path:
+    shutil.copytree(template, to)  # (copies the 0700 mode too)
+    return to
+
+
 @needs_cc
 @pytest.mark.parametrize("kind", ["truncated", "garbage", "other-library", "no-record", "bad-record"])
-def test_a_damaged_library_is_rebuilt_never_loaded(tmp_path, monkeypatch, kind):
-    monkeypatch.setenv("SAFE_TORCHRL_CACHE", str(tmp_path / "cache"))
-    native._build()
+def test_a_damaged_library_is_rebuilt_never_loaded(tmp_path, monkeypatch, kind, built_cache):
+    monkeypatch.setenv("SAFE_TORCHRL_CACHE", str(_copy_cache(built_cache, tmp_path / "cache")))
     (so,) = (tmp_path / "cache").glob("qp_native-*.so")
     _damage(kind, so, tmp_path)
     damaged = so.read_bytes()
@@ -232,15 +253,13 @@ def test_a_damaged_library_is_rebuilt_never_loaded(tmp_path, monkeypatch, kind):
 
 
 @needs_cc
-def test_a_truncated_library_does_not_kill_the_process(tmp_path):
+def test_a_truncated_library_does_not_kill_the_process(tmp_path, built_cache):
     """The old loader mapped a truncated file and died of SIGBUS; now it is rebuilt."""
-    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(tmp_path / "cache")}
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(_copy_cache(built_cache, tmp_path / "cache"))}
     code = ("from safe_torchrl.safety import native, solve_qp_full; import torch;"
             "s = solve_qp_full(torch.eye(2, dtype=torch.float64), torch.tensor([[-2.0, 0.0]], dtype=torch.float64),"
             " torch.tensor([[[1.0, 0.0]]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64));"
             "print(native.status()); print(s.z.tolist(), bool(s.ok.all()))")
-    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=240)
-    assert first.returncode == 0, first.stderr
     (so,) = (tmp_path / "cache").glob("qp_native-*.so")
     size = so.stat().st_size
     with open(so, "r+b") as f:
