@@ -146,7 +146,7 @@ def _python(code: str, env: dict) -> subprocess.CompletedProcess:
                           text=True, timeout=240)
 
 
-def test_fresh_cache_parallel_builds_and_opt_out(tmp_path):
+def test_fresh_cache_parallel_builds_and_opt_out(tmp_path, monkeypatch):
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")
     code = ("from safe_torchrl.safety import native, solve_qp_full; import torch;"
@@ -168,10 +168,20 @@ def test_fresh_cache_parallel_builds_and_opt_out(tmp_path):
     so, side = names[1], names[2]
     assert so.startswith("qp_native-") and so.endswith(".so") and side == so + ".sha256"
     assert all(so in out for out, _ in outs)  # status() names the library in use
-    off = _python(code, {**env, "SAFE_TORCHRL_NATIVE": "0"})
-    assert off.returncode == 0 and off.stdout.startswith("torch (native kernel disabled by SAFE_TORCHRL_NATIVE=0)")
-    broken = _python(code, {"SAFE_TORCHRL_CACHE": str(tmp_path / "other"), "CC": "/nonexistent/cc"})
-    assert broken.returncode == 0 and broken.stdout.startswith("torch (native kernel unavailable")
+    # the opt-out and a broken compiler, in this process (both are read when the kernel is first wanted)
+    Q, p, G, h = (torch.eye(2, dtype=torch.float64), torch.tensor([[-2.0, 0.0]], dtype=torch.float64),
+                  torch.tensor([[[1.0, 0.0]]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64))
+    with monkeypatch.context() as m:
+        m.setenv("SAFE_TORCHRL_NATIVE", "0")
+        assert native.status().startswith("torch (native kernel disabled by SAFE_TORCHRL_NATIVE=0)")
+        assert solve_qp_full(Q, p, G, h).z.tolist() == [[1.0, 0.0]]
+    with monkeypatch.context() as m:
+        m.setenv("SAFE_TORCHRL_CACHE", str(tmp_path / "other"))
+        m.setenv("CC", "/nonexistent/cc")
+        for name, value in (("_lib", None), ("_where", None), ("_tried", False), ("_reason", None)):
+            m.setattr(native, name, value)
+        assert native.status().startswith("torch (native kernel unavailable")
+        assert solve_qp_full(Q, p, G, h).z.tolist() == [[1.0, 0.0]]
 
 
 @needs_kernel
