@@ -1,14 +1,23 @@
 """Batched rejection sampling of initial scenes (paper §5.1: SI and UI initialisation).
 
-Obstacles, then drones, then targets are drawn in three stages; each stage draws ``candidates``
-proposals per environment at once and keeps the first one that satisfies every distance rule,
-so the loop runs over sampling rounds, never over environments or agents. A stage that finds no
-valid proposal within ``scenario.max_sampling_rounds`` rounds raises, so an impossible scene
-fails loudly instead of hanging.
+Obstacles, then drones, then targets are drawn in three stages. A stage is sampled one of two
+ways, chosen from the scene's numbers alone (so a scene always gets the same draw):
+
+* *whole scenes* (small scenes, e.g. the paper's): ``candidates`` proposals of the whole stage
+  per environment at once, keeping the first that satisfies every distance rule;
+* *entity by entity* (crowded scenes, where a whole proposal is almost never valid: the expected
+  number of valid whole proposals in the first ten rounds is below one): every entity drawn at
+  once, then only the entities in conflict (too near a body of an earlier stage, or the later of
+  two too near each other) drawn again, round after round.
+
+The loops run over sampling rounds, never over environments or agents. A stage that finds no
+valid draw within ``scenario.max_sampling_rounds`` rounds raises, so an impossible scene fails
+loudly instead of hanging.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Dict, Optional
 
 import torch
@@ -79,6 +88,50 @@ def _draw(
     )
 
 
+def _whole_scene_odds(scenario: DroneScenario, count: int, r_pair: Optional[float], fixed: int,
+                      r_fixed: float, edge: float) -> float:
+    """Roughly the chance that one uniform proposal of a whole stage is valid: each pair within
+    its distance with probability (ball volume)/(world volume), independently."""
+    span = max(scenario.world_size - 2 * edge, 1e-12)
+    ball = math.pi if scenario.dim == 2 else 4.0 / 3.0 * math.pi
+    frac = lambda r: min(ball * r**scenario.dim / span**scenario.dim, 1.0)  # noqa: E731
+    log_p = 0.0
+    for pairs, r in ((count * (count - 1) / 2 if r_pair else 0, r_pair or 0.0), (count * fixed, r_fixed)):
+        if pairs:
+            f = frac(r)
+            if f >= 1.0:
+                return 0.0
+            log_p += pairs * math.log1p(-f)
+    return math.exp(log_p)
+
+
+def _draw_entities(scenario: DroneScenario, n_envs: int, count: int, edge: float, r_pair: Optional[float],
+                   fixed: Optional[torch.Tensor], r_fixed: float, what: str, generator: torch.Generator,
+                   device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """Draw ``count`` points per env, uniform in [edge, L − edge]^d, then redraw only those in conflict:
+    within ``r_fixed`` of a point of ``fixed`` [n_envs, L, d], or within ``r_pair`` of an earlier point
+    of their own stage (None: not checked)."""
+    d, span = scenario.dim, scenario.world_size - 2 * edge
+    x = edge + span * torch.rand(n_envs, count, d, generator=generator, device=device, dtype=dtype)
+    earlier = torch.ones(count, count, dtype=torch.bool, device=device).tril(-1)  # [i, j]: j < i
+    for _ in range(scenario.max_sampling_rounds):
+        bad = torch.zeros(n_envs, count, dtype=torch.bool, device=device)
+        if fixed is not None and fixed.shape[-2] > 0:
+            bad |= (torch.cdist(x, fixed) <= r_fixed).any(-1)
+        if r_pair is not None and count > 1:
+            bad |= ((torch.cdist(x, x) <= r_pair) & earlier).any(-1)
+        n_bad = int(bad.sum())
+        if n_bad == 0:
+            return x
+        x[bad] = edge + span * torch.rand(n_bad, d, generator=generator, device=device, dtype=dtype)
+    raise SceneSamplingError(
+        f"could not place {what} for {int(bad.any(-1).sum())} of {n_envs} environments in "
+        f"{scenario.max_sampling_rounds} sampling rounds of redrawing the ones in conflict: the scene is too crowded "
+        f"(n_drones={scenario.n_drones}, n_obstacles={scenario.n_obstacles}, world_size={scenario.world_size}, "
+        f"init={scenario.init!r}); lower the counts or radii, or raise world_size"
+    )
+
+
 def sample_scene(
     scenario: DroneScenario,
     n_envs: int,
@@ -103,24 +156,22 @@ def sample_scene(
     if obstacle_radius is None:
         obstacle_radius = torch.full((n_envs, sc.n_obstacles), sc.obstacle_radius, device=device, dtype=dtype)
 
-    obstacles = _draw(
-        sc, n_envs, sc.n_obstacles, sc.obstacle_radius,
-        lambda o, envs: _min_pairwise_distance(o) > 2 * sc.obstacle_radius,
-        "obstacles", **kw,
-    )
+    def stage(count, edge, r_pair, fixed, r_fixed, what):
+        """One stage, whole scenes where a whole proposal stands a chance, else entity by entity."""
+        n_fixed = 0 if fixed is None else fixed.shape[-2]
+        if 10 * candidates * _whole_scene_odds(sc, count, r_pair, n_fixed, r_fixed, edge) >= 1.0:
+            def valid(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
+                ok = _min_cross_distance(x, fixed[envs, None]) > r_fixed if n_fixed else torch.ones(
+                    x.shape[:2], dtype=torch.bool, device=x.device)
+                return ok & (_min_pairwise_distance(x) > r_pair) if r_pair is not None else ok
+            return _draw(sc, n_envs, count, edge, valid, what, **kw)
+        return _draw_entities(sc, n_envs, count, edge, r_pair, fixed, r_fixed, what, generator, device, dtype)
 
-    def clear_of_obstacles(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
-        return _min_cross_distance(x, obstacles[envs, None]) > sc.obstacle_safety_distance
-
-    def apart_and_clear(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
-        return clear_of_obstacles(x, envs) & (_min_pairwise_distance(x) > sc.team_safety_distance)
-
-    drone_ok = apart_and_clear if sc.init == "safe" else clear_of_obstacles
-    position = _draw(sc, n_envs, sc.n_drones, sc.drone_radius, drone_ok, "drones", **kw)
-    target = _draw(
-        sc, n_envs, sc.n_drones, sc.drone_radius,
-        apart_and_clear, "targets", **kw,
-    )
+    obstacles = stage(sc.n_obstacles, sc.obstacle_radius, 2 * sc.obstacle_radius, None, 0.0, "obstacles")
+    team = sc.team_safety_distance if sc.init == "safe" else None
+    position = stage(sc.n_drones, sc.drone_radius, team, obstacles, sc.obstacle_safety_distance, "drones")
+    target = stage(sc.n_drones, sc.drone_radius, sc.team_safety_distance, obstacles, sc.obstacle_safety_distance,
+                   "targets")
     return {
         "position": position,
         "velocity": torch.zeros_like(position),
