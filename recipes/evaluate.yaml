@@ -6,6 +6,7 @@ device: cpu
 route_assist: as_trained # as_trained | null (the learned actor alone) | [θ0, θ1]: the route assist to evaluate with
 record: false            # also write trajectories.npz (for the figures)
 shield: {}               # changes to the trained shield, e.g. +shield.rows=discrete (empty: as trained)
+env: {}                  # changes to the trained scene, e.g. ++env.world_size=3.0 ++env.max_steps=150
 hydra:
   run:
     dir: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}

@@ -42,19 +42,34 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained"):
                       layer_kwargs=shield_kwargs(cfg), route_assist=blend)
 
 
-def load_policy(path, device: str = "cpu", assist="as_trained", shield=None):
+def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env=None):
     """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained
     (``assist``: see :func:`build_actor`), or with the shield options in ``shield`` (a mapping,
-    e.g. ``{"rows": "discrete"}``) changed; the returned config says which."""
+    e.g. ``{"rows": "discrete"}``) or the scene's fields in ``env`` (e.g. ``{"world_size": 3.0}``)
+    changed; the returned config says which.
+
+    Raises:
+        ValueError: an unknown ``shield``/``env`` key, a bad value, or a scene the saved actor cannot
+            fly (its networks are sized to the drones, obstacles and dimension it was trained on).
+    """
     ckpt = load(path)
     cfg = upgrade_config(OmegaConf.create(ckpt["config"]))
     cfg.device = device
-    if shield:
-        unknown = sorted(set(shield) - set(cfg.shield))
-        if unknown:
-            raise ValueError(f"unknown shield.* keys {unknown}; the run's shield has {sorted(cfg.shield)}")
-        cfg.shield = OmegaConf.merge(cfg.shield, OmegaConf.create(dict(shield)))
+    for group, changes in (("shield", shield), ("env", env)):
+        if changes:
+            unknown = sorted(set(changes) - set(cfg[group]))
+            if unknown:
+                raise ValueError(f"unknown {group}.* keys {unknown}; the run's {group} has {sorted(cfg[group])}")
+            cfg[group] = OmegaConf.merge(cfg[group], OmegaConf.create(dict(changes)))
     scenario = make_scenario(cfg)
+    if env:
+        trained = make_scenario(upgrade_config(OmegaConf.create(ckpt["config"])))
+        sized = [f"{k}={getattr(trained, k)!r}" for k in ("n_drones", "n_obstacles", "dim", "observation")
+                 if getattr(trained, k) != getattr(scenario, k)]
+        if sized:
+            raise ValueError(f"this policy's networks are sized to the scene it was trained on ({', '.join(sized)}), "
+                             "so it cannot fly another number of drones or obstacles, dimension or observation; "
+                             "change only the other env.* fields (world_size, dt, max_steps, init, ...)")
     actor, _ = build_actor(cfg, scenario, assist)
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt

@@ -214,3 +214,17 @@ def test_saved_configs_are_upgraded_or_refused_by_name():
         upgrade_config(oldest)
     paper = upgrade_config(OmegaConf.create({"env": {"observation": "paper"}, "model": {"hidden": [128, 64]}}))
     assert paper.model.route_assist is None
+
+
+def test_a_saved_policy_loads_on_another_scene_or_says_why_not(repo_root):
+    from safe_torchrl.training import load_policy
+
+    path = repo_root / "results" / "default" / "policy.pt"
+    actor, scenario, cfg, _ = load_policy(path, env={"world_size": 2.5, "max_steps": 150}, shield={"poles": [0.3, 0.3]})
+    assert (scenario.world_size, scenario.max_steps, tuple(cfg.shield.poles)) == (2.5, 150, (0.3, 0.3))
+    with pytest.raises(ValueError, match=r"sized to the scene it was trained on \(n_drones=3\)"):
+        load_policy(path, env={"n_drones": 6})
+    with pytest.raises(ValueError, match=r"unknown env\.\* keys \['bogus'\]"):
+        load_policy(path, env={"bogus": 1})
+    with pytest.raises(ValueError, match="bad env.* value"):
+        load_policy(path, env={"dt": -1.0})
