@@ -221,9 +221,18 @@ def _row(n, m_i, g, share, gamma, tolerance, position, velocity, *, step: StepMo
     return G, -beta
 
 
-def _sense(G, h, centre_distance, delta, sensing_radius):
-    """Inert rows (0·z ≤ 1) for bodies whose surface is farther than the sensing radius."""
-    far = centre_distance - delta > sensing_radius
+def _keep(g: torch.Tensor, k: int, motion: float) -> torch.Tensor:
+    """Indices [..., k'] of the bodies with the smallest barrier g, k' = k or, where a crowd has more
+    bodies within ``motion`` (that could reach contact by the next sample), as many as the most
+    crowded drone of the call has: k is a floor, never a reason to drop a body that matters."""
+    needed = int((g <= motion).sum(-1).max()) if g.numel() else 0
+    return _nearest(g, max(k, needed))
+
+
+def _sense(G, h, centre_distance, delta, sensing_radius, g, motion):
+    """Inert rows (0·z ≤ 1) for bodies whose surface is farther than the sensing radius, and only
+    those whose barrier exceeds one period's motion (so none that could matter is dropped)."""
+    far = (centre_distance - delta > sensing_radius) & (g > motion)
     return G.masked_fill(far.unsqueeze(-1), 0.0), h.masked_fill(far, 1.0)
 
 
@@ -297,33 +306,42 @@ def discrete_rows(
     row = lambda terms, share, delta: _row(*terms, share, gamma, ROUNDING_GUARD * delta, position, velocity,  # noqa: E731
                                            step=step, c=c)
 
+    # one period moves a stopping segment by at most `motion` (its start by the step, its far end by
+    # the step and c·Δv): a body whose barrier exceeds the pair's motion cannot reach H < 0 by the
+    # next sample, so its row may be left out this step; every body nearer keeps its row.
+    root_d = math.sqrt(d)
+    motion = (step.alpha_v * v_max + step.alpha_u * root_d * u_max
+              + c * ((1.0 - step.beta_v) * v_max + step.beta_u * root_d * u_max))
+
     if obstacle_position.shape[-2] > 0:
-        delta = (drone_radius + obstacle_radius.unsqueeze(-2) + margin) * guard  # [*B, 1, M]
         m = obstacle_position.shape[-2]
-        o = obstacle_position.unsqueeze(-3)  # [*B, 1, M, d]
+        delta = ((drone_radius + obstacle_radius.unsqueeze(-2) + margin) * guard).expand(*batch, n, m)
+        terms = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacle_position.unsqueeze(-3), delta)
+        keep = None
         if max_obstacles is not None and max_obstacles < m:
-            offset = position.unsqueeze(-2) - o
-            idx = _nearest(_dot(offset, offset), max_obstacles)  # [*B, N, k]
-            o = _take(o.expand(*batch, n, m, d), idx)  # [*B, N, k, d]
-            delta = delta.expand(*batch, n, m).gather(-1, idx)
-        G, h = row(_obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), o, delta), 1.0, delta)
+            keep = _keep(terms[2], max_obstacles, motion)
+            terms = (_take(terms[0], keep), terms[1].gather(-1, keep), terms[2].gather(-1, keep))
+            delta = delta.gather(-1, keep)
+        G, h = row(terms, 1.0, delta)
         if sensing_radius is not None:
-            G, h = _sense(G, h, _norm(position.unsqueeze(-2) - o), delta, sensing_radius)
+            o = obstacle_position.unsqueeze(-3).expand(*batch, n, m, d)
+            o = o if keep is None else _take(o, keep)
+            G, h = _sense(G, h, _norm(position.unsqueeze(-2) - o), delta, sensing_radius, terms[2], motion)
         rows_G.append(G)
         rows_h.append(h)
 
     if n > 1:
-        if max_neighbours is None or max_neighbours >= n - 1:
-            other = _others(n, device).expand(*batch, n, n - 1)
-        else:
-            offset = position.unsqueeze(-2) - position.unsqueeze(-3)
-            dist2 = _dot(offset, offset).masked_fill(torch.eye(n, dtype=torch.bool, device=device), float("inf"))
-            other = _nearest(dist2, max_neighbours)
+        other = _others(n, device).expand(*batch, n, n - 1)
         delta_t = (2 * drone_radius + margin) * guard
-        G, h = row(_team_terms(position, reach, other, delta_t), 0.5, delta_t)
+        terms = _team_terms(position, reach, other, delta_t)
+        if max_neighbours is not None and max_neighbours < n - 1:
+            keep = _keep(terms[2], max_neighbours, 2 * motion)  # (the same for both drones of a pair)
+            terms = (_take(terms[0], keep), terms[1].gather(-1, keep), terms[2].gather(-1, keep))
+            other = other.gather(-1, keep)
+        G, h = row(terms, 0.5, delta_t)
         if sensing_radius is not None:
             centre = _norm(position.unsqueeze(-2) - _take(position.unsqueeze(-3).expand(*batch, n, n, d), other))
-            G, h = _sense(G, h, centre, delta_t, sensing_radius)
+            G, h = _sense(G, h, centre, delta_t, sensing_radius, terms[2], 2 * motion)
         rows_G.append(G)
         rows_h.append(h)
 

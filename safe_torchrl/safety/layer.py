@@ -80,7 +80,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         drone_radius, margin, u_max, v_max: the scene (see :class:`DroneScenario`).
         poles: real poles (p1, p2) of the HOCBF; or give ``k1``/``k2`` directly.
         k_v: gain of the speed row. slack_weight: K_ε.
-        max_neighbours, max_obstacles, sensing_radius: bound the rows per drone.
+        max_neighbours, max_obstacles, sensing_radius: bound the rows per drone. With the discrete
+            rows a bound never drops a body that could reach contact by the next sample: every
+            body within one period's motion keeps its row (the bound is a floor), and the sensing
+            radius leaves out only bodies beyond that motion too.
         backend: "exact" (default) or "qpth". solver_dtype: dtype of the QP (float64 default).
         slack_mode: "exact" (two-stage, default) or "soft" (the paper's single soft QP).
         team_mode: how a teammate pair shares the work (see :mod:`safe_torchrl.safety.barriers`):

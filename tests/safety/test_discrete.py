@@ -205,3 +205,24 @@ def test_bad_bounds_are_refused(bounds):
 def test_bounds_need_the_discrete_rows():
     with pytest.raises(ValueError, match="bounds are rows of the discrete-time barrier"):
         HOCBFSafetyLayer.from_scenario(DroneScenario(), rows="continuous", bounds=((0, 2), (0, 2)))
+
+
+def test_a_row_bound_is_a_floor_never_a_reason_to_drop_a_body_that_could_matter():
+    """With max_neighbours/max_obstacles/sensing_radius, the discrete rows keep every body whose barrier
+    is within one period's motion (it could reach contact by the next sample), however many that is,
+    and the 8 drones of a crowd pushed at its centre with max_neighbours=1 never touch."""
+    sc = DroneScenario(n_drones=8, n_obstacles=6, world_size=3.0, barrier_margin=0.0, max_steps=80,
+                       observation="paper")
+    kw = dict(max_neighbours=1, max_obstacles=1, sensing_radius=0.01, escape_distance=None, differentiable=False)
+    env = MultiDroneEnv(sc, num_envs=8, seed=2).append_transform(HOCBFSafetyTransform.from_scenario(sc, **kw))
+    with torch.no_grad():
+        td = env.rollout(80, POLICIES["swarm_centre"](sc))
+    info, shield = td["next", "agents", "info"], td["next", "agents", "shield"]
+    assert int((info["collision_team"] | info["collision_obstacle"]).sum()) == 0
+    assert (shield["slack"] == 0).all()
+    # and the rows of a crowded state hold more than the floor of one teammate
+    layer = HOCBFSafetyLayer.from_scenario(sc, **kw)
+    p, v = td["agents", "position"][:, -1].double(), td["agents", "velocity"][:, -1].double()
+    o, R = td["obstacles", "position"][:, -1].double(), td["obstacles", "radius"][:, -1].double()
+    G, _ = layer.rows(p, v, o, R)
+    assert G.shape[-2] > 1 + 1 + 1 + 4

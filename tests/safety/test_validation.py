@@ -242,9 +242,10 @@ GRID = list(itertools.product([None, -1.0, 0.0, 0.3, 5.0],  # sensing_radius
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_a_validated_layer_never_drops_a_barrier_row_silently(dim):
-    """Over a grid of the row bounds, either the layer refuses the setting, or it keeps a live row
-    for every teammate and obstacle among the nearest ones whose surface is within the sensing
-    radius (all of them without bounds), and :func:`row_count` rows in all."""
+    """Over a grid of the row bounds, either the layer refuses the setting, or (the continuous-time
+    rows) it keeps a live row for every teammate and obstacle among the nearest ones whose surface is
+    within the sensing radius (all of them without bounds), and :func:`row_count` rows in all. (The
+    discrete-time rows keep more where a body could matter: tests/safety/test_discrete.py.)"""
     sc, (p, v, o, R) = _scene(dim=dim, batch=16, n_drones=4, n_obstacles=3)
     n, m = p.shape[-2], o.shape[-2]
     refused = 0
@@ -256,7 +257,7 @@ def test_a_validated_layer_never_drops_a_barrier_row_silently(dim):
                 HOCBFSafetyLayer.from_scenario(sc, **options)
             refused += 1
             continue
-        layer = HOCBFSafetyLayer.from_scenario(sc, **options)
+        layer = HOCBFSafetyLayer.from_scenario(sc, rows="continuous", **options)
         G, _ = layer.rows(p, v, o, R)
         k_o, k_t = min(obstacles or m, m), min(neighbours or n - 1, n - 1)
         assert G.shape[-2] == row_count(k_o, k_t, dim)
