@@ -4,9 +4,9 @@
     python benchmarks/bench_swarm_shield.py --quick    # N up to 16
     python benchmarks/bench_swarm_shield.py --out benchmarks/results/bench_swarm_shield.json
 
-The default shield (discrete-time rows, every teammate and obstacle in the rows) on
-MultiDroneEnv at N = 3, 8, 16, 32, 64 drones, with M = round(0.625·N) obstacles (40 at 64) and
-the world's side scaled with √N (10 km at 64 drones), so that the density stays that of the
+The default shield (discrete-time rows; every teammate and obstacle in the rows, or
+``max_neighbours = max_obstacles = 8`` as a floor) on MultiDroneEnv at N = 3 … 256 drones, with M = round(0.625·N) obstacles (40 at 64) and
+the world's side scaled with √N (10 km at 64 drones, 20 km at 256), so that the density stays that of the
 64-drone, 40-obstacle, 10 km scene; margin 0; safe starts; nominal actions random (2× the box)
 or adversarial (5× thrust at the nearest obstacle / at the swarm's centre); 8 scenes × 60 steps
 per cell, one thread. Reports contact-steps, the share of agent-steps with slack, uncertified
@@ -31,6 +31,8 @@ from safe_torchrl.safety import HOCBFSafetyTransform
 from safe_torchrl.testing.invariance import POLICIES
 
 OUT = Path(__file__).resolve().parent / "out"
+#: max_neighbours = max_obstacles: None (every body) or a floor (the rows keep every body that could matter)
+BOUNDS = (None, 8)
 
 
 def scene(n: int) -> DroneScenario:
@@ -46,34 +48,41 @@ def main() -> None:
     parser.add_argument("--out", default=str(OUT / "bench_swarm_shield.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
-    sizes = (3, 8, 16) if args.quick else (3, 8, 16, 32, 64)
+    sizes = (3, 8, 16) if args.quick else (3, 8, 16, 32, 64, 128, 256)
     rows = []
-    for n, policy in tqdm([(n, p) for n in sizes for p in POLICIES], desc="cells"):
+    cells = [(n, p, k) for k in BOUNDS for n in sizes for p in POLICIES]
+    for n, policy, k in tqdm(cells, desc="cells"):
         sc = scene(n).replace(max_steps=args.steps)
-        shield = HOCBFSafetyTransform.from_scenario(sc, escape_distance=None, differentiable=False)
+        shield = HOCBFSafetyTransform.from_scenario(sc, escape_distance=None, differentiable=False,
+                                                    max_neighbours=k, max_obstacles=k)
         env = MultiDroneEnv(sc, num_envs=args.envs, seed=3).append_transform(shield)
         with torch.no_grad():
             td = env.rollout(args.steps, POLICIES[policy](sc))
         info, diag = td["next", "agents", "info"], td["next", "agents", "shield"]
         contact = info["collision_team"] | info["collision_obstacle"]
         steps = contact.numel()
-        rows.append({"n_drones": n, "n_obstacles": sc.n_obstacles, "world_size": sc.world_size, "policy": policy,
+        rows.append({"rows_bound": k, "n_drones": n, "n_obstacles": sc.n_obstacles, "world_size": sc.world_size, "policy": policy,
                      "agent_steps": steps, "contact_steps": int(contact.sum()),
                      "slack_share": float((diag["slack"] > 0).float().mean()), "qp_not_ok": int((~diag["qp_ok"]).sum()),
                      "shield_us_per_agent_step": shield.layer.solve_seconds / steps * 1e6})
-    print("\n| N | M | world (km) | agent-steps | contact-steps | slack | uncertified | shield µs / agent-step | vs N = 8 |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    cost = {n: statistics.median(r["shield_us_per_agent_step"] for r in rows if r["n_drones"] == n) for n in sizes}
+    print("\n| rows | N | M | world (km) | agent-steps | contact-steps | slack | uncertified | shield µs / agent-step | vs N = 8 |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     summary = []
-    for n in sizes:
-        sel = [r for r in rows if r["n_drones"] == n]
-        s = {"n_drones": n, "n_obstacles": sel[0]["n_obstacles"], "world_size": sel[0]["world_size"],
-             "agent_steps": sum(r["agent_steps"] for r in sel), "contact_steps": sum(r["contact_steps"] for r in sel),
-             "slack_share": statistics.mean(r["slack_share"] for r in sel), "qp_not_ok": sum(r["qp_not_ok"] for r in sel),
-             "shield_us_per_agent_step": cost[n], "vs_8": cost[n] / cost[8]}
-        summary.append(s)
-        print(f"| {n} | {s['n_obstacles']} | {s['world_size']:.2f} | {s['agent_steps']:,} | {s['contact_steps']} | "
-              f"{s['slack_share']:.3%} | {s['qp_not_ok']} | {s['shield_us_per_agent_step']:.1f} | {s['vs_8']:.2f}× |")
+    for k in BOUNDS:
+        cost = {n: statistics.median(r["shield_us_per_agent_step"] for r in rows if r["n_drones"] == n
+                                     and r["rows_bound"] == k) for n in sizes}
+        for n in sizes:
+            sel = [r for r in rows if r["n_drones"] == n and r["rows_bound"] == k]
+            s = {"rows_bound": k, "n_drones": n, "n_obstacles": sel[0]["n_obstacles"], "world_size": sel[0]["world_size"],
+                 "agent_steps": sum(r["agent_steps"] for r in sel), "contact_steps": sum(r["contact_steps"] for r in sel),
+                 "slack_share": statistics.mean(r["slack_share"] for r in sel),
+                 "qp_not_ok": sum(r["qp_not_ok"] for r in sel), "shield_us_per_agent_step": cost[n],
+                 "vs_8": cost[n] / cost[8]}
+            summary.append(s)
+            name = "every body" if k is None else f"k = {k} (floor)"
+            print(f"| {name} | {n} | {s['n_obstacles']} | {s['world_size']:.2f} | {s['agent_steps']:,} | "
+                  f"{s['contact_steps']} | {s['slack_share']:.3%} | {s['qp_not_ok']} | "
+                  f"{s['shield_us_per_agent_step']:.1f} | {s['vs_8']:.2f}× |")
     out = {"benchmark": "bench_swarm_shield", "envs": args.envs, "steps": args.steps, "quick": args.quick,
            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "summary": summary,
            "rows": rows}
