@@ -26,7 +26,8 @@ from safe_torchrl.safety.barriers import (
 from safe_torchrl.safety.discrete import StepModel, decay_from_pole, discrete_rows
 from safe_torchrl.safety.qp import solve_qp_full
 
-__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT_ESCAPE_DISTANCE", "DIAGNOSTICS",
+__all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT_ESCAPE_DISTANCE", "DEFAULT_ROW_FLOOR",
+           "DIAGNOSTICS",
            "escape"]
 
 #: Names of the shield's diagnostics, written under the layer's ``diagnostics_key``.
@@ -42,6 +43,10 @@ _SOLVER_DTYPES = (torch.float32, torch.float64)
 DEFAULT_POLES = (0.4, 0.4)
 #: ρ (km) of the deadlock escape: within ρ of a barrier, a nominal push into it is turned along it.
 DEFAULT_ESCAPE_DISTANCE = 0.1
+#: Rows kept per drone for teammates and for obstacles (``max_neighbours``, ``max_obstacles``): with
+#: the discrete rows a floor (every body that could reach contact by the next sample keeps its row),
+#: so it changes nothing up to 9 drones and 8 obstacles and bounds the QP in a swarm.
+DEFAULT_ROW_FLOOR = 8
 #: K_ε of the slack penalty ½K_ε ε² (used only where no safe action exists): large against the
 #: action scale (|u| ≤ 0.02), so the soft QP first minimises the violation, then the deviation.
 DEFAULT_SLACK_WEIGHT = 1e6
@@ -80,10 +85,12 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         drone_radius, margin, u_max, v_max: the scene (see :class:`DroneScenario`).
         poles: real poles (p1, p2) of the HOCBF; or give ``k1``/``k2`` directly.
         k_v: gain of the speed row. slack_weight: K_ε.
-        max_neighbours, max_obstacles, sensing_radius: bound the rows per drone. With the discrete
+        max_neighbours, max_obstacles, sensing_radius: bound the rows per drone (default
+            :data:`DEFAULT_ROW_FLOOR` teammates and obstacles, no sensing radius). With the discrete
             rows a bound never drops a body that could reach contact by the next sample: every
             body within one period's motion keeps its row (the bound is a floor), and the sensing
-            radius leaves out only bodies beyond that motion too.
+            radius leaves out only bodies beyond that motion too. With the continuous rows they are
+            the nearest ones, by centre distance (None: every body).
         backend: "exact" (default) or "qpth". solver_dtype: dtype of the QP (float64 default).
         slack_mode: "exact" (two-stage, default) or "soft" (the paper's single soft QP).
         team_mode: how a teammate pair shares the work (see :mod:`safe_torchrl.safety.barriers`):
@@ -159,8 +166,8 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         k2: Optional[float] = None,
         k_v: float = 1.0,
         slack_weight: float = DEFAULT_SLACK_WEIGHT,
-        max_neighbours: Optional[int] = None,
-        max_obstacles: Optional[int] = None,
+        max_neighbours: Optional[int] = DEFAULT_ROW_FLOOR,
+        max_obstacles: Optional[int] = DEFAULT_ROW_FLOOR,
         sensing_radius: Optional[float] = None,
         backend: str = "exact",
         slack_mode: str = "exact",
