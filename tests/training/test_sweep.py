@@ -87,11 +87,20 @@ def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tm
     assert list(tmp_path.iterdir()) == []  # refused before writing anything
 
 
-def test_the_slurm_launcher_config_composes(_run):
+def test_the_slurm_launcher_config_composes():
+    """The recipe's sweep on SLURM composes (in-process, as ``maddpg_cbf.py --cfg hydra`` would)."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="pip install -e '.[cluster]'")
-    proc = _run("maddpg_cbf.py", "+experiment=paper_sweep", "launcher=slurm", "--cfg", "hydra")
-    assert "SlurmLauncher" in proc.stdout and "submitit_folder" in proc.stdout
-    job = _run("maddpg_cbf.py", "+experiment=paper_sweep", "launcher=slurm", "--cfg", "job").stdout
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from safe_torchrl.training import register_schema
+
+    register_schema()
+    with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
+        cfg = compose(config_name="maddpg_cbf", overrides=["+experiment=paper_sweep", "launcher=slurm"],
+                      return_hydra_config=True)
+    assert "SlurmLauncher" in cfg.hydra.launcher._target_ and "submitit_folder" in cfg.hydra.launcher
+    job = OmegaConf.to_yaml({k: v for k, v in cfg.items() if k != "hydra"})
     assert "resume: auto" in job and "group: paper_sweep" in job
 
 
