@@ -49,7 +49,7 @@ from typing import Optional, Tuple
 
 import torch
 
-from safe_torchrl.safety.barriers import _dot, _nearest, _take, _with_speed_and_box
+from safe_torchrl.safety.barriers import _dot, _is_finite, _is_int, _nearest, _pairs, _take, _with_speed_and_box
 
 __all__ = ["StepModel", "discrete_rows", "stopping_barriers", "decay_from_pole", "ROUNDING_GUARD"]
 
@@ -78,7 +78,7 @@ class StepModel:
     def __post_init__(self) -> None:
         for name in ("alpha_v", "alpha_u", "beta_v", "beta_u"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
+            if not _is_finite(value):
                 raise ValueError(f"StepModel.{name} must be a finite number, got {value!r}")
         if not (self.alpha_v >= 0 and self.alpha_u > 0 and 0 < self.beta_v <= 1 and self.beta_u > 0):
             raise ValueError(f"StepModel needs alpha_v >= 0, alpha_u > 0, 0 < beta_v <= 1, beta_u > 0, got {self}")
@@ -86,7 +86,7 @@ class StepModel:
     @classmethod
     def zoh(cls, dt: float) -> "StepModel":
         """The exact zero-order-hold double integrator with period ``dt`` (the drone env's step)."""
-        if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt) and dt > 0):
+        if not (_is_finite(dt) and dt > 0):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
         return cls(alpha_v=float(dt), alpha_u=0.5 * float(dt) ** 2, beta_v=1.0, beta_u=float(dt))
 
@@ -97,9 +97,9 @@ class StepModel:
         That is v⁺ = (1 − c)·v + dt·u and p⁺ = p + dt·(1 − c)·v + dt²·(S + 1)/(2S)·u.
         """
         zoh = cls.zoh(dt)  # (checks dt)
-        if not (isinstance(substeps, int) and not isinstance(substeps, bool) and substeps >= 1):
+        if not (_is_int(substeps) and substeps >= 1):
             raise ValueError(f"substeps must be an int >= 1, got {substeps!r}")
-        if not (isinstance(drag, (int, float)) and not isinstance(drag, bool) and 0 <= drag < 1):
+        if not (_is_finite(drag) and 0 <= drag < 1):
             raise ValueError(f"drag must be a number in [0, 1), got {drag!r}")
         keep = 1.0 - float(drag)
         return cls(alpha_v=zoh.alpha_v * keep, alpha_u=zoh.beta_u**2 * (substeps + 1) / (2 * substeps), beta_v=keep,
@@ -164,11 +164,11 @@ def _segment_segment(p1, D1, p2, D2) -> Tuple[torch.Tensor, torch.Tensor]:
     return p1 + s.unsqueeze(-1) * D1, p2 + t.unsqueeze(-1) * D2
 
 
-def _extent(n: torch.Tensor, p: torch.Tensor, D: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """(min, max) of nᵀq over the segment [p, p + D]: its two endpoints."""
+def _lowest(n: torch.Tensor, p: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
+    """min of nᵀq over the segment [p, p + D]: the lower of its two endpoints (the highest is
+    −_lowest(−n, p, D))."""
     a = _dot(n, p)
-    b = a + _dot(n, D)
-    return torch.minimum(a, b), torch.maximum(a, b)
+    return torch.minimum(a, a + _dot(n, D))
 
 
 # ---------------------------------------------------------------------------------------------- rows
@@ -176,7 +176,7 @@ def _obstacle_terms(p, D, o, delta):
     """n, m_i, g for drones p, D [*B, N, 1 or k, d] and obstacles o [*B, 1 or N, M or k, d]."""
     q = _point_segment(p, D, o)
     n = _unit(q - o, p - o)
-    m_i, _ = _extent(n, p, D)
+    m_i = _lowest(n, p, D)
     return n, m_i, m_i - _dot(n, o) - delta
 
 
@@ -197,8 +197,8 @@ def _team_terms(position, reach, other, delta):
     q_lo, q_hi = _segment_segment(p_lo, D_lo, p_hi, D_hi)
     sign = first.to(position.dtype) * 2 - 1
     n_lo = _unit(q_lo - q_hi, p_lo - p_hi)
-    lo_min, lo_max = _extent(n_lo, p_lo, D_lo)
-    hi_min, hi_max = _extent(n_lo, p_hi, D_hi)
+    lo_min = _lowest(n_lo, p_lo, D_lo)
+    hi_max = -_lowest(-n_lo, p_hi, D_hi)
     gap = lo_min - hi_max  # along n_lo the lower drone is above: g is the same seen from either side
     m_i = torch.where(first, lo_min, -hi_max)  # min over S_i of nᵀq with n = ±n_lo
     return n_lo * sign.unsqueeze(-1), m_i, gap - delta
@@ -248,24 +248,14 @@ def stopping_barriers(position, velocity, obstacle_position, obstacle_radius, *,
     n_drones = position.shape[-2]
     delta_o = drone_radius + obstacle_radius.unsqueeze(-2) + margin
     _, _, g_o = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacle_position.unsqueeze(-3), delta_o)
-    if n_drones > 1:
-        other = _others(n_drones, position.device).expand(*position.shape[:-2], n_drones, n_drones - 1)
-        _, _, g_t = _team_terms(position, reach, other, 2 * drone_radius + margin)
-    else:
-        g_t = position.new_zeros(*position.shape[:-2], n_drones, 0)
+    other = _others(n_drones, position.device).expand(*position.shape[:-2], n_drones, n_drones - 1)
+    _, _, g_t = _team_terms(position, reach, other, 2 * drone_radius + margin)
     return g_o, g_t
 
 
-_OTHERS: dict = {}
-
-
 def _others(n: int, device) -> torch.Tensor:
-    """[N, N−1]: each drone's teammates in index order."""
-    key = (n, str(device))
-    if key not in _OTHERS:
-        ar = torch.arange(n, device=device)
-        _OTHERS[key] = torch.stack([torch.cat([ar[:i], ar[i + 1:]]) for i in range(n)]) if n > 1 else ar.new_zeros(n, 0)
-    return _OTHERS[key]
+    """[N, N−1]: each drone's teammates in index order (the pair index of the continuous rows)."""
+    return _pairs(n, device)[1].view(n, n - 1)
 
 
 def discrete_rows(
@@ -348,19 +338,18 @@ def discrete_rows(
     if bounds is not None:
         if len(bounds) != d:
             raise ValueError(f"bounds must give (low, high) or None for each of the {d} axes, got {bounds!r}")
-        for axis, bound in enumerate(bounds):
-            if bound is None:
-                continue
-            for side, wall in ((1.0, bound[0]), (-1.0, bound[1])):  # n = +e (stay above low), −e (below high)
-                if wall is None:
-                    continue
-                nrm = position.new_zeros(d)
-                nrm[axis] = side
-                nrm = nrm.expand(*batch, n, 1, d)
-                p, D = position.unsqueeze(-2), reach.unsqueeze(-2)
-                m_i, _ = _extent(nrm, p, D)
-                level = side * float(wall) + ROUNDING_GUARD * (abs(float(wall)) + 1.0)  # nᵀq ≥ this, guarded
-                G, h = row((nrm, m_i, m_i - level), 1.0, abs(float(wall)) + 1.0)
-                rows_G.append(G)
-                rows_h.append(h)
+        # each wall a half-space nᵀq ≥ level with n = +e (stay above low) or −e (below high), guarded
+        walls = [(axis, side, float(wall)) for axis, bound in enumerate(bounds) if bound is not None
+                 for side, wall in ((1.0, bound[0]), (-1.0, bound[1])) if wall is not None]
+        if walls:
+            nrm = position.new_zeros(len(walls), d)
+            for w, (axis, side, _) in enumerate(walls):
+                nrm[w, axis] = side
+            scale = position.new_tensor([abs(wall) + 1.0 for *_, wall in walls])
+            level = position.new_tensor([side * wall for _, side, wall in walls]) + ROUNDING_GUARD * scale
+            nrm = nrm.expand(*batch, n, len(walls), d)
+            m_i = _lowest(nrm, position.unsqueeze(-2), reach.unsqueeze(-2))
+            G, h = row((nrm, m_i, m_i - level), 1.0, scale)
+            rows_G.append(G)
+            rows_h.append(h)
     return _with_speed_and_box(rows_G, rows_h, velocity, u_max=u_max, v_max=v_max, k_v=k_v, n_rows=n_rows)

@@ -19,6 +19,7 @@ from safe_torchrl.safety.barriers import (
     _check_row_options,
     _dot,
     _hocbf_rows,
+    _is_finite,
     _require,
     continuous_margin_needed,
     gains_from_poles,
@@ -252,12 +253,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         self.step_model = step_model
         if step_model is not None:
             slow = 0.5 * (k2 - math.sqrt(max(k2 * k2 - 4 * k1, 0.0)))  # the slow pole of s² + k2·s + k1
-            self.discrete_kwargs = dict(
-                drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
-                step=step_model, gamma=decay_from_pole(slow, step_model.beta_u), k_v=float(k_v),
-                max_neighbours=self.row_kwargs["max_neighbours"], max_obstacles=self.row_kwargs["max_obstacles"],
-                sensing_radius=self.row_kwargs["sensing_radius"], bounds=bounds,
-            )
+            shared = ("drone_radius", "margin", "u_max", "v_max", "k_v", "max_neighbours", "max_obstacles",
+                      "sensing_radius")
+            self.discrete_kwargs = dict({k: self.row_kwargs[k] for k in shared}, step=step_model, bounds=bounds,
+                                        gamma=decay_from_pole(slow, step_model.beta_u))
         #: wall time spent in :meth:`project` so far (the recipe reports the shield's time share)
         self.solve_seconds = 0.0
         self.backend, self.differentiable, self.solver_dtype = backend, bool(differentiable), solver_dtype
@@ -419,16 +418,12 @@ def _check_bounds(owner: str, bounds):
     def fine(b):
         if b is None:
             return True
-        if len(b) != 2 or not all(v is None or _is_number(v) for v in b):
+        if len(b) != 2 or not all(v is None or _is_finite(v) for v in b):
             return False
         lo, hi = b
         return lo is None or hi is None or lo < hi
     _require(len(axes) in (2, 3) and all(fine(b) for b in axes), owner, "bounds", rule, bounds)
     return tuple(None if b is None else tuple(None if v is None else float(v) for v in b) for b in axes)
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _check_key(owner: str, name: str, key) -> None:

@@ -55,6 +55,7 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
     ckpt = load(path)
     cfg = upgrade_config(OmegaConf.create(ckpt["config"]))
     cfg.device = device
+    trained = make_scenario(cfg)
     for group, changes in (("shield", shield), ("env", env)):
         if changes:
             unknown = sorted(set(changes) - set(cfg[group]))
@@ -63,7 +64,6 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
             cfg[group] = OmegaConf.merge(cfg[group], OmegaConf.create(dict(changes)))
     scenario = make_scenario(cfg)
     if env:
-        trained = make_scenario(upgrade_config(OmegaConf.create(ckpt["config"])))
         sized = [f"{k}={getattr(trained, k)!r}" for k in ("n_drones", "n_obstacles", "dim", "observation")
                  if getattr(trained, k) != getattr(scenario, k)]
         if sized:

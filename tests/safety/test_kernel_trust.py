@@ -212,15 +212,9 @@ def built_cache(tmp_path_factory):
     """A private cache holding a freshly built, recorded library: copied by each test that damages
     one, so that only the rebuild under test compiles."""
     cache = tmp_path_factory.mktemp("template") / "cache"
-    before = os.environ.get("SAFE_TORCHRL_CACHE")
-    os.environ["SAFE_TORCHRL_CACHE"] = str(cache)
-    try:
+    with pytest.MonkeyPatch.context() as m:
+        m.setenv("SAFE_TORCHRL_CACHE", str(cache))
         native._build()
-    finally:
-        if before is None:
-            del os.environ["SAFE_TORCHRL_CACHE"]
-        else:
-            os.environ["SAFE_TORCHRL_CACHE"] = before
     return cache
 
 
