@@ -161,8 +161,8 @@ def sample_scene(
         n_fixed = 0 if fixed is None else fixed.shape[-2]
         if 10 * candidates * _whole_scene_odds(sc, count, r_pair, n_fixed, r_fixed, edge) >= 1.0:
             def valid(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
-                ok = _min_cross_distance(x, fixed[envs, None]) > r_fixed if n_fixed else torch.ones(
-                    x.shape[:2], dtype=torch.bool, device=x.device)
+                ok = (torch.ones(x.shape[:2], dtype=torch.bool, device=x.device) if fixed is None
+                      else _min_cross_distance(x, fixed[envs, None]) > r_fixed)
                 return ok & (_min_pairwise_distance(x) > r_pair) if r_pair is not None else ok
             return _draw(sc, n_envs, count, edge, valid, what, **kw)
         return _draw_entities(sc, n_envs, count, edge, r_pair, fixed, r_fixed, what, generator, device, dtype)

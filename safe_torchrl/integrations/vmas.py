@@ -671,9 +671,8 @@ class VmasShield(VmasState):
                                  velocity.index_select(-2, idx), *obstacles)
             out = quiet_diagnostics(list(_DIAGNOSTICS), (*nominal.shape[:-1], 1), nominal.dtype, nominal.device)
             out["action"] = nominal.clone()
-            for name, value in part.items():
+            for name, value in part.items():  # (the others keep intervention 0, slack 0, qp_ok True)
                 out[name] = out[name].index_copy(-2, idx, value.to(out[name].dtype))
-            out["intervention"] = (out["action"] - nominal).norm(dim=-1, keepdim=True)
         safe_xy = (out.pop("action") / scale).clamp(-x_max, x_max)
         safe = torch.cat([safe_xy, action[..., 2:]], dim=-1) if action.shape[-1] > 2 else safe_xy
         tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps the policy's action
