@@ -58,7 +58,7 @@ def main(cfg: DictConfig) -> None:
         max(1, int(cfg.exploration.anneal_fraction * iterations)), cfg.device,
     )
     critic = make_critic(scenario, centralized=cfg.algorithm == "maddpg", hidden=cfg.model.hidden,
-                         share_params=cfg.model.share_params, device=cfg.device)
+                         share_params=cfg.model.share_params, device=cfg.device, encoder=cfg.model.encoder)
     # with safety=hocbf the actor ends in the layer, so the actor loss is Q(o, u_safe(u_nom(o))) and its
     # gradient passes through the QP (paper eq. 36-38); DDPGLoss needs nothing else for that
     loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)

@@ -185,7 +185,8 @@ def episode_metrics(rollout: TensorDictBase, scenario: DroneScenario) -> dict:
         ``episodes``, ``steps``, ``n_drones``;
         ``success_rate``, ``success_ci_low``, ``success_ci_high`` (Wilson 95 %), and the same three
         for ``reached_end``, ``reached_ever`` and ``collision_free`` (no contact in the episode);
-        ``collisions_team_per_drone``, ``collisions_obstacle_per_drone``, ``collisions_per_drone``;
+        GCBF+'s per-drone ``safety_rate`` (share of drones never in contact in their episode) and
+        ``reach_rate`` (share of drones home at the end); ``collisions_team_per_drone``, ``collisions_obstacle_per_drone``, ``collisions_per_drone``;
         ``reward_per_drone_mean``, ``reward_per_drone_std``;
         ``shield`` (bool: diagnostics found) and :data:`SHIELD_METRICS`: ``slack_share`` (agent-steps
         with slack > 0), ``slack_mean``, ``slack_max``, ``intervention_mean``,
@@ -212,6 +213,8 @@ def episode_metrics(rollout: TensorDictBase, scenario: DroneScenario) -> dict:
         (0.3333333333333333, 0.6666666666666666, 0.16666666666666666)
         >>> m["slack_share"] is None
         True
+        >>> m["safety_rate"], m["reach_rate"]  # GCBF+'s: 5 of 6 drones never in contact, 4 of 6 home
+        (0.8333333333333334, 0.6666666666666666)
     """
     e, t, n = _check_rollout(rollout, scenario)
     shape = torch.Size([e, t, n])
@@ -233,6 +236,9 @@ def episode_metrics(rollout: TensorDictBase, scenario: DroneScenario) -> dict:
     out.update(_rate("reached_end", reached_end))
     out.update(_rate("reached_ever", reached_ever))
     out.update(_rate("collision_free", ~collided))
+    # GCBF+'s two per-drone metrics (Zhang et al. 2024): drones never in contact, drones home at the end
+    out["safety_rate"] = float((~(team | obstacle).any(1)).double().mean())
+    out["reach_rate"] = float(reached[:, -1].double().mean())
     out["collisions_team_per_drone"] = float(team_steps.mean())
     out["collisions_obstacle_per_drone"] = float(obstacle_steps.mean())
     out["collisions_per_drone"] = float((team_steps + obstacle_steps).mean())

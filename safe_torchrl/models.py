@@ -14,6 +14,9 @@ heading frame turned so that its first axis lies along the route round what bloc
 ``tanh → ("agents", "frame_action") ─ FrameToWorld ─▶ ("agents", "nominal_action")``, and the
 critic reads each drone's safe action turned into that drone's heading frame (WorldToFrame), like
 its observation. With the paper's observation the network acts in world coordinates.
+``encoder="swarm"`` replaces the observation MLP by ``SwarmEncoder ─ MLP`` (one network for
+every drone, of any swarm size, acting in the route frame, or the heading frame with the paper's
+observation) and the critic by a :class:`~safe_torchrl.critics.SwarmCritic`.
 ``make_actor(route_assist=(θ₀, θ₁))`` (default :data:`DEFAULT_ROUTE_ASSIST`) adds a
 :class:`~safe_torchrl.assist.RouteAssist` last in the nominal chain, so the noise and the shield
 act on the blended nominal action.
@@ -29,17 +32,27 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded
-from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
+from torchrl.modules import MLP, AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
 from safe_torchrl.assist import RouteAssist
+from safe_torchrl.critics import SwarmCritic
+from safe_torchrl.encoders import SwarmEncoder
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
-__all__ = ["SAFETY_MODES", "DEFAULT_HIDDEN", "DEFAULT_ROUTE_ASSIST", "make_actor", "make_exploration_policy",
+__all__ = ["SAFETY_MODES", "ENCODERS", "ACTIONS", "VelocitySetpoint", "DEFAULT_HIDDEN", "DEFAULT_ROUTE_ASSIST", "make_actor", "make_exploration_policy",
            "make_critic", "KEYS", "FrameToWorld", "WorldToFrame"]
 
 SAFETY_MODES = ("hocbf", "filter", "none")
+#: ``encoder=``: None, the observation vector (sized to N and M) into per-drone MLPs; "swarm", a
+#: :class:`~safe_torchrl.encoders.SwarmEncoder` whose parameters do not depend on N or M, one
+#: network for every drone, and a :class:`~safe_torchrl.critics.SwarmCritic`.
+ENCODERS = (None, "swarm")
+#: ``action=``: what the network's output means. "acceleration": the acceleration itself (the
+#: paper); "velocity": a velocity setpoint that a fixed proportional law turns into the
+#: acceleration (:class:`VelocitySetpoint`), so that holding still is an output of zero.
+ACTIONS = ("acceleration", "velocity")
 #: Hidden layers of the actor's and the critic's per-drone MLPs (the paper: 128 × 64).
 DEFAULT_HIDDEN = (256, 128)
 #: (θ₀, θ₁) degrees of the route assist: the route follower takes over as the route turns from the target.
@@ -101,6 +114,42 @@ class FrameToWorld(TensorDictModuleBase):
         return tensordict
 
 
+class VelocitySetpoint(TensorDictModuleBase):
+    """The network's output read as a velocity setpoint: u = (v_des − v) / τ, inside the box ±u_max.
+
+    v_des = (v_max / u_max)·a, a being the world-frame action :class:`FrameToWorld` wrote (±u_max
+    per axis, so ‖v_des‖_∞ ≤ v_max), and u is scaled by 1 / max(1, ‖u‖_∞ / u_max) like
+    FrameToWorld's output. The law is fixed (no weights) and smooth in a, so the actor's gradient
+    passes through it; what it changes is the learning problem: stopping at a target is the output
+    0 there, and flying at v_max a saturated output, where with accelerations the actor has to
+    learn the braking curve itself.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "nominal_action"): torch.zeros(1, 2),  # "hold still"
+        ...                  ("agents", "velocity"): torch.tensor([[0.01, 0.0]])}, [])
+        >>> VelocitySetpoint(u_max=0.02, v_max=0.1, tau=1.0)(td)["agents", "nominal_action"]  # brakes
+        tensor([[-0.0100,  0.0000]])
+    """
+
+    def __init__(self, u_max: float, v_max: float, tau: float = 1.0, in_key: NestedKey = KEYS["nominal_action"],
+                 velocity_key: NestedKey = ("agents", "velocity"), out_key: NestedKey = KEYS["nominal_action"]) -> None:
+        super().__init__()
+        for name, value in dict(u_max=u_max, v_max=v_max, tau=tau).items():
+            if not (isinstance(value, (int, float)) and 0 < value < float("inf")):
+                raise ValueError(f"VelocitySetpoint: {name} must be a finite number > 0, got {value!r}")
+        self.u_max, self.v_max, self.tau = float(u_max), float(v_max), float(tau)
+        self.in_keys, self.out_keys = [in_key, velocity_key], [out_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action, velocity = (tensordict.get(k) for k in self.in_keys)
+        u = (action * (self.v_max / self.u_max) - velocity.to(action.dtype)) / self.tau
+        excess = u.abs().amax(-1, keepdim=True) / self.u_max
+        tensordict.set(self.out_keys[0], u / excess.clamp_min(1.0))
+        return tensordict
+
+
 class WorldToFrame(TensorDictModuleBase):
     """A world-frame action → each drone's heading frame (what a heading-frame critic reads)."""
 
@@ -131,6 +180,8 @@ def make_actor(
     device: torch.device | str = "cpu",
     layer_kwargs: Optional[dict] = None,
     route_assist: Optional[Tuple[float, float]] = DEFAULT_ROUTE_ASSIST,
+    encoder: Optional[str] = None,
+    action: str = "acceleration",
 ) -> Tuple[TensorDictSequential, TensorDictModule]:
     """The deterministic actor, and its last module (the safety layer or the identity).
 
@@ -143,6 +194,9 @@ def make_actor(
     the network hands the nominal action to the route follower where the route turns from the
     target by more than θ₀ (wholly beyond θ₁); it reads the route, so it needs
     ``observation="route"`` (with the paper's observation pass ``route_assist=None``).
+    ``encoder``: one of :data:`ENCODERS` (``share_params`` is then moot: the one network is shared).
+    ``action``: one of :data:`ACTIONS`; "velocity" adds a :class:`VelocitySetpoint` after the frame
+    (τ = 1 s), before the route assist.
 
     Examples:
         >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
@@ -156,25 +210,37 @@ def make_actor(
     if safety not in SAFETY_MODES:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
     sc = scenario
+    _check_encoder(encoder)
+    if action not in ACTIONS:
+        raise ValueError(f"action must be one of {ACTIONS}, got {action!r}")
     if route_assist is not None and sc.observation != "route":
         raise ValueError(f"route_assist needs the route observation (observation='route'), got observation="
                          f"{sc.observation!r}: pass route_assist=None")
-    net = TensorDictModule(
-        MultiAgentMLP(
-            n_agent_inputs=sc.observation_size, n_agent_outputs=sc.dim, n_agents=sc.n_drones,
-            centralized=False, share_params=share_params, device=device,
-            depth=len(hidden), num_cells=list(hidden), activation_class=nn.ReLU,
-        ),
-        in_keys=[KEYS["observation"]],
-        out_keys=[("agents", "action_param")],
-    )
-    heading = sc.heading_observation
+    heading = sc.heading_observation or encoder == "swarm"
+    if encoder == "swarm":
+        enc = SwarmEncoder.from_scenario(sc).to(device)
+        head = MLP(in_features=enc.embedding_size, out_features=sc.dim, num_cells=list(hidden),
+                   activation_class=nn.ReLU, device=device)
+        net = TensorDictSequential(enc, TensorDictModule(head, in_keys=[enc.out_keys[0]],
+                                                         out_keys=[("agents", "action_param")]))
+    else:
+        net = TensorDictModule(
+            MultiAgentMLP(
+                n_agent_inputs=sc.observation_size, n_agent_outputs=sc.dim, n_agents=sc.n_drones,
+                centralized=False, share_params=share_params, device=device,
+                depth=len(hidden), num_cells=list(hidden), activation_class=nn.ReLU,
+            ),
+            in_keys=[KEYS["observation"]],
+            out_keys=[("agents", "action_param")],
+        )
     squash = TanhModule(
         in_keys=[("agents", "action_param")], out_keys=[("agents", "frame_action") if heading else KEYS["nominal_action"]],
         low=-sc.u_max, high=sc.u_max,
     )
-    to_world = FrameToWorld(sc.u_max, route_key=KEYS["observation"])
+    to_world = FrameToWorld(sc.u_max, route_key=KEYS["observation"] if sc.observation == "route" else None)
     nominal = [net, squash, to_world] if heading else [net, squash]
+    if action == "velocity":
+        nominal.append(VelocitySetpoint(sc.u_max, sc.v_max))
     if route_assist is not None:
         nominal.append(RouteAssist.from_scenario(sc, blend=tuple(route_assist)))
     if safety == "hocbf":
@@ -207,17 +273,27 @@ def make_exploration_policy(
     return TensorDictSequential(*nominal, noise, last), noise
 
 
+def _check_encoder(encoder) -> None:
+    if encoder not in ENCODERS:
+        raise ValueError(f"encoder must be one of {ENCODERS}, got {encoder!r}")
+
+
 def make_critic(
     scenario: DroneScenario,
     centralized: bool = True,
     hidden: Sequence[int] = DEFAULT_HIDDEN,
     share_params: bool = False,
     device: torch.device | str = "cpu",
-) -> TensorDictSequential:
+    encoder: Optional[str] = None,
+) -> TensorDictModuleBase:
     """Q(o, a) per drone. ``centralized=True`` (MADDPG): every drone's critic sees all drones'
     observations and actions; ``False`` (IDDPG): only its own. With the route observation each
-    drone's action enters in its own heading frame, like its observation."""
+    drone's action enters in its own heading frame, like its observation. ``encoder="swarm"``: a
+    :class:`~safe_torchrl.critics.SwarmCritic` (attention over the teammates when centralised)."""
     sc = scenario
+    _check_encoder(encoder)
+    if encoder == "swarm":
+        return SwarmCritic.from_scenario(sc, centralized=centralized, hidden=hidden).to(device)
     heading = sc.heading_observation
     cat = TensorDictModule(
         _concat,

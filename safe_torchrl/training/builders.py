@@ -39,7 +39,8 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained"):
     actor loads into either."""
     blend = route_assist(cfg) if assist == "as_trained" else None if assist is None else tuple(float(b) for b in assist)
     return make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
-                      layer_kwargs=shield_kwargs(cfg), route_assist=blend)
+                      layer_kwargs=shield_kwargs(cfg), route_assist=blend, encoder=cfg.model.get("encoder", None),
+                      action=cfg.model.get("action", "acceleration"))
 
 
 def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env=None):
@@ -64,12 +65,15 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
             cfg[group] = OmegaConf.merge(cfg[group], OmegaConf.create(dict(changes)))
     scenario = make_scenario(cfg)
     if env:
+        agnostic = cfg.model.get("encoder", None) == "swarm"  # its networks read any N and M
         sized = [f"{k}={getattr(trained, k)!r}" for k in ("n_drones", "n_obstacles", "dim", "observation")
-                 if getattr(trained, k) != getattr(scenario, k)]
+                 if getattr(trained, k) != getattr(scenario, k) and not (agnostic and k in ("n_drones", "n_obstacles"))]
         if sized:
+            what = ("dimension or observation" if agnostic else
+                    "number of drones or obstacles, dimension or observation (model.encoder=swarm can)")
             raise ValueError(f"this policy's networks are sized to the scene it was trained on ({', '.join(sized)}), "
-                             "so it cannot fly another number of drones or obstacles, dimension or observation; "
-                             "change only the other env.* fields (world_size, dt, max_steps, init, ...)")
+                             f"so it cannot fly another {what}; change only the other env.* fields "
+                             "(world_size, dt, max_steps, init, ...)")
     actor, _ = build_actor(cfg, scenario, assist)
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt

@@ -19,7 +19,7 @@ from typing import Dict, Optional
 from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.envs import DroneScenario
-from safe_torchrl.models import DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST
+from safe_torchrl.models import ACTIONS, DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST, ENCODERS
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
@@ -54,6 +54,8 @@ class ModelConfig:
     hidden: typing.Any = DEFAULT_HIDDEN
     share_params: bool = False
     route_assist: typing.Any = DEFAULT_ROUTE_ASSIST
+    encoder: typing.Any = None  # null: the observation vector (sized to the scene); swarm: any N and M
+    action: str = "acceleration"  # what the network outputs: acceleration | velocity (a setpoint)
 
 
 #: The library-default groups of a recipe config (see the module docstring).
@@ -109,6 +111,8 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         if observation == "route" and frame != "route":
             refuse(f"model.action_frame={frame!r} with the route observation")
     cfg.model.setdefault("route_assist", None)  # runs from before the assist had none
+    cfg.model.setdefault("encoder", None)  # runs from before the swarm encoder
+    cfg.model.setdefault("action", "acceleration")  # and before velocity setpoints
     if "shield" in cfg and "rows" not in cfg.shield:  # runs from before the discrete-time rows used the paper's
         cfg.shield.rows = "continuous"
     return cfg
@@ -160,6 +164,8 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
     need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
+    need(cfg.model.get("encoder", None) in ENCODERS, "model.encoder", "null or swarm")
+    need(cfg.model.get("action", "acceleration") in ACTIONS, "model.action", f"one of {ACTIONS}")
     blend = cfg.model.get("route_assist", None)
     if blend is not None:
         angles = OmegaConf.is_list(blend) and all(type(b) in (int, float) for b in blend)  # bools are ints

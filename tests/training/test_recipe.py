@@ -96,6 +96,7 @@ BAD_CONFIGS = [
     ("env.observation=paper", "add model.route_assist=null"),
     ("model.route_assist=[60,15]", "model.route_assist"), ("model.route_assist=[30]", "model.route_assist"),
     ("model.route_assist=[false,true]", "model.route_assist"),
+    ("model.encoder=graph", "model.encoder"), ("model.action=jerk", "model.action"),
 ]
 
 
@@ -194,7 +195,9 @@ def test_saved_configs_are_upgraded_or_refused_by_name():
     from safe_torchrl.training import upgrade_config
 
     today = OmegaConf.create({"env": {"observation": "route"}, "shield": {"poles": [0.4, 0.4], "rows": "discrete"},
-                              "model": {"hidden": [256, 128], "route_assist": [15, 60]}, "optim": {"gamma": 0.95}})
+                              "model": {"hidden": [256, 128], "route_assist": [15, 60], "encoder": None,
+                                        "action": "acceleration"},
+                              "optim": {"gamma": 0.95}})
     assert upgrade_config(today) == today  # a run of today's recipe is read as it is
     # runs from before the discrete-time rows were shielded by the paper's continuous-time rows
     assert upgrade_config(OmegaConf.create({**today, "shield": {"poles": [0.4, 0.4]}})).shield.rows == "continuous"
