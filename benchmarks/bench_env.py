@@ -5,6 +5,9 @@
     python benchmarks/bench_env.py --out benchmarks/results/bench_env.json   # refreshes the committed reference
 
 Scene: 3 drones, 2 obstacles, 2-D, the paper's observation (as the reference was measured).
+Then ``MultiDroneEnv`` alone at swarm sizes N = 3 … 256 (``--sizes``; 8 scenes each, the density
+of the 64-drone / 40-obstacle / 10 km scene: M = round(0.625 N), side 10·√(N/64) km), with the
+paper's and the default route observation, in agent-steps per second (steps × scenes × N).
 Both paths are driven the way a TorchRL collector drives them (``step_and_maybe_reset``), with a
 fixed random action so the policy costs nothing. Medians over repeats; this machine is shared
 and noisy, so read the ratios, measured side by side, rather than the absolute numbers.
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import statistics
 import time
@@ -48,6 +52,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--sizes", type=int, nargs="*", default=[3, 8, 16, 32, 64, 128, 256],
+                        help="swarm sizes of the second table (none: skip it)")
     parser.add_argument("--out", default=str(OUT / "bench_env.json"),
                         help="default benchmarks/out/bench_env.json; the reference: benchmarks/results/bench_env.json")
     args = parser.parse_args()
@@ -74,6 +80,21 @@ def main() -> None:
     print("\n| path | batch | env-steps/s | × PettingZoo path |\n|---|---:|---:|---:|")
     for r in rows:
         print(f"| {r['path']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['env_steps_per_s'] / pz_rate:,.0f}× |")
+    swarm = []
+    for n in args.sizes:
+        for observation in ("paper", "route"):
+            scene = DroneScenario(n_drones=n, n_obstacles=round(0.625 * n), world_size=10.0 * math.sqrt(n / 64),
+                                  max_steps=10_000, observation=observation)
+            steps = max(5, 2000 // n) // (4 if args.quick else 1) + 1
+            rate = steps_per_second(MultiDroneEnv(scene, num_envs=8, seed=0), steps, repeats) * n
+            swarm.append({"n_drones": n, "n_obstacles": scene.n_obstacles, "world_size": scene.world_size,
+                          "observation": observation, "agent_steps_per_s": rate})
+            print(f"MultiDroneEnv N={n:<4d} {observation:<6s} {rate:>12,.0f} agent-steps/s", flush=True)
+    if swarm:
+        print("\n| N | M | side km | observation | agent-steps/s | µs per agent-step |\n|---:|---:|---:|---|---:|---:|")
+        for r in swarm:
+            print(f"| {r['n_drones']} | {r['n_obstacles']} | {r['world_size']:.1f} | {r['observation']} | "
+                  f"{r['agent_steps_per_s']:,.0f} | {1e6 / r['agent_steps_per_s']:.1f} |")
     result = {
         "benchmark": "bench_env",
         "scenario": sc.to_dict(),
@@ -82,6 +103,7 @@ def main() -> None:
         "cpu": platform.processor() or platform.machine(),
         "quick": args.quick,
         "rows": rows,
+        "swarm": swarm,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))

@@ -20,7 +20,11 @@ Measures, in one run and side by side:
 * cost against the number of rows (m = 8, 16, 32) at B = 3072, float64;
 * the headline shape on a second, "typical" distribution (policy action inside
   the box, few barrier rows violated), since the exact solver's cost grows with
-  the number of active rows and qpth's does not.
+  the number of active rows and qpth's does not;
+* the shield's own QPs at swarm sizes N = 3 … 256 (``--sizes``; ``--swarm-only`` runs just this
+  section): the default layer's rows (nearest-k floor of 8) on 8 scenes at the density of the
+  64-drone / 40-obstacle / 10 km scene, B = 8N problems of the rows the layer builds, nominal
+  actions uniform in the box; exact vs qpth (qpth up to ``--max-qpth-batch`` problems), per problem.
 """
 
 from __future__ import annotations
@@ -293,6 +297,53 @@ def distribution_section(args):
 # --------------------------------------------------------------------------
 
 
+def swarm_section(args):
+    """The hard stage of the default layer at swarm sizes: µs per problem, forward and forward+backward."""
+    from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+    from safe_torchrl.safety import HOCBFSafetyLayer
+
+    rows = []
+    for n in args.sizes:
+        sc = DroneScenario(n_drones=n, n_obstacles=round(0.625 * n), world_size=10.0 * math.sqrt(n / 64))
+        td = MultiDroneEnv(sc, num_envs=8, seed=0).reset()
+        layer = HOCBFSafetyLayer.from_scenario(sc)
+        state = [td.get(k).to(F64) for k in (("agents", "position"), ("agents", "velocity"),
+                                             ("obstacles", "position"), ("obstacles", "radius"))]
+        G, h = layer.rows(*state)
+        d = sc.dim
+        G, h = G[..., :d].reshape(-1, G.shape[-2], d), h.reshape(-1, h.shape[-1])
+        B, m = h.shape
+        u_nom = (torch.rand(B, d, dtype=F64, generator=torch.Generator().manual_seed(n)) * 2 - 1) * sc.u_max
+        Q = torch.eye(d, dtype=F64)
+        solvers = {"exact": exact_solve} | ({"qpth": qpth_solve} if B <= args.max_qpth_batch else {})
+        entry = {"n_drones": n, "n_obstacles": sc.n_obstacles, "B": B, "rows": m}
+        for mode in ("fwd", "fwd+bwd"):
+            fns = {}
+            for k, solve in solvers.items():
+                if mode == "fwd":
+                    def fn(solve=solve):
+                        with torch.no_grad():
+                            solve(Q, -u_nom, G, h)
+                    fns[k] = fn
+                else:
+                    ins = [t.clone().requires_grad_() for t in (u_nom, G, h)]
+                    def fn(solve=solve, ins=ins):
+                        for t in ins:
+                            t.grad = None
+                        solve(Q, -ins[0], ins[1], ins[2]).sum().backward()
+                    fns[k] = fn
+            res = time_side_by_side(fns, args.quick)
+            for k in solvers:
+                entry[f"{k}_{mode}_us_per_problem"] = res[k][0] / B * 1e6
+        rows.append(entry)
+        ratio = (f"  qpth {entry['qpth_fwd+bwd_us_per_problem']:.1f} µs ×"
+                 f"{entry['qpth_fwd+bwd_us_per_problem'] / entry['exact_fwd+bwd_us_per_problem']:.0f}"
+                 if "qpth" in solvers else "")
+        print(f"  N={n:4d} B={B:5d} m={m:3d}: exact fwd {entry['exact_fwd_us_per_problem']:.2f} µs, "
+              f"fwd+bwd {entry['exact_fwd+bwd_us_per_problem']:.2f} µs per problem{ratio}", flush=True)
+    return rows
+
+
 def cpu_name():
     try:
         with open("/proc/cpuinfo") as f:
@@ -346,6 +397,9 @@ def main():
                     help="torch.set_num_threads (default 1: these kernels are too small to gain from "
                          "intra-op threads, and on a shared machine OpenMP barriers dominate)")
     ap.add_argument("--max-qpth-batch", type=int, default=12288, help="skip qpth above this batch size")
+    ap.add_argument("--sizes", type=int, nargs="*", default=[3, 8, 16, 32, 64, 128, 256],
+                    help="swarm sizes of the swarm section (none: skip it)")
+    ap.add_argument("--swarm-only", action="store_true", help="run only the swarm section")
     args = ap.parse_args()
     if args.quick:
         args.max_qpth_batch = min(args.max_qpth_batch, 768)
@@ -366,6 +420,14 @@ def main():
         "native": native.status(),
     }
     print(f"torch {report['torch']}, {report['cpu']}, threads={report['threads']}", flush=True)
+    if args.swarm_only:
+        print("the shield's QPs at swarm sizes:", flush=True)
+        report["swarm"] = swarm_section(args)
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=2)
+        print(f"\nwrote {args.out}")
+        return
     print("timing (median):", flush=True)
     report["timing"] = timing_section(args)
     print("cost vs rows:", flush=True)
@@ -378,6 +440,9 @@ def main():
     report["accuracy"] = accuracy_section(args)
     print("KKT certificate:", flush=True)
     report["certificate"] = certificate_section(args)
+    if args.sizes:
+        print("the shield's QPs at swarm sizes:", flush=True)
+        report["swarm"] = swarm_section(args)
     head = next(r for r in report["timing"] if r["dtype"] == "float64" and r["B"] == 3072 and r["mode"] == "fwd+bwd")
     report["headline"] = {"B": 3072, "dtype": "float64", "mode": "fwd+bwd", "exact_ms": head["exact_ms"],
                           "exact_torch_ms": head["exact_torch_ms"], "qpth_ms": head["qpth_ms"],
