@@ -7,7 +7,8 @@
 Scene: 3 drones, 2 obstacles, 2-D, the paper's observation (as the reference was measured).
 Then ``MultiDroneEnv`` alone at swarm sizes N = 3 … 256 (``--sizes``; 8 scenes each, the density
 of the 64-drone / 40-obstacle / 10 km scene: M = round(0.625 N), side 10·√(N/64) km), with the
-paper's and the default route observation, in agent-steps per second (steps × scenes × N).
+paper's and the default route observation (the route only up to ``--route-max`` drones: its cost
+grows faster than N², 146 agent-steps/s at 128 drones), in agent-steps per second (steps × scenes × N).
 Both paths are driven the way a TorchRL collector drives them (``step_and_maybe_reset``), with a
 fixed random action so the policy costs nothing. Medians over repeats; this machine is shared
 and noisy, so read the ratios, measured side by side, rather than the absolute numbers.
@@ -54,6 +55,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--sizes", type=int, nargs="*", default=[3, 8, 16, 32, 64, 128, 256],
                         help="swarm sizes of the second table (none: skip it)")
+    parser.add_argument("--route-max", type=int, default=64, help="largest N measured with the route observation")
     parser.add_argument("--out", default=str(OUT / "bench_env.json"),
                         help="default benchmarks/out/bench_env.json; the reference: benchmarks/results/bench_env.json")
     args = parser.parse_args()
@@ -82,7 +84,7 @@ def main() -> None:
         print(f"| {r['path']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['env_steps_per_s'] / pz_rate:,.0f}× |")
     swarm = []
     for n in args.sizes:
-        for observation in ("paper", "route"):
+        for observation in ("paper", "route") if n <= args.route_max else ("paper",):
             scene = DroneScenario(n_drones=n, n_obstacles=round(0.625 * n), world_size=10.0 * math.sqrt(n / 64),
                                   max_steps=10_000, observation=observation)
             steps = max(5, 2000 // n) // (4 if args.quick else 1) + 1
