@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import statistics
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from bench_swarm_shield import swarm_scene  # the swarm benchmarks' one density rule
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv, MultiDroneParallelEnv
 
 OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
@@ -85,8 +85,7 @@ def main() -> None:
     swarm = []
     for n in args.sizes:
         for observation in ("paper", "route") if n <= args.route_max else ("paper",):
-            scene = DroneScenario(n_drones=n, n_obstacles=round(0.625 * n), world_size=10.0 * math.sqrt(n / 64),
-                                  max_steps=10_000, observation=observation)
+            scene = swarm_scene(n, max_steps=10_000, observation=observation)
             steps = max(5, 2000 // n) // (4 if args.quick else 1) + 1
             rate = steps_per_second(MultiDroneEnv(scene, num_envs=8, seed=0), steps, repeats) * n
             swarm.append({"n_drones": n, "n_obstacles": scene.n_obstacles, "world_size": scene.world_size,

@@ -299,12 +299,13 @@ def distribution_section(args):
 
 def swarm_section(args):
     """The hard stage of the default layer at swarm sizes: µs per problem, forward and forward+backward."""
-    from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+    from bench_swarm_shield import swarm_scene  # the swarm benchmarks' one density rule
+    from safe_torchrl.envs import MultiDroneEnv
     from safe_torchrl.safety import HOCBFSafetyLayer
 
     rows = []
     for n in args.sizes:
-        sc = DroneScenario(n_drones=n, n_obstacles=round(0.625 * n), world_size=10.0 * math.sqrt(n / 64))
+        sc = swarm_scene(n)
         td = MultiDroneEnv(sc, num_envs=8, seed=0).reset()
         layer = HOCBFSafetyLayer.from_scenario(sc)
         state = [td.get(k).to(F64) for k in (("agents", "position"), ("agents", "velocity"),

@@ -35,9 +35,14 @@ OUT = Path(__file__).resolve().parent / "out"
 BOUNDS = (None, 8)
 
 
+def swarm_scene(n: int, **fields) -> DroneScenario:
+    """N drones at the density of the 64-drone / 40-obstacle / 10 km scene (M = round(0.625 N), side
+    10·√(N/64) km), with any other DroneScenario ``fields``; bench_env and bench_qp use it too."""
+    return DroneScenario(n_drones=n, n_obstacles=round(0.625 * n), world_size=10.0 * math.sqrt(n / 64), **fields)
+
+
 def scene(n: int) -> DroneScenario:
-    return DroneScenario(n_drones=n, n_obstacles=round(0.625 * n), world_size=10.0 * math.sqrt(n / 64),
-                         barrier_margin=0.0, max_steps=60, observation="paper")
+    return swarm_scene(n, barrier_margin=0.0, max_steps=60, observation="paper")
 
 
 def main() -> None:

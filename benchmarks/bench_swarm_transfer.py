@@ -35,6 +35,7 @@ from pathlib import Path
 from tensordict.nn import TensorDictSequential
 from tqdm import tqdm
 
+from bench_baseline import checkpoint_label
 from safe_torchrl.baselines import GoToTargetController
 from safe_torchrl.evaluation import evaluate
 from safe_torchrl.safety import HOCBFSafetyLayer
@@ -80,8 +81,7 @@ def main() -> None:
     args = ap.parse_args()
 
     _, trained, _, _ = load_policy(args.checkpoint)
-    resolved = Path(args.checkpoint).resolve()
-    label = str(resolved.relative_to(ROOT)) if resolved.is_relative_to(ROOT) else args.checkpoint
+    label = checkpoint_label(args.checkpoint)
     out_path = Path(args.out)
     rows = []
     if args.append and out_path.exists():

@@ -39,7 +39,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from safe_torchrl.encoders import SwarmEncoder, _mlp
-from safe_torchrl.envs.frames import heading_frame, to_frame
+from safe_torchrl.envs.frames import to_frame
+from safe_torchrl.safety.barriers import _check_positive
 
 __all__ = ["SwarmCritic"]
 
@@ -67,8 +68,7 @@ class SwarmCritic(TensorDictModuleBase):
                  action_key: NestedKey = ("agents", "action"),
                  out_key: NestedKey = ("agents", "state_action_value")) -> None:
         super().__init__()
-        if not (isinstance(u_max, (int, float)) and 0 < u_max < float("inf")):
-            raise ValueError(f"SwarmCritic: u_max must be a finite number > 0, got {u_max!r}")
+        _check_positive("SwarmCritic", "u_max", u_max)
         self.encoder, self.u_max, self.centralized = encoder, float(u_max), bool(centralized)
         d, e = encoder.dim, encoder.embedding_size
         own = e + d
@@ -91,23 +91,24 @@ class SwarmCritic(TensorDictModuleBase):
     def values(self, position, velocity, target, obstacle_position, obstacle_radius, *rest) -> torch.Tensor:
         """Q [*B, N, 1] for plain tensors (the encoder's inputs, then the action [*B, N, d])."""
         *route, action = rest
-        emb = self.encoder.embed(position, velocity, target, obstacle_position, obstacle_radius, *route)
-        frame = heading_frame(position, target).to(emb.dtype)
-        own = torch.cat([emb, to_frame(frame, action.to(emb.dtype)) / self.u_max], -1)
+        emb, frame, offset = self.encoder.embed_with_geometry(position, velocity, target, obstacle_position,
+                                                              obstacle_radius, *route)
+        frame, action = frame.to(emb.dtype), action.to(emb.dtype)
+        own = torch.cat([emb, to_frame(frame, action) / self.u_max], -1)
         if not self.centralized:
             return self.psi(own)
         n, L = position.shape[-2], self.encoder.length_scale
-        offset = (position.unsqueeze(-3) - position.unsqueeze(-2)).to(emb.dtype)  # [*B, i, j, d]: p_j − p_i
+        offset = offset.to(emb.dtype)  # [*B, i, j, d]: p_j − p_i
         relative = torch.cat([
-            to_frame(frame, action.to(emb.dtype).unsqueeze(-3).expand(*offset.shape)) / self.u_max,
+            to_frame(frame, action.unsqueeze(-3).expand(*offset.shape)) / self.u_max,
             to_frame(frame, offset) / L,
             offset.norm(dim=-1, keepdim=True) / L,
         ], -1)  # [*B, i, j, 2d + 1]
         kv = self.embedding_kv(emb).unsqueeze(-3) + self.relative_kv(relative)  # [*B, i, j, 2h]
         key, value = kv.chunk(2, dim=-1)
         logits = (key @ self.query(own).unsqueeze(-1)).squeeze(-1) / math.sqrt(self.query.out_features)
-        others = ~torch.eye(n, dtype=torch.bool, device=position.device)
-        weights = torch.softmax(logits.masked_fill(~others, float("-inf")), dim=-1) if n > 1 else logits * 0
+        itself = torch.eye(n, dtype=torch.bool, device=position.device)
+        weights = torch.softmax(logits.masked_fill(itself, float("-inf")), dim=-1) if n > 1 else logits * 0
         context = (weights.unsqueeze(-1) * torch.relu(value)).sum(-2)
         return self.psi(torch.cat([own, context], -1))
 

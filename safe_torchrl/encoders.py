@@ -44,6 +44,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from safe_torchrl.envs.frames import heading_frame, to_frame
+from safe_torchrl.safety.barriers import _check_positive
 
 __all__ = ["SwarmEncoder"]
 
@@ -106,8 +107,7 @@ class SwarmEncoder(TensorDictModuleBase):
         if sensing_radius is not None and not (isinstance(sensing_radius, (int, float)) and sensing_radius > 0):
             raise ValueError(f"SwarmEncoder: sensing_radius must be None or a number > 0, got {sensing_radius!r}")
         for name, value in dict(length_scale=length_scale, near_scale=near_scale, speed_scale=speed_scale).items():
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value < float("inf")):
-                raise ValueError(f"SwarmEncoder: {name} must be a finite number > 0, got {value!r}")
+            _check_positive("SwarmEncoder", name, value)
         self.dim, self.k_teammates, self.k_obstacles = dim, k_teammates, k_obstacles
         self.length_scale, self.near_scale, self.speed_scale = float(length_scale), float(near_scale), float(speed_scale)
         own = 3 * dim + 1 + (dim if route_key is not None else 0)
@@ -149,6 +149,11 @@ class SwarmEncoder(TensorDictModuleBase):
     def embed(self, position, velocity, target, obstacle_position, obstacle_radius, route=None) -> torch.Tensor:
         """The embeddings [*B, N, embedding_size] for plain tensors (shapes as the keys; ``route``: the
         route observation [*B, N, *], needed with ``route_key``)."""
+        return self.embed_with_geometry(position, velocity, target, obstacle_position, obstacle_radius, route)[0]
+
+    def embed_with_geometry(self, position, velocity, target, obstacle_position, obstacle_radius, route=None):
+        """(embeddings, heading frames [*B, N, d, d], offsets p_j − p_i [*B, N, N, d]): :meth:`embed`
+        and the geometry it computed on the way, for a caller that needs it too (the critic)."""
         *batch, n, d = position.shape
         if d != self.dim:
             raise ValueError(f"SwarmEncoder(dim={self.dim}) got positions of dimension {d}")
@@ -180,7 +185,7 @@ class SwarmEncoder(TensorDictModuleBase):
         obst = torch.cat([to_frame(frame, near_o) / L, (dist_o - radius).unsqueeze(-1) * present_o.unsqueeze(-1) / L,
                           radius.unsqueeze(-1) / L], -1)
         obst = _pool(self.phi_obstacle(obst), present_o)
-        return self.rho(torch.cat([own, team, obst], dim=-1))
+        return self.rho(torch.cat([own, team, obst], dim=-1)), frame, offset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.embed(*(tensordict.get(k) for k in self.in_keys)))

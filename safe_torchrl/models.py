@@ -39,6 +39,7 @@ from safe_torchrl.critics import SwarmCritic
 from safe_torchrl.encoders import SwarmEncoder
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.scenario import DroneScenario
+from safe_torchrl.safety.barriers import _check_positive
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["SAFETY_MODES", "ENCODERS", "ACTIONS", "VelocitySetpoint", "DEFAULT_HIDDEN", "DEFAULT_ROUTE_ASSIST", "make_actor", "make_exploration_policy",
@@ -109,8 +110,7 @@ class FrameToWorld(TensorDictModuleBase):
             way = from_frame(heading, observation[0][..., -position.shape[-1]:].to(heading.dtype))
             target = position + way
         world = from_frame(heading_frame(position, target).to(action.dtype), action)
-        excess = world.abs().amax(-1, keepdim=True) / self.u_max
-        tensordict.set(self.out_keys[0], world / excess.clamp_min(1.0))
+        tensordict.set(self.out_keys[0], _into_box(world, self.u_max))
         return tensordict
 
 
@@ -137,16 +137,14 @@ class VelocitySetpoint(TensorDictModuleBase):
                  velocity_key: NestedKey = ("agents", "velocity"), out_key: NestedKey = KEYS["nominal_action"]) -> None:
         super().__init__()
         for name, value in dict(u_max=u_max, v_max=v_max, tau=tau).items():
-            if not (isinstance(value, (int, float)) and 0 < value < float("inf")):
-                raise ValueError(f"VelocitySetpoint: {name} must be a finite number > 0, got {value!r}")
+            _check_positive("VelocitySetpoint", name, value)
         self.u_max, self.v_max, self.tau = float(u_max), float(v_max), float(tau)
         self.in_keys, self.out_keys = [in_key, velocity_key], [out_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action, velocity = (tensordict.get(k) for k in self.in_keys)
         u = (action * (self.v_max / self.u_max) - velocity.to(action.dtype)) / self.tau
-        excess = u.abs().amax(-1, keepdim=True) / self.u_max
-        tensordict.set(self.out_keys[0], u / excess.clamp_min(1.0))
+        tensordict.set(self.out_keys[0], _into_box(u, self.u_max))
         return tensordict
 
 
@@ -162,6 +160,11 @@ class WorldToFrame(TensorDictModuleBase):
         action, position, target = (tensordict.get(k) for k in self.in_keys)
         tensordict.set(self.out_keys[0], to_frame(heading_frame(position, target).to(action.dtype), action))
         return tensordict
+
+
+def _into_box(u: torch.Tensor, u_max: float) -> torch.Tensor:
+    """u scaled by 1 / max(1, ‖u‖_∞ / u_max): into the box ±u_max with its direction kept."""
+    return u / (u.abs().amax(-1, keepdim=True) / u_max).clamp_min(1.0)
 
 
 def _identity(x: torch.Tensor) -> torch.Tensor:
