@@ -117,10 +117,11 @@ def _route(position, target, centre, size, frame):
     # discs chained by overlap (in the plane) to the nearest blocking one
     gap = torch.stack([x, y], -1)
     link = (torch.cdist(gap, gap) < cut.unsqueeze(-1) + cut.unsqueeze(-2)) & present.unsqueeze(-1) & present.unsqueeze(-2)
-    chained = link.to(position.dtype)
-    for _ in range(max(1, math.ceil(math.log2(max(m, 2))))):  # transitive closure by squaring
-        chained = ((chained @ chained) > 0).to(position.dtype)
-    member = chained.gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, m)).squeeze(-2) > 0  # [..., N, K]
+    member = _cluster(link, nearest)  # [..., N, K]
+    if m > SQUARING_MAX:  # only the cluster's discs take part from here on: keep those, in their order
+        size = max(1, int(member.sum(-1).max()))
+        keep = torch.argsort((~member).to(torch.uint8), dim=-1, stable=True)[..., :size]
+        x, y, cut, member = (v.gather(-1, keep) for v in (x, y, cut, member))
 
     # the smallest turn to a direction no cluster disc covers: an arc's edge that lies in no other
     # arc (a cluster can wrap round behind the drone, so the union is taken on the circle)
@@ -135,6 +136,38 @@ def _route(position, target, centre, size, frame):
     # enclosed on every side (no free edge), or nothing blocks: straight at the target
     turn = torch.where(blocked & free.any(-1), turn, torch.zeros_like(turn)).unsqueeze(-1)
     return turn.cos() * f_hat + turn.sin() * normal
+
+
+#: Above this many discs per drone the cluster is grown from the nearest disc instead of by squaring
+#: the link matrix (the same set, at O(K²) per growth step instead of O(K³ log K)), and the arcs are
+#: compared among the cluster's discs only (the others never count).
+SQUARING_MAX = 16
+
+
+def _cluster(link: torch.Tensor, nearest: torch.Tensor, squaring: "bool | None" = None) -> torch.Tensor:
+    """[..., N, K] bool: the discs chained to disc ``nearest`` [..., N, 1] by the symmetric overlap
+    relation ``link`` [..., N, K, K] (which holds on the diagonal of every disc present).
+
+    Reachability from ``nearest`` in the graph of ``link``, computed either as the transitive closure
+    (⌈log₂ K⌉ squarings, paths up to 2^⌈log₂ K⌉ ≥ K links, no host sync: cheap for a few discs) or by
+    growing the set one link at a time until it stops changing (at most K − 1 steps of O(K²), one
+    host sync each: what a swarm's hundreds of discs need). Both give the same set; ``squaring``
+    None picks by K (:data:`SQUARING_MAX`).
+    """
+    m = link.shape[-1]
+    pick = nearest.unsqueeze(-1).expand(*nearest.shape, m)
+    if squaring if squaring is not None else m <= SQUARING_MAX:
+        chained = link.to(torch.float32)  # 0/1 entries: the products count paths exactly
+        for _ in range(max(1, math.ceil(math.log2(max(m, 2))))):
+            chained = ((chained @ chained) > 0).to(torch.float32)
+        return chained.gather(-2, pick).squeeze(-2) > 0
+    weights = link.to(torch.float32)
+    member = link.gather(-2, pick).squeeze(-2)  # one link from the nearest disc (itself included)
+    while True:
+        grown = member | ((member.to(torch.float32).unsqueeze(-2) @ weights).squeeze(-2) > 0)
+        if torch.equal(grown, member):
+            return member
+        member = grown
 
 
 def _wrap(angle: torch.Tensor) -> torch.Tensor:

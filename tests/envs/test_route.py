@@ -218,3 +218,54 @@ def test_the_route_frame_turns_axis_one_along_the_route():
     actor, _ = make_actor(DroneScenario(observation="route"), "hocbf")
     assert isinstance(actor[2], FrameToWorld) and actor[2].route
 
+
+
+def _chain_graph(batch, k, p_link, seed):
+    """Random symmetric overlap relations [batch, 1, k, k] with long chains, some discs absent."""
+    g = torch.Generator().manual_seed(seed)
+    order = torch.argsort(torch.rand(batch, k, generator=g), dim=-1)
+    link = torch.zeros(batch, k, k, dtype=torch.bool)
+    rows = torch.arange(batch).unsqueeze(-1)
+    link[rows, order[:, :-1], order[:, 1:]] = torch.rand(batch, k - 1, generator=g) < 0.9  # a path through all
+    link |= torch.rand(batch, k, k, generator=g) < p_link
+    link = link | link.mT
+    present = torch.rand(batch, k, generator=g) < 0.9
+    link &= present.unsqueeze(-1) & present.unsqueeze(-2)
+    link |= torch.diag_embed(present)
+    nearest = torch.randint(0, k, (batch, 1), generator=g)
+    return link.unsqueeze(1), nearest.unsqueeze(1)
+
+
+@pytest.mark.parametrize("k", [1, 2, 5, 17, 60])
+def test_the_cluster_grown_from_the_nearest_disc_is_its_transitive_closure(k):
+    from safe_torchrl.envs.route import _cluster
+
+    for p_link, seed in ((0.0, 0), (0.02, 1), (0.3, 2)):
+        link, nearest = _chain_graph(64, k, p_link, seed)
+        squared, grown = _cluster(link, nearest, squaring=True), _cluster(link, nearest, squaring=False)
+        assert torch.equal(squared, grown)
+        # and both are reachability, checked by a breadth-first search per graph
+        for b in range(0, 64, 7):
+            adj, start = link[b, 0], int(nearest[b, 0, 0])
+            seen, todo = ({start} if adj[start, start] else set()), [start] if adj[start, start] else []
+            while todo:
+                j = todo.pop()
+                for nxt in adj[j].nonzero().flatten().tolist():
+                    if nxt not in seen:
+                        seen.add(nxt)
+                        todo.append(nxt)
+            assert set(grown[b, 0].nonzero().flatten().tolist()) == seen
+
+
+def test_a_swarm_routes_the_same_whichever_way_the_cluster_is_found(monkeypatch):
+    import safe_torchrl.envs.route as route
+
+    g = torch.Generator().manual_seed(3)
+    p, t = 6 * torch.rand(4, 24, 2, generator=g), 6 * torch.rand(4, 24, 2, generator=g)
+    o = 6 * torch.rand(4, 16, 2, generator=g)  # 16 obstacles + 23 teammates: 39 discs per drone
+    monkeypatch.setattr(route, "SQUARING_MAX", 10_000)
+    squared = route_direction(p, t, o, R, team_radius=0.25)
+    monkeypatch.setattr(route, "SQUARING_MAX", 0)
+    grown = route_direction(p, t, o, R, team_radius=0.25)
+    assert torch.equal(squared, grown)
+    assert (squared != (t - p) / (t - p).norm(dim=-1, keepdim=True)).any()  # some routes do turn
