@@ -33,7 +33,8 @@ substeps, ``v ← (1 − c)·v`` once (c = ``drag``), then S times ``v ← v + (
 * ``rows="continuous"``: the double-integrator HOCBF rows in ``a``, valid for the braked dynamics
   ṗ = v, v̇ = a − β(t)·v for every β ≥ 0 (drag, friction and the speed clamps only shrink v:
   ψ̇ + (p₂ + β)ψ ≥ β·p₁·h ≥ 0); the ``margin`` absorbs the step (measured in
-  ``docs/design/vmas.md``, ``benchmarks/bench_vmas.py``); world bounds are not modelled.
+  ``docs/design/vmas.md``, ``benchmarks/bench_vmas.py``); world bounds are not modelled, and a
+  bounded world gets a ``RuntimeWarning`` when the shield is built.
 
 Agents with ``collide=False`` get no rows and are left out of the contact count; agents moved by an
 ``action_script`` are refused (no row bounds a script). Not covered: action noise (``u_noise``),
@@ -59,6 +60,7 @@ Examples:
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional, Sequence
 
 import torch
@@ -617,6 +619,15 @@ class VmasShield(VmasState):
         kwargs = {**self._LAYER_DEFAULTS, **o["layer_kwargs"]}
         if o["rows"] == "discrete":
             kwargs.update(step_model=_step_model(world, agents), bounds=_bounds(world))
+        elif _bounds(world) is not None:
+            # measured (benchmarks/probe_vmas_sota.py): agents pinned at the clamp touch bodies while
+            # every QP is certified and no slack is used; say so once, where the shield is built
+            warnings.warn(
+                f"VmasShield(rows='continuous') has no rows for this world's bounds (x_semidim="
+                f"{world._x_semidim}, y_semidim={world._y_semidim}): VMAS clamps positions there, which these "
+                "rows do not model, so agents at the clamp can reach contact with the shield reading healthy; "
+                "rows='discrete' (the default) keeps every agent off the clamp",
+                RuntimeWarning, stacklevel=2)
         collide = [i for i, a in enumerate(agents) if a.collide]
         self._colliding = None if len(collide) == len(agents) else torch.tensor(collide, dtype=torch.long, device=dev)
         self._layer = HOCBFSafetyLayer(

@@ -104,6 +104,10 @@ def test_unmodelled_forces_are_refused_and_continuous_rows_remain():
     env = _env(VmasShield(rows="continuous"), num_envs=2)
     env.transform.world._linear_friction = 0.1
     assert env.transform.layer.rows_mode == "continuous"
+    # the continuous rows leave a bounded world's clamp out, and say so when they are built
+    bounded = _env(VmasShield(rows="continuous"), num_envs=2, world_semidim=1.3)
+    with pytest.warns(RuntimeWarning, match=r"no rows for this world's bounds \(x_semidim=1.3.*rows='discrete'"):
+        _ = bounded.transform.layer
     with pytest.raises(ValueError, match="VmasShield: dt is read from the VMAS world"):
         VmasShield(dt=0.1)
 
