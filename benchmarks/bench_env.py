@@ -7,8 +7,11 @@
 Scene: 3 drones, 2 obstacles, 2-D, the paper's observation (as the reference was measured).
 Then ``MultiDroneEnv`` alone at swarm sizes N = 3 … 256 (``--sizes``; 8 scenes each, the density
 of the 64-drone / 40-obstacle / 10 km scene: M = round(0.625 N), side 10·√(N/64) km), with the
-paper's and the default route observation (the route only up to ``--route-max`` drones: its cost
-grows faster than N², 146 agent-steps/s at 128 drones), in agent-steps per second (steps × scenes × N).
+paper's and the default route observation (the route only up to ``--route-max`` drones), in
+agent-steps per second (steps × scenes × N). Where a drone sees more than
+``route.SQUARING_MAX`` discs, the route is also timed with the blocking cluster found by squaring
+the link matrix (the small-scene method, O(K³ log K) per drone) beside the default growth from the
+nearest disc (the same directions).
 Both paths are driven the way a TorchRL collector drives them (``step_and_maybe_reset``), with a
 fixed random action so the policy costs nothing. Medians over repeats; this machine is shared
 and noisy, so read the ratios, measured side by side, rather than the absolute numbers.
@@ -28,6 +31,7 @@ import torch
 
 from bench_swarm_shield import swarm_scene  # the swarm benchmarks' one density rule
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv, MultiDroneParallelEnv
+from safe_torchrl.envs import route
 
 OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
@@ -84,13 +88,24 @@ def main() -> None:
         print(f"| {r['path']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['env_steps_per_s'] / pz_rate:,.0f}× |")
     swarm = []
     for n in args.sizes:
-        for observation in ("paper", "route") if n <= args.route_max else ("paper",):
+        variants = [("paper", None)]
+        if n <= args.route_max:
+            variants.append(("route", None))
+            if swarm_scene(n).n_obstacles + n - 1 > route.SQUARING_MAX:  # the squaring closure, side by side
+                variants.append(("route", "squaring"))
+        for observation, closure in variants:
             scene = swarm_scene(n, max_steps=10_000, observation=observation)
             steps = max(5, 2000 // n) // (4 if args.quick else 1) + 1
-            rate = steps_per_second(MultiDroneEnv(scene, num_envs=8, seed=0), steps, repeats) * n
+            default_max = route.SQUARING_MAX
+            route.SQUARING_MAX = 10**9 if closure == "squaring" else default_max
+            try:
+                rate = steps_per_second(MultiDroneEnv(scene, num_envs=8, seed=0), steps, repeats) * n
+            finally:
+                route.SQUARING_MAX = default_max
             swarm.append({"n_drones": n, "n_obstacles": scene.n_obstacles, "world_size": scene.world_size,
-                          "observation": observation, "agent_steps_per_s": rate})
-            print(f"MultiDroneEnv N={n:<4d} {observation:<6s} {rate:>12,.0f} agent-steps/s", flush=True)
+                          "observation": observation if closure is None else f"{observation} ({closure} closure)",
+                          "agent_steps_per_s": rate})
+            print(f"MultiDroneEnv N={n:<4d} {swarm[-1]['observation']:<26s} {rate:>12,.0f} agent-steps/s", flush=True)
     if swarm:
         print("\n| N | M | side km | observation | agent-steps/s | µs per agent-step |\n|---:|---:|---:|---|---:|---:|")
         for r in swarm:
