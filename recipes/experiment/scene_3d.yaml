@@ -6,6 +6,8 @@
 resume: auto
 env:
   dim: 3
+collector:
+  total_frames: 960000   # at the default 480k this scene did not learn (0.00; docs/experiment_log.md)
 logger:
   group: scene_3d
 hydra:

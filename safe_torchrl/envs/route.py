@@ -26,10 +26,9 @@ The turn is continuous where the segment stops being blocked (the edge is then a
 the side chosen is self-reinforcing: moving towards the nearer edge makes it nearer. It is a
 local rule (like the tangent-bug planner), not a shortest path, and teammates are taken where
 they are now. With teammates the route also goes round a teammate parked at its target beside an
-obstacle — the other vertex a greedy drone is held at. A hand-written controller that follows it
-under the shield gets home in 0.96–0.98 of the default scenes (test seeds 1000, 2000, 3000),
-against 0.70–0.73 straight at the target, and 0.82 (seed 1000) round the obstacles alone
-(``benchmarks/bench_baseline.py``).
+obstacle — the other vertex a greedy drone is held at. ``benchmarks/bench_baseline.py`` measures a
+hand-written controller that follows it under the shield against one that flies straight at the
+target (docs/benchmarks.md).
 """
 
 from __future__ import annotations
