@@ -617,9 +617,10 @@ class VmasShield(VmasState):
         radius = max((_radius(a) for a in agents if a.collide), default=_radius(agents[0])) \
             if o["drone_radius"] is None else float(o["drone_radius"])
         kwargs = {**self._LAYER_DEFAULTS, **o["layer_kwargs"]}
+        bounds = _bounds(world)
         if o["rows"] == "discrete":
-            kwargs.update(step_model=_step_model(world, agents), bounds=_bounds(world))
-        elif _bounds(world) is not None:
+            kwargs.update(step_model=_step_model(world, agents), bounds=bounds)
+        elif bounds is not None:
             # measured (benchmarks/probe_vmas_sota.py): agents pinned at the clamp touch bodies while
             # every QP is certified and no slack is used; say so once, where the shield is built
             warnings.warn(
