@@ -17,7 +17,7 @@ defaults:
 resume: auto
 threads: 1                       # one core per run, two runs side by side
 collector:
-  total_frames: 480000           # per-run budget, the default's: 150 iterations (17–25 min a run two at a time on 20 Dec)
+  total_frames: 480000           # per-run budget, the default's: 150 iterations (8–28 min a run two at a time here, with the machine's load)
 eval:
   interval: 25
 logger:
