@@ -23,7 +23,8 @@ obstacle in one step is two) into:
   shield could have avoided. For a CBF policy these are the number to read.
 
 It also gives the step of the last contact in each episode, and each policy's test success and
-collisions.
+collisions; and for a shielded policy the agent-steps where the QP needed slack (no safe action
+existed), split the same way, with those of a drone touching nothing at that state.
 """
 
 from __future__ import annotations
@@ -57,8 +58,9 @@ def main() -> None:
     torch.set_num_threads(2)
     rows = {}
     print("| policy | success | contact-steps / drone / episode | episodes starting in contact | contact-steps: "
-          "in those / in the others | after free | last contact step (median, max) |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+          "in those / in the others | after free | last contact step (median, max) "
+          "| slack agent-steps: in those / in the others / touching nothing | last slack step |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for path in args.checkpoint:
         actor, scenario, cfg, _ = load_policy(path)
         if cfg.env.init != "unsafe":
@@ -75,7 +77,9 @@ def main() -> None:
         print(f"| {name} | {row['success_rate']:.2f} | {row['contact_steps_per_drone_per_episode']:.2f} "
               f"| {row['episodes_starting_in_contact']} | {row['contact_steps_in_episodes_starting_in_contact']} / "
               f"{row['contact_steps_in_other_episodes']} | {row['contact_steps_after_free']} "
-              f"| {row['last_contact_step_median']:.0f}, {row['last_contact_step_max']} |")
+              f"| {row['last_contact_step_median']:.0f}, {row['last_contact_step_max']} "
+              + (f"| {row['slack_steps_in_episodes_starting_in_contact']} / {row['slack_steps_in_other_episodes']} / "
+                 f"{row['slack_steps_while_free']} | {row['last_slack_step_max']} |" if "slack_steps" in row else "| – | – |"))
     write(rows, args.out, episodes=args.episodes, seed=args.seed)
 
 

@@ -523,6 +523,12 @@ def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
     A state's contacts use the env's rule (:func:`safe_torchrl.envs.dynamics.contacts`); the
     flags ``collision_team|obstacle`` [E, T, N] are those of the states after each step, and the
     start state [E, N] is evaluated here from the recorded positions.
+
+    With shield diagnostics in the record (``slack`` [E, T, N], the slack of the action taken at
+    state t), the agent-steps where no safe action existed are split the same way: in episodes
+    that start with a contact or not, and those of a drone in contact with nothing at that state
+    (``slack_steps_while_free``; a drone inside a safety distance it does not touch, as a UI start
+    may place it, can still need slack there), with the step of the last one.
     """
     tr = trajectories
     geo = dynamics.geometry(torch.as_tensor(tr["positions"][:, 0]), torch.as_tensor(tr["targets"]),
@@ -538,6 +544,20 @@ def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
     starts = start.any(-1)
     touched = counts.sum(-1) > 0  # [E, T]
     last = [int(np.nonzero(touched[e])[0].max()) + 1 if touched[e].any() else 0 for e in range(len(counts))]
+    out = {}
+    if tr.get("slack") is not None:
+        needed = np.asarray(tr["slack"]) > 0  # [E, T, N]: the action at state t needed slack
+        per_episode = needed.sum(axis=(1, 2))
+        slack_steps = needed.any(-1)  # [E, T]
+        last_slack = [int(np.nonzero(slack_steps[e])[0].max()) + 1 if slack_steps[e].any() else 0
+                      for e in range(len(needed))]
+        out = {
+            "slack_steps": int(needed.sum()),
+            "slack_steps_in_episodes_starting_in_contact": int(per_episode[starts].sum()),
+            "slack_steps_in_other_episodes": int(per_episode[~starts].sum()),
+            "slack_steps_while_free": int((needed & ~contact[:, :-1]).sum()),
+            "last_slack_step_max": int(max(last_slack)),
+        }
     return {
         "episodes": int(len(counts)),
         "contact_steps_per_drone_per_episode": float(counts.sum() / (counts.shape[0] * counts.shape[2])),
@@ -550,4 +570,5 @@ def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
         "episodes_with_contact_after_free": int((after_free.sum(axis=(1, 2)) > 0).sum()),
         "last_contact_step_max": int(max(last)),
         "last_contact_step_median": float(np.median([s for s in last if s > 0])) if any(last) else 0.0,
+        **out,
     }
