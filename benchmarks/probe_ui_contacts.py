@@ -74,12 +74,12 @@ def main() -> None:
             folder = Path(path).parent
             name = (folder.parent if folder.name == "checkpoints" else folder).name
         rows[name] = {"checkpoint": checkpoint_label(path), "algorithm": cfg.algorithm, "safety": cfg.safety, **row}
+        slack = (f"{row['slack_steps_in_episodes_starting_in_contact']} / {row['slack_steps_in_other_episodes']} / "
+                 f"{row['slack_steps_while_free']} | {row['last_slack_step_max']}" if "slack_steps" in row else "– | –")
         print(f"| {name} | {row['success_rate']:.2f} | {row['contact_steps_per_drone_per_episode']:.2f} "
               f"| {row['episodes_starting_in_contact']} | {row['contact_steps_in_episodes_starting_in_contact']} / "
               f"{row['contact_steps_in_other_episodes']} | {row['contact_steps_after_free']} "
-              f"| {row['last_contact_step_median']:.0f}, {row['last_contact_step_max']} "
-              + (f"| {row['slack_steps_in_episodes_starting_in_contact']} / {row['slack_steps_in_other_episodes']} / "
-                 f"{row['slack_steps_while_free']} | {row['last_slack_step_max']} |" if "slack_steps" in row else "| – | – |"))
+              f"| {row['last_contact_step_median']:.0f}, {row['last_contact_step_max']} | {slack} |")
     write(rows, args.out, episodes=args.episodes, seed=args.seed)
 
 

@@ -517,6 +517,11 @@ def failure_modes(trajectories: Dict[str, np.ndarray], scenario: DroneScenario, 
             "teammate_barrier": int(on_team.sum()), "short": int(is_short.sum()), "other": int(other.sum())}
 
 
+def _last_step(flags: np.ndarray) -> list:
+    """Per episode of ``flags`` [E, T], the 1-based step of its last flagged step (0 for none)."""
+    return [int(np.nonzero(row)[0].max()) + 1 if row.any() else 0 for row in flags]
+
+
 def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
     """Split the contact-steps of recorded ``trajectories`` (see :func:`safe_torchrl.evaluation.evaluate`).
 
@@ -542,21 +547,17 @@ def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
     after_free = counts * free[:, :-1]  # contacts at state t+1 of a drone that was free at some state <= t
     steps = counts.sum(axis=(1, 2))  # per episode
     starts = start.any(-1)
-    touched = counts.sum(-1) > 0  # [E, T]
-    last = [int(np.nonzero(touched[e])[0].max()) + 1 if touched[e].any() else 0 for e in range(len(counts))]
+    last = _last_step(counts.sum(-1) > 0)
     out = {}
     if tr.get("slack") is not None:
         needed = np.asarray(tr["slack"]) > 0  # [E, T, N]: the action at state t needed slack
         per_episode = needed.sum(axis=(1, 2))
-        slack_steps = needed.any(-1)  # [E, T]
-        last_slack = [int(np.nonzero(slack_steps[e])[0].max()) + 1 if slack_steps[e].any() else 0
-                      for e in range(len(needed))]
         out = {
             "slack_steps": int(needed.sum()),
             "slack_steps_in_episodes_starting_in_contact": int(per_episode[starts].sum()),
             "slack_steps_in_other_episodes": int(per_episode[~starts].sum()),
             "slack_steps_while_free": int((needed & ~contact[:, :-1]).sum()),
-            "last_slack_step_max": int(max(last_slack)),
+            "last_slack_step_max": int(max(_last_step(needed.any(-1)))),
         }
     return {
         "episodes": int(len(counts)),

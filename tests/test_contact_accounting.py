@@ -28,7 +28,6 @@ def test_contacts_are_split_into_start_contacts_and_contacts_after_a_drone_was_f
     obstacle[0, 2, 0] = False  # without the late contact every contact is the start's
     got = contact_accounting(record, r)
     assert got["contact_steps_after_free"] == 0 and got["last_contact_step_max"] == 1
-
     assert "slack_steps" not in got  # no shield diagnostics in the record, no slack keys
 
 
