@@ -22,7 +22,8 @@ obstacle in one step is two) into:
 - those of a drone *after* its first contact-free state ("after free"): contacts the policy and
   shield could have avoided. For a CBF policy these are the number to read.
 
-It also gives the step of the last contact in each episode, and each policy's test success and
+It also gives the episodes with a contact-step (a success needs none, so these bound the success
+rate), the step of the last contact in each episode, and each policy's test success and
 collisions; and for a shielded policy the agent-steps where the QP needed slack (no safe action
 existed), split the same way, with those of a drone touching nothing at that state.
 """
@@ -57,10 +58,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     rows = {}
-    print("| policy | success | contact-steps / drone / episode | episodes starting in contact | contact-steps: "
+    print("| policy | success | contact-steps / drone / episode | episodes starting in contact | episodes with a contact-step | contact-steps: "
           "in those / in the others | after free | last contact step (median, max) "
           "| slack agent-steps: in those / in the others / touching nothing | last slack step |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for path in args.checkpoint:
         actor, scenario, cfg, _ = load_policy(path)
         if cfg.env.init != "unsafe":
@@ -77,7 +78,8 @@ def main() -> None:
         slack = (f"{row['slack_steps_in_episodes_starting_in_contact']} / {row['slack_steps_in_other_episodes']} / "
                  f"{row['slack_steps_while_free']} | {row['last_slack_step_max']}" if "slack_steps" in row else "– | –")
         print(f"| {name} | {row['success_rate']:.2f} | {row['contact_steps_per_drone_per_episode']:.2f} "
-              f"| {row['episodes_starting_in_contact']} | {row['contact_steps_in_episodes_starting_in_contact']} / "
+              f"| {row['episodes_starting_in_contact']} | {row['episodes_with_contact']} "
+              f"| {row['contact_steps_in_episodes_starting_in_contact']} / "
               f"{row['contact_steps_in_other_episodes']} | {row['contact_steps_after_free']} "
               f"| {row['last_contact_step_median']:.0f}, {row['last_contact_step_max']} | {slack} |")
     write(rows, args.out, episodes=args.episodes, seed=args.seed)

@@ -527,7 +527,10 @@ def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
 
     A state's contacts use the env's rule (:func:`safe_torchrl.envs.dynamics.contacts`); the
     flags ``collision_team|obstacle`` [E, T, N] are those of the states after each step, and the
-    start state [E, N] is evaluated here from the recorded positions.
+    start state [E, N] is evaluated here from the recorded positions. ``episodes_with_contact``
+    counts the episodes with a contact-step as the evaluation counts them (after a step, so a start
+    contact parted by the first step is not one); a success needs none, so ``1 - episodes_with_contact
+    / episodes`` bounds the success rate.
 
     With shield diagnostics in the record (``slack`` [E, T, N], the slack of the action taken at
     state t), the agent-steps where no safe action existed are split the same way: in episodes
@@ -565,6 +568,7 @@ def contact_accounting(trajectories: dict, drone_radius: float) -> dict:
         "episodes_starting_in_contact": int(starts.sum()),
         "drones_starting_in_contact": int(start.sum()),
         "contact_steps": int(steps.sum()),
+        "episodes_with_contact": int((steps > 0).sum()),
         "contact_steps_in_episodes_starting_in_contact": int(steps[starts].sum()),
         "contact_steps_in_other_episodes": int(steps[~starts].sum()),
         "contact_steps_after_free": int(after_free.sum()),

@@ -19,7 +19,7 @@ def test_contacts_are_split_into_start_contacts_and_contacts_after_a_drone_was_f
               "radii": np.full((e, 1), 0.1), "collision_team": team, "collision_obstacle": obstacle}
     got = contact_accounting(record, r)
     assert got["episodes_starting_in_contact"] == 1 and got["drones_starting_in_contact"] == 2
-    assert got["contact_steps"] == 3
+    assert got["contact_steps"] == 3 and got["episodes_with_contact"] == 1
     assert got["contact_steps_in_episodes_starting_in_contact"] == 3 and got["contact_steps_in_other_episodes"] == 0
     assert got["contact_steps_after_free"] == 1 and got["episodes_with_contact_after_free"] == 1
     assert got["last_contact_step_max"] == 3 and got["last_contact_step_median"] == 3
@@ -28,6 +28,9 @@ def test_contacts_are_split_into_start_contacts_and_contacts_after_a_drone_was_f
     obstacle[0, 2, 0] = False  # without the late contact every contact is the start's
     got = contact_accounting(record, r)
     assert got["contact_steps_after_free"] == 0 and got["last_contact_step_max"] == 1
+    team[0, 0] = False  # a start contact parted by the first step is no contact-step: no episode has one
+    got = contact_accounting(record, r)
+    assert got["episodes_starting_in_contact"] == 1 and got["episodes_with_contact"] == 0
     assert "slack_steps" not in got  # no shield diagnostics in the record, no slack keys
 
 
