@@ -9,7 +9,8 @@ numbers}), ``summary.md`` (the tables), ``figures/`` — per initialisation (``s
 ``fig6_reward.png``, ``fig7_train_collisions.png``, ``fig9_trajectories.png`` (one test round
 per algorithm, seed-0 policies) and ``fig10_drone1.png`` (MADDPG-CBF's drone 1 in it), and
 ``fig8_test_collisions.png`` for all — and the small policies of ``ship_seeds`` under
-``policies/<alg>_<init>_seed<s>.pt``. Unfinished runs are listed, not summarised.
+``policies/<alg>_<init>_seed<s>.pt``, or, for a one-run experiment, ``ship_as=policy.pt`` writes its
+one shipped policy to ``out_dir/policy.pt`` instead. Unfinished runs are listed, not summarised.
 ``inits=[unsafe]`` summarises one half of a sweep (e.g. when the halves ran on different
 machines): its entries replace that half's in an existing ``summary.json``/``claims.json`` of
 ``out_dir`` and the other half's are kept.
@@ -111,6 +112,11 @@ def main(cfg: DictConfig) -> None:
     runs = [r for r in runs if r["init"] in inits]
     if not runs:
         raise SystemExit(f"no finished run with init in {inits} under {cfg.sweep_dir} ({len(pending)} unfinished)")
+    shipped = [r for r in runs if r["seed"] in cfg.ship_seeds]
+    ship_as = cfg.get("ship_as")
+    if ship_as is not None and (len(shipped) != 1 or Path(ship_as).name != ship_as or not ship_as.endswith(".pt")):
+        raise SystemExit(f"ship_as={ship_as!r} names the file of a one-run experiment's policy (a bare *.pt name), "
+                         f"but {len(shipped)} runs have a seed in ship_seeds={list(cfg.ship_seeds)}")
     summary = summarize(runs)
     claims = {init: paper_claims(summary, init) for init in inits}
     summary, claims = keep_other_inits(out, summary, claims, inits)
@@ -145,14 +151,13 @@ def main(cfg: DictConfig) -> None:
     plot_test_collisions(summary, figures / "fig8_test_collisions.png")
 
     # ship the small policies
-    ship = out / "policies"
-    for r in runs:
-        if r["seed"] in cfg.ship_seeds:
-            ship.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(Path(r["dir"]) / "checkpoints" / "policy.pt", ship / f"{r['name']}_{r['init']}_seed{r['seed']}.pt")
+    for r in shipped:
+        dest = out / ship_as if ship_as else out / "policies" / f"{r['name']}_{r['init']}_seed{r['seed']}.pt"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(Path(r["dir"]) / "checkpoints" / "policy.pt", dest)
     print(table(summary))
     print(f"{len(runs)} finished runs, {len(pending)} unfinished: {[str(d) for d in pending]}")
-    print(f"wrote {out}/summary.json, claims.json, summary.md, figures/ and policies/")
+    print(f"wrote {out}/summary.json, claims.json, summary.md, figures/ and {ship_as or 'policies/'}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 # Beyond the paper: the default scene in 3-D (3 drones, 2 spherical obstacles in a 2 km cube),
 # MADDPG-CBF on the recipe's defaults (docs/scenes.md).
 #   python recipes/maddpg_cbf.py +experiment=scene_3d
-#   python recipes/summarize.py sweep_dir=runs/scene_3d out_dir=results/scene_3d
+#   python recipes/summarize.py sweep_dir=runs/scene_3d out_dir=results/scene_3d ship_as=policy.pt
 resume: auto
 env:
   dim: 3

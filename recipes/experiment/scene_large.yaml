@@ -5,7 +5,7 @@
 # grows with the swarm so the scene is not just crowded; episodes grow with the world so the
 # farthest target stays reachable (4.24 km / 0.1 km/s + 10 s < 75 s).
 #   python recipes/maddpg_cbf.py +experiment=scene_large
-#   python recipes/summarize.py sweep_dir=runs/scene_large out_dir=results/scene_large
+#   python recipes/summarize.py sweep_dir=runs/scene_large out_dir=results/scene_large ship_as=policy.pt
 #   python benchmarks/bench_swarm_transfer.py        # the policy at 6, 12, 24 and 48 drones
 resume: auto
 env:

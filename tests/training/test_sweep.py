@@ -1,6 +1,7 @@
 """The reproduction sweep: hydra multirun on the joblib launcher, resume-in-place, summarizer, figures."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,20 @@ def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tm
         proc = _run("summarize.py", f"sweep_dir={sweep}", f"out_dir={tmp_path}", f"inits={inits}", check=False)
         assert proc.returncode != 0 and message in proc.stderr, (inits, proc.stderr[-2000:])
     assert list(tmp_path.iterdir()) == []  # refused before writing anything
+    # two shipped runs cannot both be the one-run experiment's policy.pt
+    proc = _run("summarize.py", f"sweep_dir={sweep}", f"out_dir={tmp_path}", "ship_as=policy.pt", check=False)
+    assert proc.returncode != 0 and "ship_as='policy.pt'" in proc.stderr and "2 runs" in proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_one_run_experiment_ships_its_policy_as_policy_pt(tiny_sweep, tmp_path, _run):
+    sweep, _, _ = tiny_sweep
+    one = tmp_path / "runs"
+    shutil.copytree(next(r["dir"] for r in find_runs(sweep)[0] if r["name"] == "maddpg_cbf"), one / "maddpg_cbf")
+    out = tmp_path / "out"
+    _run("summarize.py", f"sweep_dir={one}", f"out_dir={out}", "episodes=2", "ship_as=policy.pt")
+    assert (out / "policy.pt").read_bytes() == (one / "maddpg_cbf" / "checkpoints" / "policy.pt").read_bytes()
+    assert not (out / "policies").exists()
 
 
 def test_the_slurm_launcher_config_composes():
