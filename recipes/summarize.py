@@ -114,9 +114,12 @@ def main(cfg: DictConfig) -> None:
         raise SystemExit(f"no finished run with init in {inits} under {cfg.sweep_dir} ({len(pending)} unfinished)")
     shipped = [r for r in runs if r["seed"] in cfg.ship_seeds]
     ship_as = cfg.get("ship_as")
-    if ship_as is not None and (len(shipped) != 1 or Path(ship_as).name != ship_as or not ship_as.endswith(".pt")):
-        raise SystemExit(f"ship_as={ship_as!r} names the file of a one-run experiment's policy (a bare *.pt name), "
-                         f"but {len(shipped)} runs have a seed in ship_seeds={list(cfg.ship_seeds)}")
+    if ship_as is not None:
+        if not isinstance(ship_as, str) or Path(ship_as).name != ship_as or not ship_as.endswith(".pt"):
+            raise SystemExit(f"ship_as={ship_as!r} must be a bare file name ending in .pt, e.g. ship_as=policy.pt")
+        if len(shipped) != 1:
+            raise SystemExit(f"ship_as={ship_as!r} ships a one-run experiment's policy, but {len(shipped)} runs have "
+                             f"a seed in ship_seeds={list(cfg.ship_seeds)}; leave ship_as out to ship them to policies/")
     summary = summarize(runs)
     claims = {init: paper_claims(summary, init) for init in inits}
     summary, claims = keep_other_inits(out, summary, claims, inits)

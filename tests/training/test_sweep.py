@@ -89,6 +89,8 @@ def test_the_summarizer_summarises_only_the_asked_initialisations(tiny_sweep, tm
     # two shipped runs cannot both be the one-run experiment's policy.pt
     proc = _run("summarize.py", f"sweep_dir={sweep}", f"out_dir={tmp_path}", "ship_as=policy.pt", check=False)
     assert proc.returncode != 0 and "ship_as='policy.pt'" in proc.stderr and "2 runs" in proc.stderr
+    proc = _run("summarize.py", f"sweep_dir={sweep}", f"out_dir={tmp_path}", "ship_as=../policy.pt", check=False)
+    assert proc.returncode != 0 and "must be a bare file name" in proc.stderr
     assert list(tmp_path.iterdir()) == []
 
 
