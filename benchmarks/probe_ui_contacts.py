@@ -58,8 +58,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     rows = {}
-    print("| policy | success | contact-steps / drone / episode | episodes starting in contact | episodes with a contact-step | contact-steps: "
-          "in those / in the others | after free | last contact step (median, max) "
+    print("| policy | success | contact-steps / drone / episode | episodes starting in contact "
+          "| episodes with a contact-step | contact-steps: in those / in the others | after free "
+          "| last contact step (median, max) "
           "| slack agent-steps: in those / in the others / touching nothing | last slack step |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for path in args.checkpoint:
@@ -75,8 +76,10 @@ def main() -> None:
             folder = Path(path).parent
             name = (folder.parent if folder.name == "checkpoints" else folder).name
         rows[name] = {"checkpoint": checkpoint_label(path), "algorithm": cfg.algorithm, "safety": cfg.safety, **row}
-        slack = (f"{row['slack_steps_in_episodes_starting_in_contact']} / {row['slack_steps_in_other_episodes']} / "
-                 f"{row['slack_steps_while_free']} | {row['last_slack_step_max']}" if "slack_steps" in row else "– | –")
+        slack = "– | –"  # an unshielded policy has no slack
+        if "slack_steps" in row:
+            slack = (f"{row['slack_steps_in_episodes_starting_in_contact']} / {row['slack_steps_in_other_episodes']} "
+                     f"/ {row['slack_steps_while_free']} | {row['last_slack_step_max']}")
         print(f"| {name} | {row['success_rate']:.2f} | {row['contact_steps_per_drone_per_episode']:.2f} "
               f"| {row['episodes_starting_in_contact']} | {row['episodes_with_contact']} "
               f"| {row['contact_steps_in_episodes_starting_in_contact']} / "

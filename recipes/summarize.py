@@ -116,7 +116,8 @@ def main(cfg: DictConfig) -> None:
     ship_as = cfg.get("ship_as")
     if ship_as is not None:
         if not isinstance(ship_as, str) or Path(ship_as).name != ship_as or not ship_as.endswith(".pt"):
-            raise SystemExit(f"ship_as={ship_as!r} must be a bare file name ending in .pt, e.g. ship_as=policy.pt")
+            raise SystemExit(f"ship_as={ship_as!r} must be a bare file name ending in .pt, "
+                             "e.g. ship_as=policy.pt")
         if len(shipped) != 1:
             raise SystemExit(f"ship_as={ship_as!r} ships a one-run experiment's policy, but {len(shipped)} runs have "
                              f"a seed in ship_seeds={list(cfg.ship_seeds)}; leave ship_as out to ship them to policies/")

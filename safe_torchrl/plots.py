@@ -61,7 +61,8 @@ def plot_curves(curves: Dict[str, Dict[str, List[Curve]]], ylabel: str, path, *,
             x = seeds[0][0][:n]
             y = np.stack([c[1][:n] for c in seeds])
             color = COLORS.get(name)
-            ax.plot(x, y.mean(0), color=color, label=f"{_label(name)} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''})")
+            count = f"{len(seeds)} seed" + ("s" if len(seeds) != 1 else "")
+            ax.plot(x, y.mean(0), color=color, label=f"{_label(name)} ({count})")
             if len(seeds) > 1:
                 ax.fill_between(x, y.min(0), y.max(0), color=color, alpha=0.2, linewidth=0)
         if log:
