@@ -22,11 +22,12 @@ from omegaconf import DictConfig, OmegaConf
 from safe_torchrl.assist import RouteAssist
 from safe_torchrl.evaluation import evaluate, failure_modes
 
-from safe_torchrl.training import load_policy, make_env
+from safe_torchrl.training import load_policy, make_env, refuse_unknown_keys
 
 
 @hydra.main(config_path=".", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    refuse_unknown_keys(cfg, open_keys=("shield", "env"))  # those two are checked against the saved run
     if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
         raise ValueError(f"config episodes={cfg.episodes!r} is invalid: must be a positive int")
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)

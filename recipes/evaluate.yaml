@@ -12,3 +12,7 @@ hydra:
     dir: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}
   job:
     chdir: false
+  callbacks:
+    recipe_check:        # unknown +keys are refused before the run directory is written
+      _target_: safe_torchrl.training.RecipeCheck
+      open_keys: [shield, env]   # checked against the saved run

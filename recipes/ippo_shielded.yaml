@@ -49,3 +49,6 @@ hydra:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_ippo_shield-${shield}_s${seed}
   job:
     chdir: false
+  callbacks:
+    recipe_check:        # unknown +keys are refused before the run directory is written
+      _target_: safe_torchrl.training.RecipeCheck

@@ -27,11 +27,11 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from tqdm import tqdm
 
-from safe_torchrl.checkpoint import atomic_save, export_policy, load, rng_state, set_rng_state
+from safe_torchrl.checkpoint import RESUME_KEYS, atomic_save, export_policy, load, rng_state, set_rng_state
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
 from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env,
-                                  make_scenario, register_schema, validate_config)
+                                  make_scenario, refuse_unknown_keys, register_schema, validate_config)
 
 register_schema()  # env.*, shield.*, model.* default to the library's own values (maddpg_cbf.yaml)
 
@@ -43,6 +43,7 @@ def crossed(before: int, after: int, every: int) -> bool:
 
 @hydra.main(config_path=".", config_name="maddpg_cbf", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    refuse_unknown_keys(cfg)
     validate_config(cfg)
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     ckpt_path = run_dir / "checkpoints" / "last.pt"
@@ -77,7 +78,7 @@ def main(cfg: DictConfig) -> None:
     checkpoint = None
     resume = ckpt_path.exists() if cfg.resume == "auto" else cfg.resume  # "auto": sweeps re-run in place
     if resume:
-        checkpoint = load(ckpt_path)
+        checkpoint = load(ckpt_path, RESUME_KEYS)
         loss.load_state_dict(checkpoint["loss"])
         opt_actor.load_state_dict(checkpoint["opt_actor"])
         opt_critic.load_state_dict(checkpoint["opt_critic"])

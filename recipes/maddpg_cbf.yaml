@@ -66,3 +66,6 @@ hydra:
     subdir: ${algorithm}_${safety}_${env.init}_s${seed}
   job:
     chdir: false
+  callbacks:
+    recipe_check:        # unknown +keys and a bad resume are refused before the run directory is written
+      _target_: safe_torchrl.training.RecipeCheck

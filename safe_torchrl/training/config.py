@@ -23,7 +23,8 @@ from safe_torchrl.models import ACTIONS, DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST, E
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
-           "route_assist", "upgrade_config", "require", "require_positive_ints", "validate_config"]
+           "route_assist", "upgrade_config", "require", "require_positive_ints", "validate_config", "unknown_keys",
+           "refuse_unknown_keys"]
 
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
@@ -199,3 +200,40 @@ def validate_config(cfg: DictConfig) -> None:
     need(0 < float(cfg.optim.tau) <= 1, "optim.tau", "in (0, 1]")
     need(0 < float(cfg.exploration.anneal_fraction) <= 1, "exploration.anneal_fraction", "in (0, 1]")
     make_scenario(cfg)
+
+
+def unknown_keys(cfg: DictConfig, base: DictConfig, open_keys=()) -> list:
+    """Dotted keys of ``cfg`` that ``base`` lacks (``hydra`` and the subtrees in ``open_keys`` aside)."""
+    def walk(node: dict, ref: dict, prefix: str):
+        for key, value in node.items():
+            path = f"{prefix}{key}"
+            if path in open_keys or (not prefix and key == "hydra"):
+                continue
+            if key not in ref:
+                yield path
+            elif isinstance(value, dict) and isinstance(ref[key], dict):
+                yield from walk(value, ref[key], path + ".")
+
+    tree = lambda c: OmegaConf.to_container(c, resolve=False, throw_on_missing=False)  # noqa: E731
+    return sorted(walk(tree(cfg), tree(base), ""))
+
+
+def refuse_unknown_keys(cfg: DictConfig, open_keys=(), config_name: Optional[str] = None) -> None:
+    """Refuse keys the running recipe's yaml does not have, however they were added.
+
+    Hydra refuses ``foo=1`` for an unknown ``foo`` but lets ``+foo=1`` and ``++foo=1`` add it,
+    where a typo would then be silently ignored. This composes the recipe's own config without
+    overrides and compares: ``+experiment=...`` (a config group, adding no key) passes; a key
+    under ``open_keys`` (e.g. evaluate's ``shield``, checked against the saved run) passes.
+    Call it inside a ``hydra.main`` task or callback (``config_name``: the recipe's, default the
+    running job's).
+    """
+    from hydra import compose
+    from hydra.core.hydra_config import HydraConfig
+
+    base = compose(config_name=config_name or HydraConfig.get().job.config_name)
+    extra = unknown_keys(cfg, base, open_keys)
+    if extra:
+        raise ValueError(f"unknown config keys {extra} (added with + or ++): the recipe has no such option; "
+                         f"its options are {sorted(k for k in base if k != 'hydra')} and their subkeys "
+                         "(python recipes/<recipe>.py --cfg job lists them)")

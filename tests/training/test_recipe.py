@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from safe_torchrl.checkpoint import RESUME_KEYS, load
+
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "maddpg_cbf.py"
 TINY = [
@@ -60,8 +62,8 @@ def test_resume_continues_exactly(tmp_path, run):
     (b / "checkpoints").mkdir(parents=True)
     shutil.copyfile(a / "checkpoints" / "iter_00002.pt", b / "checkpoints" / "last.pt")
     run(b, *common, "resume=true")
-    final_a = torch.load(a / "checkpoints" / "iter_00003.pt", weights_only=False)
-    final_b = torch.load(b / "checkpoints" / "last.pt", weights_only=False)
+    final_a = load(a / "checkpoints" / "iter_00003.pt", RESUME_KEYS)  # (also: what the recipe writes loads as data)
+    final_b = load(b / "checkpoints" / "last.pt", RESUME_KEYS)
     assert final_b["state"]["frames"] == final_a["state"]["frames"] == 240
     for key, value in final_a["loss"].items():
         assert torch.equal(value, final_b["loss"][key]), key  # networks and targets, bit for bit
@@ -80,7 +82,7 @@ def test_sigterm_leaves_a_loadable_checkpoint(tmp_path):
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0, out[-2000:]
-    ckpt = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    ckpt = load(tmp_path / "checkpoints" / "last.pt", RESUME_KEYS)
     assert 0 < ckpt["state"]["frames"] < 800000
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["completed"] is False and summary["frames"] == ckpt["state"]["frames"]
@@ -133,6 +135,32 @@ def test_the_recipe_refuses_a_bad_config_before_writing_anything(tmp_path, overr
     assert not (tmp_path / "checkpoints").exists()
 
 
+def test_an_added_unknown_key_is_refused_before_anything_is_written(tmp_path, compose_recipe, run):
+    from safe_torchrl.training.config import unknown_keys
+
+    base = compose_recipe()
+    assert unknown_keys(compose_recipe("+nonexistent_key=3", "++collector.foo=1"), base) == [
+        "collector.foo", "nonexistent_key"]
+    assert unknown_keys(compose_recipe("+experiment=scene_large", "seed=3"), base) == []  # a group adds no key
+    for override in ("+nonexistent_key=3", "++optim.lr_typo=1"):
+        proc = run(tmp_path / "run", override, check=False)
+        assert proc.returncode != 0 and override.lstrip("+").split("=")[0] in proc.stderr + proc.stdout
+        assert not (tmp_path / "run").exists()  # hydra wrote nothing: the check ran first
+
+
+@pytest.mark.parametrize("damage", ["truncate", "empty", "foreign"])
+def test_a_failed_resume_leaves_the_run_directory_exactly_as_it_was(tmp_path, damage, run):
+    run(tmp_path)
+    last = tmp_path / "checkpoints" / "last.pt"
+    data = last.read_bytes()
+    last.write_bytes({"truncate": data[: len(data) // 2], "empty": b"", "foreign": b"\x89PNG\r\n\x1a\n" + data[:64]}[damage])
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.rglob("*") if p.is_file()}
+    proc = run(tmp_path, "resume=true", "seed=7", check=False)
+    assert proc.returncode != 0 and str(last) in proc.stderr + proc.stdout  # the error names the file
+    after = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.rglob("*") if p.is_file()}
+    assert after == before  # .hydra/ and the log included
+
+
 def test_two_collector_workers_train_and_evaluate(tmp_path, run):
     run(tmp_path, "collector.num_workers=2", "safety=filter")
     summary = json.loads((tmp_path / "eval.json").read_text())
@@ -145,7 +173,7 @@ def test_asynchronous_workers_train_with_the_same_updates_per_frame(tmp_path, ru
     run(tmp_path, "collector.num_workers=2", "collector.sync=false")
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["frames"] == 160 and summary["completed"] and summary["train_collisions_per_drone"] == 0.0
-    ckpt = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    ckpt = load(tmp_path / "checkpoints" / "last.pt", RESUME_KEYS)
     assert ckpt["state"]["iteration"] == 2
     assert ckpt["opt_actor"]["state"][0]["step"] == 4  # 4 batches × 1 update
     rows = (tmp_path / "csv").rglob("*.csv")
