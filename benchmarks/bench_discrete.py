@@ -3,6 +3,13 @@
     python benchmarks/bench_discrete.py            # writes benchmarks/out/bench_discrete.json
     python benchmarks/bench_discrete.py --quick    # 8 scenes per cell, continuous rows only on one period
     python benchmarks/bench_discrete.py --out benchmarks/results/bench_discrete.json   # the committed reference
+    python benchmarks/bench_discrete.py --large 300 --out benchmarks/results/bench_discrete_large.json
+
+``--large K``: instead, K random configurations in large worlds at margin 0 (20-1,000 km, drones of
+0.5-10 m, speeds that cross a good part of the world in an episode, each with one of the three
+nominals), where the simulator's float32 rounding at the drones' coordinates exceeds a guard
+relative to the safety distance: the default rows, and beside them the same rows with the
+rounding term of their guard removed (``rounding_bound`` at 0: the guard before it existed).
 
 Margin 0 (the paper has none), from the env's safe starts, with nominal actions random (2× the
 box) or adversarial (5× thrust at the nearest obstacle / at the swarm's centre). The grid:
@@ -32,7 +39,7 @@ import torch
 from tqdm import tqdm
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
-from safe_torchrl.safety import HOCBFSafetyTransform
+from safe_torchrl.safety import HOCBFSafetyTransform, discrete
 from safe_torchrl.testing.invariance import POLICIES
 
 DTS = (0.25, 0.5, 1.0, 2.0)
@@ -70,15 +77,94 @@ def clearances(td, sc: DroneScenario, substeps: int = 16):
     return out
 
 
+def _draw_large(g: torch.Generator):
+    """One random large-world configuration: (DroneScenario kwargs, pole, nominal)."""
+    uniform = lambda a, b: a + (b - a) * float(torch.rand((), generator=g))  # noqa: E731
+    log_uniform = lambda a, b: math.exp(uniform(math.log(a), math.log(b)))  # noqa: E731
+    world, steps, dt = log_uniform(20.0, 1000.0), 150, DTS[int(uniform(0, len(DTS)))]
+    v_max = world / (steps * dt) * uniform(0.3, 1.0)  # crosses a good part of the world in an episode
+    drone_radius = log_uniform(0.0005, 0.01)
+    scene = dict(n_drones=int(uniform(3, 17)), n_obstacles=int(uniform(1, 7)), dim=2 if uniform(0, 1) < 0.6 else 3,
+                 world_size=world, drone_radius=drone_radius, obstacle_radius=log_uniform(0.001, 0.02) * world ** 0.5,
+                 barrier_margin=0.0, dt=dt, v_max=v_max, u_max=v_max / (dt * uniform(2, 20)), max_steps=steps,
+                 target_tolerance=drone_radius, observation="paper")
+    return scene, POLES[int(uniform(0, len(POLES)))], list(POLICIES)[int(uniform(0, len(POLICIES)))]
+
+
+def _rollout(sc: DroneScenario, pole: float, policy: str, envs: int, seed: int, kind: str = "discrete"):
+    shield = HOCBFSafetyTransform.from_scenario(sc, rows=kind, poles=(pole, pole), escape_distance=None,
+                                                differentiable=False)
+    env = MultiDroneEnv(sc, num_envs=envs, seed=seed).append_transform(shield)
+    with torch.no_grad():
+        td = env.rollout(sc.max_steps, POLICIES[policy](sc))
+    info, shield = td["next", "agents", "info"], td["next", "agents", "shield"]
+    contact = (info["collision_team"] | info["collision_obstacle"]).squeeze(-1)
+    slack = shield["slack"].squeeze(-1) > 0
+    healthy = ~slack & shield["qp_ok"].squeeze(-1)
+    return td, {"agent_steps": contact.numel(), "contact_steps": int(contact.sum()),
+                "contact_steps_healthy": int((contact & healthy).sum()), "slack_steps": int(slack.sum()),
+                "qp_not_ok": int((~shield["qp_ok"]).sum())}
+
+
+def large_worlds(configs: int, envs: int, seed: int, out: str) -> None:
+    """The ``--large`` grid (module docstring)."""
+    g = torch.Generator().manual_seed(seed)
+    rounding_bound = discrete.rounding_bound
+    no_rounding = lambda position, *a, **k: position.new_zeros(position.shape[:-1])  # noqa: E731
+    rows, start_all = [], time.perf_counter()
+    for k in tqdm(range(configs), desc="configurations"):
+        scene, pole, policy = _draw_large(g)
+        sc = DroneScenario(**scene)
+        row = {"config": k, **scene, "poles": pole, "policy": policy}
+        for name, bound in (("default", rounding_bound), ("no rounding term", no_rounding)):
+            discrete.rounding_bound = bound
+            try:
+                td, counts = _rollout(sc, pole, policy, envs, seed + k)
+            finally:
+                discrete.rounding_bound = rounding_bound
+            row[name] = {**counts, "min_clearance": clearances(td, sc)[0]}
+        rows.append(row)
+    print("\n| rows | world (km) | configurations | agent-steps | contact-steps | of them healthy | agent-steps with "
+          "slack | configurations with a contact or slack | smallest clearance (m) |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    summary = {}
+    bands = ((20, 50), (50, 150), (150, 400), (400, 1000))
+    for name in ("default", "no rounding term"):
+        for lo, hi in (*bands, (20, 1000)):
+            sel = [r for r in rows if lo <= r["world_size"] < hi or (hi == 1000 and r["world_size"] == hi)]
+            if not sel:
+                continue
+            cells = [r[name] for r in sel]
+            s = summary.setdefault(name, {})[f"{lo}-{hi}"] = {
+                "configurations": len(sel), **{key: sum(c[key] for c in cells) for key in (
+                    "agent_steps", "contact_steps", "contact_steps_healthy", "slack_steps", "qp_not_ok")},
+                "configurations_bad": sum(c["contact_steps"] > 0 or c["slack_steps"] > 0 for c in cells),
+                "min_clearance": min(c["min_clearance"] for c in cells)}
+            label = f"**{lo}-{hi}**" if (lo, hi) == (20, 1000) else f"{lo}-{hi}"
+            print(f"| {name} | {label} | {s['configurations']} | {s['agent_steps']:,} | {s['contact_steps']:,} | "
+                  f"{s['contact_steps_healthy']:,} | {s['slack_steps']:,} | {s['configurations_bad']} | "
+                  f"{s['min_clearance'] * 1e3:+.2f} |")
+    result = {"benchmark": "bench_discrete --large", "configurations": configs, "envs": envs, "seed": seed,
+              "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+              "seconds": time.perf_counter() - start_all, "summary": summary, "rows": rows}
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--large", type=int, default=0, metavar="K", help="K random large-world configurations instead")
     parser.add_argument("--envs", type=int, default=24)
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--out", default=str(OUT / "bench_discrete.json"))
     args = parser.parse_args()
     torch.set_num_threads(2)
+    if args.large:
+        out = args.out if args.out != str(OUT / "bench_discrete.json") else str(OUT / "bench_discrete_large.json")
+        return large_worlds(args.large, 8 if args.envs == 24 else args.envs, args.seed, out)
     envs = 8 if args.quick else args.envs
     cells = list(itertools.product(DTS, POLES, U_MAX, SCENES, POLICIES, ROWS))
     if args.quick:
@@ -90,27 +176,20 @@ def main() -> None:
         kind, margin = ROWS[mode]
         sc = DroneScenario(**SCENES[scene], dt=dt, u_max=u_max, barrier_margin=margin, max_steps=args.steps,
                            observation="paper")
+        start = time.perf_counter()
         try:
-            shield = HOCBFSafetyTransform.from_scenario(sc, rows=kind, poles=(pole, pole), escape_distance=None,
-                                                        differentiable=False)
+            td, counts = _rollout(sc, pole, policy, envs, args.seed, kind)
         except ValueError as err:  # the continuous rows' margin check: recorded, not run
             refused.append({"rows": mode, "dt": dt, "poles": pole, "u_max": u_max, "scene": scene, "policy": policy,
                             "refused": str(err)})
             continue
-        env = MultiDroneEnv(sc, num_envs=envs, seed=args.seed).append_transform(shield)
-        start = time.perf_counter()
-        with torch.no_grad():
-            td = env.rollout(args.steps, POLICIES[policy](sc))
-        info, shield = td["next", "agents", "info"], td["next", "agents", "shield"]
-        contact = (info["collision_team"] | info["collision_obstacle"]).squeeze(-1)
-        slack = shield["slack"].squeeze(-1) > 0
-        healthy = ~slack & shield["qp_ok"].squeeze(-1)
         sampled, between = clearances(td, sc)
         rows.append({
             "rows": mode, "dt": dt, "poles": pole, "u_max": u_max, "scene": scene, "policy": policy,
-            "agent_steps": contact.numel(), "contact_steps": int(contact.sum()),
-            "contact_steps_healthy": int((contact & healthy).sum()), "slack_share": float(slack.float().mean()),
-            "qp_not_ok": int((~shield["qp_ok"]).sum()), "min_clearance": sampled, "min_clearance_between": between,
+            "agent_steps": counts["agent_steps"], "contact_steps": counts["contact_steps"],
+            "contact_steps_healthy": counts["contact_steps_healthy"],
+            "slack_share": counts["slack_steps"] / counts["agent_steps"],
+            "qp_not_ok": counts["qp_not_ok"], "min_clearance": sampled, "min_clearance_between": between,
             "between_bound": -math.sqrt(sc.dim) * u_max * dt * dt / 8, "seconds": time.perf_counter() - start,
         })
     summary = {}

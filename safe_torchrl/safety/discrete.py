@@ -44,19 +44,20 @@ computed with the lower index first), so they agree on n and on g.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional, Tuple
 
 import torch
 
 from safe_torchrl.safety.barriers import _dot, _is_finite, _is_int, _nearest, _pairs, _take, _with_speed_and_box
 
-__all__ = ["StepModel", "discrete_rows", "stopping_barriers", "decay_from_pole", "ROUNDING_GUARD"]
+__all__ = ["StepModel", "discrete_rows", "stopping_barriers", "decay_from_pole", "rounding_bound", "ROUNDING_GUARD"]
 
-#: Relative guard added to every safety distance (δ·(1 + guard)): the env integrates in float32,
-#: so a drone resting on its barrier can read a hair inside it after a step (~1e-7 km). Within the
-#: guard a row asks only "no nearer", which braking always meets; 1e-4·δ is 3 cm at δ = 0.3 km.
+#: Relative part of the guard added to every safety distance: δ·(1 + guard) plus the absolute part
+#: that covers the simulator's own rounding at the bodies' coordinates (:func:`rounding_bound`).
+#: Within the guard a row asks only "no nearer", which braking always meets; 1e-4·δ is 3 cm at δ = 0.3 km.
 ROUNDING_GUARD = 1e-4
+
 
 
 @dataclass(frozen=True)
@@ -74,12 +75,16 @@ class StepModel:
     alpha_u: float
     beta_v: float
     beta_u: float
+    #: floating-point position updates in one step (VMAS: its substeps), for :func:`rounding_bound`
+    updates: int = field(default=1, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("alpha_v", "alpha_u", "beta_v", "beta_u"):
             value = getattr(self, name)
             if not _is_finite(value):
                 raise ValueError(f"StepModel.{name} must be a finite number, got {value!r}")
+        if not (_is_int(self.updates) and self.updates >= 1):
+            raise ValueError(f"StepModel.updates must be an int >= 1, got {self.updates!r}")
         if not (self.alpha_v >= 0 and self.alpha_u > 0 and 0 < self.beta_v <= 1 and self.beta_u > 0):
             raise ValueError(f"StepModel needs alpha_v >= 0, alpha_u > 0, 0 < beta_v <= 1, beta_u > 0, got {self}")
 
@@ -103,7 +108,7 @@ class StepModel:
             raise ValueError(f"drag must be a number in [0, 1), got {drag!r}")
         keep = 1.0 - float(drag)
         return cls(alpha_v=zoh.alpha_v * keep, alpha_u=zoh.beta_u**2 * (substeps + 1) / (2 * substeps), beta_v=keep,
-                   beta_u=zoh.beta_u)
+                   beta_u=zoh.beta_u, updates=int(substeps))
 
     def segment_gain(self, v_max: float, u_max: float) -> float:
         """The smallest c with S(x⁺) ⊆ S(x) under braking for every speed s ≤ ``v_max``.
@@ -117,6 +122,42 @@ class StepModel:
         last = self.alpha_v - self.alpha_u * self.beta_v / self.beta_u
         full = (self.alpha_v * s - self.alpha_u * a) / ((1.0 - self.beta_v) * s + self.beta_u * a)
         return max(full, last, 0.0)
+
+
+def rounding_bound(position: torch.Tensor, reach: torch.Tensor, *, state_eps: float, motion: float, c: float,
+                   v_max: float, updates: int) -> torch.Tensor:
+    """e [*B, N]: a bound on how far one simulated step moves a drone's stopping segment away from
+    the step the rows predict, through the simulator's rounding alone.
+
+    A simulator whose state has unit precision ``state_eps`` = ε (``torch.finfo(dtype).eps``:
+    2⁻²³ in float32; half an ulp is ε/2 relative) rounds a position coordinate twice per update
+    (p + v·dt, then + ½dt²·u), by at most ε·S in all, S the largest coordinate either end of the
+    segment can have after the step (now, plus one step's ``motion``); and a velocity coordinate
+    by at most (updates + d + 3)·ε/2·v_max (the sums, then the speed clamp's norm, division and
+    product), which the far end p⁺ + c·v⁺ carries c times. Over the d axes:
+
+        e = √d·ε·(updates·S + c·(updates + d + 3)/2·v_max).
+
+    That is the position rounding that grows with |p|, which a guard relative to δ alone does
+    not cover in large worlds (3.6 cm at 720 km with float32).
+    """
+    d = position.shape[-1]
+    ends = torch.maximum(position.abs().amax(-1), (position + reach).abs().amax(-1)) + motion
+    return (math.sqrt(d) * state_eps) * (updates * ends + c * (updates + d + 3) / 2 * v_max)
+
+
+def _guards(base, eta, gamma: float):
+    """(inflation ι, tolerance τ) of rows with safety distance ``base`` whose one-step rounding is at most ``eta``.
+
+    The rows keep δ = base + ι, ι = max(10⁻⁴·base, ½·10⁻⁴·base + 3η + η/γ), and within
+    τ = ι − η − η/γ of it ask only "no nearer". A rounded step lands at most η short of what a
+    row asked: in that band g ≥ −τ − η, below it g⁺ ≥ (1 − γ)·g − η, so g stays above
+    −max(τ + η, η/γ) > −ι and the distance to ``base`` stays positive. Where the rounding is
+    small (every scene a few km across) ι is the relative guard alone and τ almost all of it.
+    """
+    drift = eta * (1.0 + 1.0 / gamma)
+    inflation = torch.clamp_min(0.5 * ROUNDING_GUARD * base + 2 * eta + drift, ROUNDING_GUARD * base)
+    return inflation, inflation - drift
 
 
 def decay_from_pole(pole: float, dt: float) -> float:
@@ -207,7 +248,7 @@ def _team_terms(position, reach, other, delta):
 def _row(n, m_i, g, share, gamma, tolerance, position, velocity, *, step: StepModel, c: float):
     """(G, h) of nᵀu ≥ β (as −nᵀu − ε ≤ −β): S(x⁺) no nearer along n than m_i − share·γ·g.
 
-    Within ``tolerance`` inside the barrier (float rounding of the last step, not a real
+    Within ``tolerance`` inside the (guarded) barrier (the simulator's rounding, not a real
     violation) the decay term is dropped: "no nearer", which braking meets; deeper inside
     (an unsafe start) the row asks to recover at the rate γ, which may need slack.
     """
@@ -276,6 +317,7 @@ def discrete_rows(
     sensing_radius: Optional[float] = None,
     bounds: Optional[Tuple[Tuple[float, float], ...]] = None,
     n_rows: Optional[int] = None,
+    state_eps: float = 0.0,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """(G, h) of every drone's safety QP with the discrete-time rows (the module docstring).
 
@@ -284,17 +326,18 @@ def discrete_rows(
     rows per bounded axis, the speed row, 2·d box rows, then inert padding to ``n_rows``;
     G [*B, N, m, d+1], h [*B, N, m]; the last column is −1 on barrier rows (the slack, in units
     of acceleration). A wall is a half-space the stopping segment must stay in, with the same
-    row (share 1), so braking meets it too. Options are assumed checked (the layer checks them
-    once, at construction).
+    row (share 1), so braking meets it too. ``state_eps``: the unit precision of the simulated
+    state (``torch.finfo(dtype).eps`` of the simulator's dtype; 0: exact arithmetic), whose
+    rounding at the bodies' coordinates every guard covers (:func:`rounding_bound`). Options
+    are assumed checked (the layer checks them once, at construction).
     """
     *batch, n, d = position.shape
     device = position.device
     c = step.segment_gain(v_max, u_max)
     reach = c * velocity
-    guard = 1.0 + ROUNDING_GUARD
     rows_G, rows_h = [], []
-    row = lambda terms, share, delta: _row(*terms, share, gamma, ROUNDING_GUARD * delta, position, velocity,  # noqa: E731
-                                           step=step, c=c)
+    row = lambda terms, share, tolerance: _row(*terms, share, gamma, tolerance, position, velocity,  # noqa: E731
+                                               step=step, c=c)
 
     # one period moves a stopping segment by at most `motion` (its start by the step, its far end by
     # the step and c·Δv): a body whose barrier exceeds the pair's motion cannot reach H < 0 by the
@@ -302,17 +345,21 @@ def discrete_rows(
     root_d = math.sqrt(d)
     motion = (step.alpha_v * v_max + step.alpha_u * root_d * u_max
               + c * ((1.0 - step.beta_v) * v_max + step.beta_u * root_d * u_max))
+    # each drone's one-step rounding [*B, N]: 0 in exact arithmetic; it grows with the coordinates
+    err = rounding_bound(position, reach, state_eps=state_eps, motion=motion, c=c, v_max=v_max, updates=step.updates)
 
     if obstacle_position.shape[-2] > 0:
         m = obstacle_position.shape[-2]
-        delta = ((drone_radius + obstacle_radius.unsqueeze(-2) + margin) * guard).expand(*batch, n, m)
+        base = (drone_radius + obstacle_radius.unsqueeze(-2) + margin).expand(*batch, n, m)
+        inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (obstacles do not move)
+        delta = base + inflation
         terms = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacle_position.unsqueeze(-3), delta)
         keep = None
         if max_obstacles is not None and max_obstacles < m:
             keep = _keep(terms[2], max_obstacles, motion)
             terms = (_take(terms[0], keep), terms[1].gather(-1, keep), terms[2].gather(-1, keep))
-            delta = delta.gather(-1, keep)
-        G, h = row(terms, 1.0, delta)
+            delta, tolerance = delta.gather(-1, keep), tolerance.gather(-1, keep)
+        G, h = row(terms, 1.0, tolerance)
         if sensing_radius is not None:
             o = obstacle_position.unsqueeze(-3).expand(*batch, n, m, d)
             o = o if keep is None else _take(o, keep)
@@ -322,13 +369,16 @@ def discrete_rows(
 
     if n > 1:
         other = _others(n, device).expand(*batch, n, n - 1)
-        delta_t = (2 * drone_radius + margin) * guard
+        base = 2 * drone_radius + margin
+        # both drones of a pair round: the pair's η is the sum, the same seen from either side
+        inflation, tolerance = _guards(base, err.unsqueeze(-1) + err.gather(-1, other.flatten(-2)).view_as(other), gamma)
+        delta_t = base + inflation
         terms = _team_terms(position, reach, other, delta_t)
         if max_neighbours is not None and max_neighbours < n - 1:
             keep = _keep(terms[2], max_neighbours, 2 * motion)  # (the same for both drones of a pair)
             terms = (_take(terms[0], keep), terms[1].gather(-1, keep), terms[2].gather(-1, keep))
-            other = other.gather(-1, keep)
-        G, h = row(terms, 0.5, delta_t)
+            other, delta_t, tolerance = other.gather(-1, keep), delta_t.gather(-1, keep), tolerance.gather(-1, keep)
+        G, h = row(terms, 0.5, tolerance)
         if sensing_radius is not None:
             centre = _norm(position.unsqueeze(-2) - _take(position.unsqueeze(-3).expand(*batch, n, n, d), other))
             G, h = _sense(G, h, centre, delta_t, sensing_radius, terms[2], 2 * motion)
@@ -346,10 +396,11 @@ def discrete_rows(
             for w, (axis, side, _) in enumerate(walls):
                 nrm[w, axis] = side
             scale = position.new_tensor([abs(wall) + 1.0 for *_, wall in walls])
-            level = position.new_tensor([side * wall for _, side, wall in walls]) + ROUNDING_GUARD * scale
+            inflation, tolerance = _guards(scale, err.unsqueeze(-1), gamma)
+            level = position.new_tensor([side * wall for _, side, wall in walls]) + inflation
             nrm = nrm.expand(*batch, n, len(walls), d)
             m_i = _lowest(nrm, position.unsqueeze(-2), reach.unsqueeze(-2))
-            G, h = row((nrm, m_i, m_i - level), 1.0, scale)
+            G, h = row((nrm, m_i, m_i - level), 1.0, tolerance)
             rows_G.append(G)
             rows_h.append(h)
     return _with_speed_and_box(rows_G, rows_h, velocity, u_max=u_max, v_max=v_max, k_v=k_v, n_rows=n_rows)

@@ -282,11 +282,13 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
     def rows(self, position, velocity, obstacle_position, obstacle_radius):
         """(G, h) of every drone's QP, [*B, N, m, d+1] and [*B, N, m], for the layer's rows and options."""
         _check_inputs(position, position, velocity, obstacle_position, obstacle_radius)
-        return self._rows(position, velocity, obstacle_position, obstacle_radius)
+        return self._rows(position, velocity, obstacle_position, obstacle_radius, state_dtype=position.dtype)
 
-    def _rows(self, position, velocity, obstacle_position, obstacle_radius):
+    def _rows(self, position, velocity, obstacle_position, obstacle_radius, state_dtype):
         if self.rows_mode == "discrete":
-            return discrete_rows(position, velocity, obstacle_position, obstacle_radius, **self.discrete_kwargs)
+            # the state arrives in the simulator's precision: the rows' guards cover its rounding
+            return discrete_rows(position, velocity, obstacle_position, obstacle_radius, **self.discrete_kwargs,
+                                 state_eps=torch.finfo(state_dtype).eps)
         return _hocbf_rows(position, velocity, obstacle_position, obstacle_radius, **self.row_kwargs)
 
     def project(
@@ -312,7 +314,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             nominal, position, velocity = nominal.detach(), position.detach(), velocity.detach()
         d = nominal.shape[-1]
         state = [x.to(sd) for x in (position, velocity, obstacle_position, obstacle_radius)]
-        G, h = self._rows(*state)
+        G, h = self._rows(*state, state_dtype=position.dtype)
         # Into the box first: beyond it the nominal asks for nothing executable, and a nominal far
         # outside would otherwise drive the soft stage's slack (and the QP's round-off) with its size.
         u_max = self.row_kwargs["u_max"]

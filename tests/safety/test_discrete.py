@@ -226,3 +226,53 @@ def test_a_row_bound_is_a_floor_never_a_reason_to_drop_a_body_that_could_matter(
     o, R = td["obstacles", "position"][:, -1].double(), td["obstacles", "radius"][:, -1].double()
     G, _ = layer.rows(p, v, o, R)
     assert G.shape[-2] > 1 + 1 + 1 + 4
+
+
+@pytest.mark.parametrize("world, dim", [(2.0, 2), (35.0, 2), (700.0, 2), (700.0, 3)])
+def test_the_rounding_bound_covers_a_float32_step_at_any_coordinates(world, dim):
+    """|simulated − exact| of both ends of the next stopping segment ≤ rounding_bound, from float32 states."""
+    from safe_torchrl.envs import dynamics
+    from safe_torchrl.safety.discrete import rounding_bound
+
+    g = torch.Generator().manual_seed(int(world) + dim)
+    dt, v_max, u_max, shape = 0.5, 0.1, 0.02, (4096, 4, dim)
+    p = (torch.rand(shape, generator=g, dtype=torch.float64) * world).float()
+    v = torch.randn(shape, generator=g)
+    v = v / v.norm(dim=-1, keepdim=True) * torch.rand((*shape[:-1], 1), generator=g) * v_max * 1.05  # some clamped
+    u = (torch.rand(shape, generator=g) * 2 - 1) * u_max
+    step = StepModel.zoh(dt)
+    c = step.segment_gain(v_max, u_max)
+    motion = step.alpha_v * v_max + step.alpha_u * math.sqrt(dim) * u_max + c * step.beta_u * math.sqrt(dim) * u_max
+    p32, v32 = dynamics.integrate(p, v, u, dt, v_max)  # the simulator as written
+    p64, v64 = dynamics.integrate(p.double(), v.double(), u.double(), dt, v_max)  # the step the rows predict
+    bound = rounding_bound(p.double(), c * v.double(), state_eps=torch.finfo(torch.float32).eps, motion=motion, c=c,
+                           v_max=v_max, updates=1)
+    near = (p32.double() - p64).norm(dim=-1)
+    far = (p32.double() + c * v32.double() - (p64 + c * v64)).norm(dim=-1)
+    assert (near <= bound).all() and (far <= bound).all()
+    assert float(torch.maximum(near, far).max() / bound.max()) > 0.05  # a bound of the right size, not a huge one
+
+
+def test_margin_zero_in_a_large_world_makes_no_contact_where_a_guard_relative_to_delta_did(monkeypatch):
+    """35 km world, 1 m drones, full thrust at the nearest obstacle, margin 0: float32 rounding at
+    the coordinates (~4 mm) exceeds 1e-4·δ (0.2 mm); a guard without the rounding term touches."""
+    from safe_torchrl.envs import MultiDroneEnv
+    from safe_torchrl.safety import HOCBFSafetyTransform, discrete
+    from safe_torchrl.testing.invariance import at_nearest_obstacle
+
+    sc = DroneScenario(n_drones=9, n_obstacles=4, world_size=35.581452900924006, drone_radius=0.0010845718173519117,
+                       obstacle_radius=0.02398763938181558, barrier_margin=0.0, dt=0.5, v_max=0.2490219004464373,
+                       u_max=0.15038054340799933, max_steps=150, target_tolerance=0.001, observation="paper")
+
+    def contacts_and_slack():
+        env = MultiDroneEnv(sc, num_envs=8, seed=33).append_transform(
+            HOCBFSafetyTransform.from_scenario(sc, poles=(0.4, 0.4), escape_distance=None, differentiable=False))
+        with torch.no_grad():
+            td = env.rollout(sc.max_steps, at_nearest_obstacle(sc))
+        info = td["next", "agents", "info"]
+        return int((info["collision_team"] | info["collision_obstacle"]).sum()), int((td["next", "agents", "shield",
+                                                                                          "slack"] > 0).sum())
+
+    assert contacts_and_slack() == (0, 0)
+    monkeypatch.setattr(discrete, "rounding_bound", lambda position, *a, **k: position.new_zeros(position.shape[:-1]))
+    assert contacts_and_slack()[0] > 0  # the scene is one where rounding matters
