@@ -21,7 +21,12 @@ and the trained MADDPG-CBF policy (by default the shipped one, results/default/p
 trained and with the escape added at test time; a policy trained with the route assist also runs
 with the assist removed (the learned actor alone), one trained without it with the assist added.
 For each: success with its Wilson 95 % interval, collisions, slack share, and where the drones
-that did not arrive ended (failure_modes).
+that did not arrive ended (failure_modes); and how fast and smoothly they got home
+(evaluation.efficiency_metrics: share of drones that arrive, mean arrival and completion step,
+completion time, path ratio, control effort, action rate overall and at the target, the latter
+over u_max), with each policy's completion time over the route follower's ("route-following +
+shield") on the episodes both solve (evaluation.completion_ratio; the learned policy's is also
+written at the top level of the JSON as ``learned_completion_ratio_to_route``).
 """
 
 from __future__ import annotations
@@ -39,19 +44,34 @@ OUT = ROOT / "benchmarks" / "out"  # git-ignored; the committed references are i
 from safe_torchrl.training import load_policy, shield_kwargs
 from safe_torchrl.assist import RouteAssist
 from safe_torchrl.baselines import GoToTargetController
-from safe_torchrl.evaluation import evaluate, failure_modes
+from safe_torchrl.evaluation import EFFICIENCY_METRICS, completion_ratio, evaluate, failure_modes
 from safe_torchrl.safety import HOCBFSafetyLayer
 
 
-def compare(policies: dict, scenario, episodes: int, seed: int) -> dict:
-    """Evaluate every policy on the same test scenes; print and return success, collisions, slack, failure classes."""
-    rows = {}
+ROUTE = "route-following + shield"  # the reference of the completion-time ratios
+LEARNED = "MADDPG-CBF (shipped)"
+
+
+def _cell(value, fmt: str) -> str:
+    return "–" if value is None else format(value, fmt)
+
+
+def compare(policies: dict, scenario, episodes: int, seed: int, reference: str = ROUTE) -> dict:
+    """Evaluate every policy on the same test scenes; print and return success, collisions, slack, failure
+    classes, the efficiency metrics and the completion-time ratio to ``reference`` on the episodes both solve."""
+    rows, solved, completion = {}, {}, {}
     for name, policy in policies.items():
         m = evaluate(policy, scenario, episodes=episodes, seed=seed, record=True)
         rows[name] = {k: m[k] for k in ("success_rate", "success_ci_low", "success_ci_high",
-                                         "collisions_per_drone", "slack_share")}
+                                         "collisions_per_drone", "slack_share", *EFFICIENCY_METRICS)}
         rows[name]["failure_modes"] = failure_modes(m["trajectories"], scenario)
+        solved[name] = [bool(x) for x in m["per_episode"]["success"]]
+        completion[name] = m["per_episode"]["completion_step"]
         print(f"{name}: success {m['success_rate']:.2f}", flush=True)
+    for name, row in rows.items():  # on the episodes both solve (success: all home, no contact)
+        both = [a and b for a, b in zip(solved[name], solved[reference])] if reference in rows else []
+        ratio = completion_ratio(completion[name], completion[reference], both) if both else None
+        row["completion_ratio_to_route"], row["completion_ratio_episodes"] = ratio, sum(both)
     classes = list(next(iter(rows.values()))["failure_modes"])
     print(f"\n{episodes} test episodes (seed {seed}), {scenario.n_drones} drones each; drones by where they ended:\n")
     print("| policy | success [95 % CI] | collisions / drone | slack share | " + " | ".join(classes) + " |")
@@ -60,6 +80,18 @@ def compare(policies: dict, scenario, episodes: int, seed: int) -> dict:
         print(f"| {name} | {r['success_rate']:.2f} [{r['success_ci_low']:.2f}, {r['success_ci_high']:.2f}] | "
               f"{r['collisions_per_drone']:.3g} | {r['slack_share']:.4%} | "
               + " | ".join(str(r["failure_modes"][c]) for c in classes) + " |")
+    print(f"\nHow fast and smoothly (dt = {scenario.dt} s, u_max = {scenario.u_max} km/s²); completion over "
+          f"{reference!r} on the episodes both solve (their count):\n")
+    print("| policy | drones arrive | arrival step | completion step | completion s | completion / route (n) "
+          "| path ratio | effort km²/s³ | action rate km/s² | at target km/s² | at target / u_max |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for name, r in rows.items():
+        print(f"| {name} | {r['arrival_share']:.3f} | {_cell(r['arrival_step_mean'], '.1f')} | "
+              f"{_cell(r['completion_step_mean'], '.1f')} | {_cell(r['completion_time_mean_s'], '.1f')} | "
+              f"{_cell(r['completion_ratio_to_route'], '.3f')} ({r['completion_ratio_episodes']}) | "
+              f"{_cell(r['path_ratio_mean'], '.3f')} | {_cell(r['control_effort_mean'], '.3g')} | "
+              f"{_cell(r['action_rate_mean'], '.3g')} | {_cell(r['action_rate_at_target_mean'], '.3g')} | "
+              f"{_cell(r['action_rate_at_target_per_umax'], '.3f')} |")
     return rows
 
 
@@ -122,8 +154,12 @@ def main() -> None:
         policies["MADDPG-CBF (shipped) + route assist at test"] = TensorDictSequential(
             *learned[:-1], RouteAssist.from_scenario(scenario, blend=tuple(args.assist)), learned[-1])
     rows = compare(policies, scenario, args.episodes, args.seed)
+    learned = {"policy": LEARNED, "reference": ROUTE, "ratio": rows[LEARNED]["completion_ratio_to_route"],
+               "episodes": rows[LEARNED]["completion_ratio_episodes"]}
+    print(f"\n{LEARNED} completion time / {ROUTE}'s on the {learned['episodes']} episodes both solve: "
+          f"{_cell(learned['ratio'], '.3f')}")
     write(rows, args.out, checkpoint=checkpoint_label(args.checkpoint), episodes=args.episodes, seed=args.seed,
-          escape_distance=args.escape)
+          escape_distance=args.escape, learned_completion_ratio_to_route=learned)
 
 
 if __name__ == "__main__":

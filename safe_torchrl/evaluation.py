@@ -1,12 +1,15 @@
 """Deterministic evaluation of (shielded) policies on :class:`MultiDroneEnv`, with honest intervals.
 
-Three layers, each usable on its own:
+Four layers, each usable on its own:
 
 * :func:`wilson_interval`: the Wilson score interval of a success count (well behaved at 0/n and
   n/n, where the normal approximation collapses to a zero-width interval);
 * :func:`episode_metrics`: pure accounting on a [E, T] rollout (one episode per env): success,
   reached-at-end, reached-ever, collisions per drone, reward, and the safety shield's
   diagnostics when the rollout carries them;
+* :func:`efficiency_metrics`: how fast and how smoothly the drones get home (arrival and
+  completion steps, path ratio, control effort, action rate), per episode and drone and in summary,
+  from a trajectory; :func:`completion_ratio` compares two controllers on the episodes both complete;
 * :func:`evaluate`: runs ``episodes`` deterministic episodes in one batched env and returns the
   metrics (and, on request, the trajectories as numpy arrays for plots).
 
@@ -48,8 +51,8 @@ from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 
 __all__ = ["wilson_interval", "episode_metrics", "shield_metrics", "evaluate", "failure_modes", "barrier_gaps",
-           "contact_accounting",
-           "SHIELD_METRICS"]
+           "contact_accounting", "efficiency_metrics", "completion_ratio",
+           "SHIELD_METRICS", "EFFICIENCY_METRICS"]
 
 #: Keys of the shield metrics; they are None when the rollout carries no shield diagnostics.
 SHIELD_METRICS = (
@@ -60,6 +63,18 @@ SHIELD_METRICS = (
     "intervention_share",
     "active_rows_mean",
     "qp_fail_share",
+)
+#: Keys of the efficiency metrics (:func:`efficiency_metrics`); None where nothing defines them.
+EFFICIENCY_METRICS = (
+    "arrival_share",
+    "arrival_step_mean",
+    "completion_step_mean",
+    "completion_time_mean_s",
+    "path_ratio_mean",
+    "control_effort_mean",
+    "action_rate_mean",
+    "action_rate_at_target_mean",
+    "action_rate_at_target_per_umax",
 )
 #: An intervention (‖u_safe − u_nom‖) above this counts as the shield changing the action.
 INTERVENTION_THRESHOLD = 1e-6
@@ -286,17 +301,13 @@ def shield_metrics(rollout: TensorDictBase) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- trajectories
-def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: list) -> Dict[str, np.ndarray]:
-    """Numpy arrays for plots; see :func:`evaluate` for the list."""
-    e, t = rollout.batch_size
-    a = lambda x: x.detach().cpu().numpy()  # noqa: E731
+def _motion(rollout: TensorDictBase, scenario: DroneScenario) -> Dict[str, Optional[torch.Tensor]]:
+    """Positions [E, T+1, N, d] (index 0: the initial state), targets [E, N, d], executed and
+    nominal actions [E, T, N, d] (nominal None when absent) of a [E, T] rollout."""
     first = rollout[:, 0]
     position = torch.cat(
         [first.get(("agents", "position")).unsqueeze(1), rollout.get(("next", "agents", "position"))], 1
     )
-    target = first.get(("agents", "target"))  # static
-    obstacles = first.get(("obstacles", "position"))
-    radius = first.get(("obstacles", "radius"))
     # Executed action: the transform's safe action when the env is shielded, else the policy's.
     safe = _get(rollout, ("next", "agents", "safe_action"))
     policy_action = rollout.get(("agents", "action"))
@@ -304,6 +315,18 @@ def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: lis
     nominal = _get(rollout, ("agents", "nominal_action"))
     if nominal is None and safe is not None:
         nominal = policy_action  # under a transform the policy's own action is the nominal one
+    return {"position": position, "target": first.get(("agents", "target")),  # targets are static
+            "executed": executed, "nominal": nominal}
+
+
+def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: list) -> Dict[str, np.ndarray]:
+    """Numpy arrays for plots; see :func:`evaluate` for the list."""
+    a = lambda x: x.detach().cpu().numpy()  # noqa: E731
+    first = rollout[:, 0]
+    motion = _motion(rollout, scenario)
+    position, target, executed, nominal = (motion[k] for k in ("position", "target", "executed", "nominal"))
+    obstacles = first.get(("obstacles", "position"))
+    radius = first.get(("obstacles", "radius"))
     # Barriers h = ‖Δp‖² − δ², δ_t = 2 r_d + margin and δ_k = r_d + R_k + margin (the safety layer's).
     delta_t = scenario.team_safety_distance
     diff = position.unsqueeze(-2) - position.unsqueeze(-3)  # [E, T+1, N, N, d]
@@ -341,6 +364,201 @@ def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: lis
         out["slack"] = a(source.get("slack").squeeze(-1))
         out["intervention"] = a(source.get("intervention").squeeze(-1))
     return out
+
+
+# ---------------------------------------------------------------------------------------- efficiency
+def _mean_or_none(values: np.ndarray) -> Optional[float]:
+    """The mean of the finite entries of ``values`` (NaN marks an undefined one), None when there are none."""
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else None
+
+
+def efficiency_metrics(trajectories: Dict[str, np.ndarray], scenario: DroneScenario) -> dict:
+    """How fast and how smoothly each drone gets home, from a recorded trajectory.
+
+    ``trajectories`` holds, as :func:`evaluate` records them (E episodes, T steps, N drones, d dims):
+    ``positions`` [E, T+1, N, d] (index s is the state after s actions, s = 0 the initial state),
+    ``targets`` [E, N, d] and ``actions`` [E, T, N, d], the executed ones (u_t is applied at state
+    t and leads to state t+1). Optional: ``reached`` [E, T, N], the env's flags of states 1..T;
+    when present they decide "within ζ" there, so that the arrivals agree with the accounting of
+    :func:`episode_metrics` to the last bit (the initial state always uses the positions). Other
+    keys are ignored. With ζ = ``scenario.target_tolerance``, Δt = ``scenario.dt``, d_s = ‖target −
+    p_s‖ and w_s = [d_s ≤ ζ] (per episode and drone):
+
+    * **arrival step** k = min{s ∈ 0..T : w_s = w_{s+1} = … = w_T = 1}, the first state from which
+      the drone stays within ζ until the end; undefined (NaN) when w_T = 0. A drone that is home
+      and leaves again has not arrived until it is back for good. A drone arrives exactly when it is
+      home at the last step, so the share of drones that arrive equals ``reach_rate``;
+    * **completion step** of an episode: max over its drones of k, defined only when every drone
+      arrives (those are the reached-at-end episodes); its **time** is k·Δt seconds;
+    * **path length** L = Σ_{s<k} ‖p_{s+1} − p_s‖ (up to the arrival step) over the **straight-line
+      distance** D = d_0 from start to target: **path ratio** L / D, for drones that arrive and start
+      farther than ζ from their target (NaN otherwise). It is ≥ (D − ζ)/D, so it can dip just below 1;
+    * **control effort** Σ_{t<T} ‖u_t‖²·Δt (km²/s³) over the whole episode, every drone;
+    * **action rate**: the mean of ‖u_t − u_{t−1}‖ over t = 1..T−1 (km/s², NaN when T = 1); **at
+      target**: the same mean over the steps t ≥ k+1, i.e. the pairs of actions both applied at
+      states ≥ k, inside ζ for good (NaN when the drone does not arrive or arrives at k ≥ T − 1).
+      A drone hovering under bang-bang thrust ±u_max on one axis has an action rate of 2·u_max
+      there, a smooth hover 0; ``action_rate_at_target_per_umax`` is the summary over u_max.
+
+    Returns:
+        Per episode and drone, numpy float64 [E, N] with NaN where undefined: ``arrival_step``,
+        ``path_length``, ``straight_distance``, ``path_ratio``, ``control_effort``, ``action_rate``,
+        ``action_rate_at_target``; ``arrived`` [E, N] (bool); per episode [E]: ``completion_step``,
+        ``completion_time_s`` (NaN where a drone does not arrive). And ``summary``, a dict of
+        :data:`EFFICIENCY_METRICS` (python floats, None when nothing defines them):
+        ``arrival_share`` (arrived drones / E·N), ``arrival_step_mean`` (over arrived drones),
+        ``completion_step_mean`` and ``completion_time_mean_s`` (over completed episodes),
+        ``path_ratio_mean`` (over the drones with a path ratio), ``control_effort_mean`` and
+        ``action_rate_mean`` (over all drones), ``action_rate_at_target_mean`` (over the drones with
+        one) and ``action_rate_at_target_per_umax`` (that over ``scenario.u_max``).
+
+    Raises:
+        KeyError: a required array is missing. ValueError: shapes that do not fit together or the
+        scenario's drone count.
+
+    Examples:
+        >>> import numpy as np
+        >>> from safe_torchrl.envs import DroneScenario
+        >>> sc = DroneScenario(n_drones=1, n_obstacles=0, dt=0.5, u_max=0.02)
+        >>> x = np.array([0.0, 0.1, 0.2, 0.3, 0.3, 0.3])          # flies 0.3 km in 3 steps, then holds
+        >>> traj = {"positions": np.stack([x, 0 * x], -1)[None, :, None], "targets": np.array([[[0.3, 0.0]]]),
+        ...         "actions": np.zeros((1, 5, 1, 2))}
+        >>> eff = efficiency_metrics(traj, sc)
+        >>> eff["arrival_step"], eff["completion_time_s"], eff["path_ratio"]
+        (array([[3.]]), array([1.5]), array([[1.]]))
+        >>> eff["summary"]["control_effort_mean"], eff["summary"]["action_rate_at_target_mean"]
+        (0.0, 0.0)
+    """
+    for key in ("positions", "targets", "actions"):
+        if key not in trajectories:
+            raise KeyError(f"efficiency_metrics needs the trajectory array {key!r}")
+    position = np.asarray(trajectories["positions"], dtype=np.float64)
+    target = np.asarray(trajectories["targets"], dtype=np.float64)
+    action = np.asarray(trajectories["actions"], dtype=np.float64)
+    if position.ndim != 4 or position.shape[1] < 2:
+        raise ValueError(f"positions must be [E, T+1, N, d] with T >= 1, got {position.shape}")
+    e, t1, n, d = position.shape
+    t = t1 - 1
+    if target.shape != (e, n, d) or action.shape != (e, t, n, d):
+        raise ValueError(f"targets must be [E, N, d] = {(e, n, d)} and actions [E, T, N, d] = {(e, t, n, d)}, "
+                         f"got {target.shape} and {action.shape}")
+    if n != scenario.n_drones:
+        raise ValueError(f"the trajectories have {n} drones, the scenario {scenario.n_drones}")
+    zeta, dt = scenario.target_tolerance, scenario.dt
+
+    distance = np.linalg.norm(target[:, None] - position, axis=-1)  # [E, T+1, N]
+    within = distance <= zeta
+    reached = trajectories.get("reached")
+    if reached is not None:
+        reached = np.asarray(reached, dtype=bool)
+        if reached.shape != (e, t, n):
+            raise ValueError(f"reached must be [E, T, N] = {(e, t, n)}, got {reached.shape}")
+        within = np.concatenate([within[:, :1], reached], axis=1)
+    # stays[s]: within ζ at every state s..T (non-decreasing in s, so its first True is the arrival)
+    stays = np.flip(np.logical_and.accumulate(np.flip(within, 1), axis=1), 1)
+    arrived = stays[:, -1]  # [E, N]
+    first = np.argmax(stays, axis=1)  # [E, N]; 0 where the drone never arrives (masked below)
+    arrival = np.where(arrived, first, np.nan).astype(np.float64)
+    complete = arrived.all(-1)  # [E]
+    completion = np.where(complete, np.where(arrived, first, 0).max(-1, initial=0), np.nan).astype(np.float64)
+
+    step_length = np.linalg.norm(np.diff(position, axis=1), axis=-1)  # [E, T, N]
+    travelled = np.concatenate([np.zeros((e, 1, n)), np.cumsum(step_length, axis=1)], axis=1)  # [E, T+1, N]
+    path_length = np.where(arrived, np.take_along_axis(travelled, first[:, None], axis=1)[:, 0], np.nan)
+    straight = distance[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        path_ratio = np.where(arrived & (straight > zeta), path_length / straight, np.nan)
+
+    effort = (action**2).sum(-1).sum(1) * dt  # [E, N]
+    change = np.linalg.norm(np.diff(action, axis=1), axis=-1)  # [E, T-1, N]; entry j is ‖u_{j+1} − u_j‖
+    if t > 1:
+        rate = change.mean(1)
+        steps = np.arange(1, t)[None, :, None]  # the t of each entry
+        hover = arrived[:, None] & (steps >= first[:, None] + 1)  # both actions applied at states >= k
+        count = hover.sum(1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rate_at_target = np.where(count > 0, (change * hover).sum(1) / count, np.nan)
+    else:
+        rate = rate_at_target = np.full((e, n), np.nan)
+
+    at_target = _mean_or_none(rate_at_target)
+    summary = {
+        "arrival_share": float(arrived.mean()),
+        "arrival_step_mean": _mean_or_none(arrival),
+        "completion_step_mean": _mean_or_none(completion),
+        "completion_time_mean_s": _mean_or_none(completion * dt),
+        "path_ratio_mean": _mean_or_none(path_ratio),
+        "control_effort_mean": _mean_or_none(effort),
+        "action_rate_mean": _mean_or_none(rate),
+        "action_rate_at_target_mean": at_target,
+        "action_rate_at_target_per_umax": None if at_target is None else at_target / scenario.u_max,
+    }
+    return {
+        "arrived": arrived,
+        "arrival_step": arrival,
+        "completion_step": completion,
+        "completion_time_s": completion * dt,
+        "path_length": path_length,
+        "straight_distance": straight,
+        "path_ratio": path_ratio,
+        "control_effort": effort,
+        "action_rate": rate,
+        "action_rate_at_target": rate_at_target,
+        "summary": summary,
+    }
+
+
+def _completion_array(x) -> np.ndarray:
+    if isinstance(x, dict):
+        if "completion_step" in x:
+            x = x["completion_step"]
+        elif isinstance(x.get("per_episode"), dict) and "completion_step" in x["per_episode"]:
+            x = x["per_episode"]["completion_step"]
+        else:
+            raise KeyError("completion_ratio needs per-episode completion steps: an efficiency_metrics result, "
+                           "an evaluate result (per_episode) or an array")
+    return np.array([np.nan if v is None else v for v in np.asarray(x, dtype=object).ravel()], dtype=np.float64)
+
+
+def completion_ratio(a, b, episodes=None) -> Optional[float]:
+    """Mean completion time of controller ``a`` over that of ``b`` on the episodes both complete.
+
+    With c_a, c_b the per-episode completion steps (NaN or None where not every drone arrives) of
+    the same E episodes (same scenario and seed) and S = {e : both defined} (∩ ``episodes`` when
+    given, a boolean mask [E], e.g. the episodes both solve): ratio = (Σ_{e∈S} c_a[e]) /
+    (Σ_{e∈S} c_b[e]), a ratio of means (so it is the same in steps or seconds). Below 1: ``a``
+    gets everyone home faster on the episodes both manage.
+
+    Args:
+        a, b: per-episode completion steps or times [E] (array-like), or the dict returned by
+            :func:`efficiency_metrics` or :func:`evaluate` (its ``per_episode["completion_step"]``).
+        episodes: optional boolean mask [E] restricting S further.
+
+    Returns:
+        The ratio as a python float, None when S is empty (or b's sum is 0).
+
+    Examples:
+        >>> completion_ratio([10, 20, None, 40], [5, 10, 10, float("nan")])   # episodes 0 and 1: 15 / 7.5
+        2.0
+        >>> completion_ratio([10, 20], [5, 10], episodes=[False, True])
+        2.0
+        >>> completion_ratio([None, 3], [4, None]) is None
+        True
+    """
+    ca, cb = _completion_array(a), _completion_array(b)
+    if ca.shape != cb.shape:
+        raise ValueError(f"completion_ratio needs the same episodes for a and b, got {ca.size} and {cb.size}")
+    both = np.isfinite(ca) & np.isfinite(cb)
+    if episodes is not None:
+        mask = np.asarray(episodes, dtype=bool).ravel()
+        if mask.shape != ca.shape:
+            raise ValueError(f"episodes must be a boolean mask of {ca.size} episodes, got {mask.size}")
+        both &= mask
+    if not both.any() or cb[both].sum() == 0:
+        return None
+    return float(ca[both].sum() / cb[both].sum())
 
 
 # ---------------------------------------------------------------------------------------- evaluate
@@ -382,7 +600,13 @@ def evaluate(
             env.append_transform(HOCBFSafetyTransform.from_scenario(sc))``); not with ``env``.
 
     Returns:
-        The dict of :func:`episode_metrics`, plus with ``record=True`` ``"trajectories"``, a dict of
+        The dict of :func:`episode_metrics`, plus the summary of :func:`efficiency_metrics` on the
+        executed trajectory (:data:`EFFICIENCY_METRICS`: ``arrival_share``, ``arrival_step_mean``,
+        ``completion_step_mean``, ``completion_time_mean_s``, ``path_ratio_mean``,
+        ``control_effort_mean``, ``action_rate_mean``, ``action_rate_at_target_mean``,
+        ``action_rate_at_target_per_umax``; None where undefined, e.g. when no drone arrives) and
+        ``per_episode["completion_step"]`` (int, None where not every drone arrives; for
+        :func:`completion_ratio`); plus with ``record=True`` ``"trajectories"``, a dict of
         numpy arrays (E episodes, T steps, N drones, M obstacles, d dims):
         ``positions``, ``velocities`` [E, T+1, N, d] (index 0 is the initial state); ``targets``
         [E, N, d]; ``obstacles`` [E, M, d]; ``radii`` [E, M]; ``actions`` [E, T, N, d] (executed:
@@ -460,6 +684,16 @@ def evaluate(
             f"the rollout has batch size {list(rollout.batch_size)}, expected [{episodes}, {scenario.max_steps}]"
         )
     metrics = episode_metrics(rollout, scenario)
+    per_episode = metrics.pop("per_episode")
+    motion = {k: v.detach().cpu().numpy() for k, v in _motion(rollout, scenario).items() if v is not None}
+    efficiency = efficiency_metrics(
+        {"positions": motion["position"], "targets": motion["target"], "actions": motion["executed"],
+         "reached": rollout.get(("next", *_INFO, "reached")).squeeze(-1).bool().cpu().numpy()},
+        scenario,
+    )
+    metrics.update(efficiency["summary"])
+    per_episode["completion_step"] = [None if math.isnan(c) else int(c) for c in efficiency["completion_step"]]
+    metrics["per_episode"] = per_episode
     if record:
         metrics["trajectories"] = _trajectories(rollout, scenario, metrics["per_episode"]["success"])
     return metrics

@@ -9,7 +9,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
-from safe_torchrl.evaluation import SHIELD_METRICS, episode_metrics, evaluate, wilson_interval
+from safe_torchrl.evaluation import (EFFICIENCY_METRICS, SHIELD_METRICS, completion_ratio, efficiency_metrics,
+                                     episode_metrics, evaluate, wilson_interval)
 from safe_torchrl.safety import HOCBFSafetyLayer, HOCBFSafetyTransform
 
 
@@ -299,3 +300,47 @@ def test_failure_modes_account_for_every_drone_and_agree_with_reached():
     assert 0 < modes["home"] == int(traj["reached"][:, -1].sum())
     strict = failure_modes(traj, sc, near=-np.inf, short=0.0)  # nothing counts as near: all failures are "other"
     assert strict["home"] == modes["home"] and strict["other"] == 16 * sc.n_drones - modes["home"]
+
+
+# ------------------------------------------------------------------------------------ efficiency in evaluate
+def test_evaluate_reports_efficiency_of_the_recorded_trajectory():
+    sc = DroneScenario(n_drones=2, n_obstacles=0)
+    m = evaluate(_pd_policy(sc), sc, episodes=8, seed=5, record=True)
+    traj = m.pop("trajectories")
+    eff = efficiency_metrics(traj, sc)
+    assert {k: m[k] for k in EFFICIENCY_METRICS} == eff["summary"]
+    json.dumps(m)
+    # a drone arrives exactly when it is home at the end, an episode completes exactly when it is reached-at-end
+    assert m["arrival_share"] == m["reach_rate"] > 0
+    completion = m["per_episode"]["completion_step"]
+    assert [c is not None for c in completion] == [bool(r) for r in m["per_episode"]["reached_end"]]
+    done = [c for c in completion if c is not None]
+    assert m["completion_step_mean"] == pytest.approx(np.mean(done))
+    assert m["completion_time_mean_s"] == pytest.approx(np.mean(done) * sc.dt)
+    assert all(c == eff["arrival_step"][i].max() for i, c in enumerate(completion) if c is not None)
+    # from a completion step on, every drone is within ζ to the end; one step earlier, one is not
+    dist = traj["target_distance"]
+    for i, c in enumerate(completion):
+        if c is not None:
+            assert c >= 1 and (dist[i, c:] <= sc.target_tolerance).all()
+            assert (dist[i, c - 1] > sc.target_tolerance).any()
+    ratio = eff["path_ratio"][eff["arrived"]]  # L >= D - ζ along any path
+    assert (ratio >= 1.0 - sc.target_tolerance / eff["straight_distance"][eff["arrived"]] - 1e-9).all()
+    assert m["path_ratio_mean"] == pytest.approx(ratio.mean()) and m["control_effort_mean"] > 0
+    assert completion_ratio(m, m) == 1.0
+
+
+def test_evaluate_efficiency_uses_the_executed_safe_action():
+    sc = DroneScenario(n_drones=3, n_obstacles=2, max_steps=8)
+    raw = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 2), 0.05),  # beyond u_max: saturated
+                           in_keys=[("agents", "observation")], out_keys=[("agents", "action")])
+    t = evaluate(raw, sc, episodes=4, seed=0, record=True,
+                 env_transform=lambda env: env.append_transform(HOCBFSafetyTransform.from_scenario(sc)))
+    traj = t.pop("trajectories")
+    executed = (traj["actions"].astype(np.float64) ** 2).sum(-1).sum(1) * sc.dt  # [E, N]
+    nominal = (np.clip(traj["nominal_actions"], -sc.u_max, sc.u_max).astype(np.float64) ** 2).sum(-1).sum(1) * sc.dt
+    assert t["control_effort_mean"] == pytest.approx(executed.mean(), rel=1e-9)
+    assert abs(executed.mean() - nominal.mean()) > 1e-4  # the shield changed the actions
+    rate = np.linalg.norm(np.diff(traj["actions"].astype(np.float64), axis=1), axis=-1).mean()
+    assert t["action_rate_mean"] == pytest.approx(rate, rel=1e-9)
+    assert t["arrival_share"] == 0.0 and t["completion_step_mean"] is None and t["path_ratio_mean"] is None
