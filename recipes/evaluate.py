@@ -2,6 +2,7 @@
 
     python recipes/evaluate.py checkpoint=results/default/policy.pt episodes=100 seed=1000
     python recipes/evaluate.py checkpoint=... route_assist=null      # the learned actor alone, without the route assist
+    python recipes/evaluate.py checkpoint=... target_hold=[1,2]      # with a smooth hold at the target (null: without)
     python recipes/evaluate.py checkpoint=... +shield.rows=discrete  # behind another shield (any shield.* key)
     python recipes/evaluate.py checkpoint=... ++env.world_size=3.0   # on another scene (any DroneScenario field
                                                                      # the policy's networks are not sized to)
@@ -20,6 +21,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.assist import RouteAssist
+from safe_torchrl.hold import TargetHold
 from safe_torchrl.evaluation import evaluate, failure_modes
 
 from safe_torchrl.training import load_policy, make_env, refuse_unknown_keys
@@ -34,10 +36,13 @@ def main(cfg: DictConfig) -> None:
     assist = cfg.get("route_assist", "as_trained")
     if not (assist in ("as_trained", None) or (OmegaConf.is_list(assist) and len(assist) == 2)):
         raise ValueError(f"config route_assist={assist!r} is invalid: must be as_trained, null or [θ0, θ1] degrees")
+    hold = cfg.get("target_hold", "as_trained")
+    if not (hold in ("as_trained", None) or (OmegaConf.is_list(hold) and len(hold) == 2)):
+        raise ValueError(f"config target_hold={hold!r} is invalid: must be as_trained, null or [r_in, r_out]")
     overrides, env_overrides = ({} if not cfg.get(g, None) else OmegaConf.to_container(cfg[g], resolve=True)
                                 for g in ("shield", "env"))
     actor, scenario, train_cfg, ckpt = load_policy(cfg.checkpoint, cfg.device, assist=assist, shield=overrides,
-                                                   env=env_overrides)
+                                                   env=env_overrides, hold=hold)
     env = make_env(train_cfg, scenario, cfg.episodes, cfg.seed)
     metrics = evaluate(actor, scenario, episodes=cfg.episodes, seed=cfg.seed, env=env, record=cfg.record)
     trajectories = metrics.pop("trajectories", None)
@@ -50,6 +55,7 @@ def main(cfg: DictConfig) -> None:
         "algorithm": train_cfg.algorithm, "safety": train_cfg.safety, "init": train_cfg.env.init,
         "train_seed": train_cfg.seed, "eval_seed": cfg.seed, "checkpoint": str(cfg.checkpoint),
         "route_assist": next((list(m.blend) for m in actor if isinstance(m, RouteAssist)), None),
+        "target_hold": next((list(m.radii) for m in actor if isinstance(m, TargetHold)), None),
         "shield_overrides": overrides, "env_overrides": env_overrides,
     }
     if trajectories is not None:  # where the drones that did not get home ended (evaluation.failure_modes)

@@ -3,6 +3,7 @@ checkpoint: ???          # checkpoints/last.pt or checkpoints/policy.pt written 
 episodes: 100
 seed: 1000
 device: cpu
+target_hold: as_trained  # as_trained | null | [r_in, r_out] target tolerances: a smooth hold at the target
 route_assist: as_trained # as_trained | null (the learned actor alone) | [θ0, θ1]: the route assist to evaluate with
 record: false            # also write trajectories.npz (for the figures)
 shield: {}               # changes to the trained shield, e.g. +shield.rows=discrete (empty: as trained)

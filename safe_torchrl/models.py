@@ -35,6 +35,7 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
 from safe_torchrl.assist import RouteAssist
+from safe_torchrl.hold import TargetHold
 from safe_torchrl.critics import SwarmCritic
 from safe_torchrl.encoders import SwarmEncoder
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
@@ -185,6 +186,7 @@ def make_actor(
     route_assist: Optional[Tuple[float, float]] = DEFAULT_ROUTE_ASSIST,
     encoder: Optional[str] = None,
     action: str = "acceleration",
+    target_hold: Optional[Tuple[float, float]] = None,
 ) -> Tuple[TensorDictSequential, TensorDictModule]:
     """The deterministic actor, and its last module (the safety layer or the identity).
 
@@ -200,6 +202,8 @@ def make_actor(
     ``encoder``: one of :data:`ENCODERS` (``share_params`` is then moot: the one network is shared).
     ``action``: one of :data:`ACTIONS`; "velocity" adds a :class:`VelocitySetpoint` after the frame
     (τ = 1 s), before the route assist.
+    ``target_hold``: (r_in, r_out) target tolerances, or None: a :class:`~safe_torchrl.hold.TargetHold`
+    last in the nominal chain blends the action into a smooth PD hold at the target.
 
     Examples:
         >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
@@ -246,6 +250,8 @@ def make_actor(
         nominal.append(VelocitySetpoint(sc.u_max, sc.v_max))
     if route_assist is not None:
         nominal.append(RouteAssist.from_scenario(sc, blend=tuple(route_assist)))
+    if target_hold is not None:
+        nominal.append(TargetHold.from_scenario(sc, radii=tuple(target_hold)))
     if safety == "hocbf":
         last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
     else:

@@ -9,11 +9,11 @@ from safe_torchrl.training.builders import base_env, build_actor, env_factory, l
 from safe_torchrl.training.collectors import batch_frames, make_collector
 from safe_torchrl.training.config import (ALGORITHMS, RETIRED, SAFETY, SCHEMA, make_scenario, refuse_unknown_keys,
                                           register_schema, require, require_positive_ints, route_assist,
-                                          shield_kwargs, upgrade_config, validate_config)
+                                          shield_kwargs, target_hold, upgrade_config, validate_config)
 from safe_torchrl.training.recipe_check import RecipeCheck
 from safe_torchrl.training.run_logger import RunLogger
 
 __all__ = ["ALGORITHMS", "RETIRED", "SAFETY", "SCHEMA", "RecipeCheck", "RunLogger", "base_env", "batch_frames",
            "build_actor", "env_factory", "load_policy", "make_collector", "make_env", "make_scenario",
            "refuse_unknown_keys", "register_schema", "require", "require_positive_ints", "route_assist",
-           "shield_kwargs", "upgrade_config", "validate_config"]
+           "shield_kwargs", "target_hold", "upgrade_config", "validate_config"]

@@ -10,7 +10,7 @@ from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
 from safe_torchrl.models import make_actor
-from safe_torchrl.training.config import make_scenario, route_assist, shield_kwargs, upgrade_config
+from safe_torchrl.training.config import make_scenario, route_assist, shield_kwargs, target_hold, upgrade_config
 
 __all__ = ["base_env", "make_env", "env_factory", "build_actor", "load_policy"]
 
@@ -31,21 +31,24 @@ def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: i
     return partial(build_env, scenario, num_envs, seed, cfg.device, shield)
 
 
-def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained"):
+def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained", hold="as_trained"):
     """The run's deterministic actor and its last module (``make_actor`` with every option the config sets).
 
     ``assist``: "as_trained" (the config's ``model.route_assist``), or the route assist to build it
-    with instead (None: the learned actor alone; [θ0, θ1]); it has no weights, so a checkpoint's
-    actor loads into either."""
-    blend = route_assist(cfg) if assist == "as_trained" else None if assist is None else tuple(float(b) for b in assist)
+    with instead (None: the learned actor alone; [θ0, θ1]); ``hold`` likewise for the target hold
+    (``model.target_hold``; None or [r_in, r_out]). Neither has weights, so a checkpoint's actor
+    loads into any of them."""
+    pick = lambda given, trained: trained if given == "as_trained" else None if given is None else tuple(  # noqa: E731
+        float(b) for b in given)
     return make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
-                      layer_kwargs=shield_kwargs(cfg), route_assist=blend, encoder=cfg.model.get("encoder", None),
-                      action=cfg.model.get("action", "acceleration"))
+                      layer_kwargs=shield_kwargs(cfg), route_assist=pick(assist, route_assist(cfg)),
+                      encoder=cfg.model.get("encoder", None), action=cfg.model.get("action", "acceleration"),
+                      target_hold=pick(hold, target_hold(cfg)))
 
 
-def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env=None):
+def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env=None, hold="as_trained"):
     """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained
-    (``assist``: see :func:`build_actor`), or with the shield options in ``shield`` (a mapping,
+    (``assist``, ``hold``: see :func:`build_actor`), or with the shield options in ``shield`` (a mapping,
     e.g. ``{"rows": "discrete"}``) or the scene's fields in ``env`` (e.g. ``{"world_size": 3.0}``)
     changed; the returned config says which.
 
@@ -74,6 +77,6 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
             raise ValueError(f"this policy's networks are sized to the scene it was trained on ({', '.join(sized)}), "
                              f"so it cannot fly another {what}; change only the other env.* fields "
                              "(world_size, dt, max_steps, init, ...)")
-    actor, _ = build_actor(cfg, scenario, assist)
+    actor, _ = build_actor(cfg, scenario, assist, hold)
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt

@@ -23,7 +23,7 @@ from safe_torchrl.models import ACTIONS, DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST, E
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
-           "route_assist", "upgrade_config", "require", "require_positive_ints", "validate_config", "unknown_keys",
+           "route_assist", "target_hold", "upgrade_config", "require", "require_positive_ints", "validate_config", "unknown_keys",
            "refuse_unknown_keys"]
 
 ALGORITHMS = ("maddpg", "iddpg")
@@ -57,6 +57,7 @@ class ModelConfig:
     route_assist: typing.Any = DEFAULT_ROUTE_ASSIST
     encoder: typing.Any = None  # null: the observation vector (sized to the scene); swarm: any N and M
     action: str = "acceleration"  # what the network outputs: acceleration | velocity (a setpoint)
+    target_hold: typing.Any = None  # null, or [r_in, r_out] target tolerances: a smooth PD hold at the target
 
 
 #: The library-default groups of a recipe config (see the module docstring).
@@ -114,6 +115,7 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
     cfg.model.setdefault("route_assist", None)  # runs from before the assist had none
     cfg.model.setdefault("encoder", None)  # runs from before the swarm encoder
     cfg.model.setdefault("action", "acceleration")  # and before velocity setpoints
+    cfg.model.setdefault("target_hold", None)  # and before the target hold
     if "shield" in cfg and "rows" not in cfg.shield:  # runs from before the discrete-time rows used the paper's
         cfg.shield.rows = "continuous"
     return cfg
@@ -137,6 +139,12 @@ def shield_kwargs(cfg: DictConfig) -> dict:
     kw = OmegaConf.to_container(cfg.shield, resolve=True)
     kw["poles"] = tuple(kw["poles"])
     return kw
+
+
+def target_hold(cfg: DictConfig):
+    """The target hold's (r_in, r_out) in target tolerances, or None."""
+    radii = cfg.model.get("target_hold", None)
+    return None if radii is None else tuple(float(r) for r in radii)
 
 
 def route_assist(cfg: DictConfig):
@@ -175,6 +183,11 @@ def validate_config(cfg: DictConfig) -> None:
         need(cfg.env.observation == "route", "model.route_assist",
              f"null unless env.observation=route (the assist reads the route from the observation): with "
              f"env.observation={cfg.env.observation} add model.route_assist=null")
+    radii = cfg.model.get("target_hold", None)
+    if radii is not None:
+        numbers = OmegaConf.is_list(radii) and all(type(r) in (int, float) for r in radii)
+        need(numbers and len(radii) == 2 and 0 <= radii[0] < radii[1], "model.target_hold",
+             "null or [r_in, r_out] target tolerances with 0 <= r_in < r_out")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
                                 "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
                                 "checkpoint.interval", "threads"))

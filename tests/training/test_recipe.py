@@ -99,6 +99,7 @@ BAD_CONFIGS = [
     ("model.route_assist=[60,15]", "model.route_assist"), ("model.route_assist=[30]", "model.route_assist"),
     ("model.route_assist=[false,true]", "model.route_assist"),
     ("model.encoder=graph", "model.encoder"), ("model.action=jerk", "model.action"),
+    ("model.target_hold=[2,1]", "model.target_hold"), ("model.target_hold=[1]", "model.target_hold"),
 ]
 
 
