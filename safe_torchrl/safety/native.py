@@ -15,21 +15,33 @@ The cache and its checks:
   and the library is built in a fresh private directory from :func:`tempfile.mkdtemp` (removed
   at exit). There is no shared, predictable fallback path.
 * **Name.** ``qp_native-<tag>.so``, ``tag`` a SHA-256 over the source, the compiler (its path,
-  resolved path and ``--version`` output), the flags and the platform: a changed source,
-  compiler or flag set never reuses an old file.
-* **Build.** Compiled to a temporary name in the cache directory; the SHA-256 of the built file
-  goes to the sidecar ``qp_native-<tag>.so.sha256``; both are renamed into place atomically,
-  under an advisory lock (``.lock``) so that parallel builders do not interleave.
-* **Load.** The file is read and hashed, and its digest compared with the sidecar's; a missing,
-  truncated, corrupt or different file is rebuilt, never loaded. On Linux the verified bytes are
-  loaded from a private, sealed in-memory copy (``memfd``), so the code in use is exactly the
-  code that was checked, and a later change to the cache file (truncation included) cannot
-  reach the process.
-* **Answers.** None of this is taken as proof that the kernel is right: the exact backend
-  recomputes the KKT certificate of every answer the kernel returns in torch and re-solves the
-  elements that fail it (:mod:`safe_torchrl.safety._qp._native`). What stays with the file
-  checks: the gradients (the kernel's backward is not re-verified) and the fact that a loaded
-  library is native code in the process, hence loaded only from a private directory.
+  resolved path, the SHA-256 of the resolved file's bytes and its ``--version`` output), the
+  flags and the platform: a changed source, flag set or compiler, a wrapper script edited in
+  place included, never reuses an old file. (Only the driver's own bytes are hashed, not the
+  programs it runs.)
+* **Build.** Compiled to a temporary name in the cache directory; the SHA-256 and size of the
+  built file go to the sidecar ``qp_native-<tag>.so.sha256``; both are renamed into place
+  atomically, under an advisory lock (``.lock``) so that parallel builders do not interleave.
+  The lock is polled for at most :data:`LOCK_TIMEOUT` seconds (``$SAFE_TORCHRL_LOCK_TIMEOUT``);
+  if another process holds it that long, the library is built in a fresh private temporary
+  directory instead, with one ``RuntimeWarning``, so a stuck process cannot hang the first solve.
+* **Load.** The file is read and hashed; its size and digest must be the sidecar's, and its
+  bytes a complete shared object for this platform (:func:`_well_formed`: on ELF the magic,
+  class, byte order, type ET_DYN, and a file that covers its program and section header tables
+  and every segment's file bytes; on macOS the Mach-O magic). A missing, truncated (even with a
+  record written for the truncated bytes), corrupt or different file is rebuilt, never loaded
+  or mapped. On Linux the verified bytes are loaded from a private, sealed in-memory copy
+  (``memfd``), so the code in use is exactly the code that was checked, and a later change to
+  the cache file (truncation included) cannot reach the process.
+* **Answers and gradients.** None of this is taken as proof that the kernel is right: the exact
+  backend recomputes the KKT certificate of every answer the kernel returns in torch and
+  re-solves the elements that fail it, and checks the kernel's gradients in torch (the residual
+  of its implicit-gradient solve and the closed form of the gradients, on every element of a
+  batch of up to 64, else on a block of 64 per call, then on every element if the block fails),
+  replacing the failures with torch gradients (:mod:`safe_torchrl.safety._qp._native`). What
+  stays with the file checks: the gradients of the elements outside the checked block, and the
+  fact that a loaded library is native code in the process, hence loaded only from a private
+  directory.
 
 Set ``SAFE_TORCHRL_NATIVE=0`` to disable the kernel, or use :func:`disabled` in code (the
 tests run both implementations on the same problems with it).
@@ -51,10 +63,12 @@ import os
 import platform
 import shutil
 import stat
+import struct
 import subprocess
 import sys
 import tempfile
 import threading
+import time
 import warnings
 from pathlib import Path
 from typing import Optional
@@ -76,6 +90,10 @@ MAX_ROWS = 1 << 20
 #: Compiler flags; they enter the library's name. -O3 changes no arithmetic against -O2: there is
 #: no -ffast-math, and in ISO C mode (-std=c99) GCC does not contract a*b + c into an FMA.
 FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC", "-pthread")
+
+#: Seconds a build waits for another process's cache lock (``.lock``) before building in a private
+#: temporary directory instead; ``$SAFE_TORCHRL_LOCK_TIMEOUT`` overrides it.
+LOCK_TIMEOUT = 60.0
 
 _SOURCE = Path(__file__).with_name("qp_native.c")
 _MAX_LIB_BYTES = 64 << 20  # a file larger than this is not our library
@@ -132,13 +150,18 @@ def _cache_dir():
                       RuntimeWarning, stacklevel=4)
     except (OSError, RuntimeError) as exc:  # read-only home, no home
         why = f"cache unavailable: {type(exc).__name__}: {exc}"
-    tmp = tempfile.mkdtemp(prefix="safe_torchrl-native-")  # mode 0700, unpredictable name
+    return _private_tmp(), why
+
+
+def _private_tmp() -> Path:
+    """A fresh private directory (mode 0700, unpredictable name), removed at exit."""
+    tmp = tempfile.mkdtemp(prefix="safe_torchrl-native-")
     atexit.register(shutil.rmtree, tmp, True)
-    return Path(tmp), why
+    return Path(tmp)
 
 
 def _compiler():
-    """(compiler path, its identity: resolved path and ``--version`` output)."""
+    """(compiler path, its identity: resolved path, SHA-256 of that file, ``--version`` output)."""
     name = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
     cc = shutil.which(name) if name else None
     if not cc:
@@ -146,7 +169,12 @@ def _compiler():
     done = subprocess.run([cc, "--version"], capture_output=True, timeout=60)
     if done.returncode != 0:
         raise RuntimeError(f"{cc} --version failed: {done.stderr.decode(errors='replace').strip()[:200]}")
-    return cc, (os.path.realpath(cc), done.stdout, done.stderr)
+    real = os.path.realpath(cc)
+    h = hashlib.sha256()  # the driver's own bytes: a wrapper script edited in place has the same
+    with open(real, "rb") as f:  # path and --version, but not the same bytes
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return cc, (real, h.hexdigest(), done.stdout, done.stderr)
 
 
 def _tag(src: bytes, cc: str, ident) -> str:
@@ -162,37 +190,87 @@ def _sidecar(so: Path) -> Path:
 
 
 def _read_verified(so: Path):
-    """(bytes, digest) of ``so`` if it is a regular file of this user whose SHA-256 is the one
-    its sidecar records; None if it is missing, truncated, corrupt, replaced or unrecorded."""
+    """(bytes, digest) of ``so`` if it is a regular file of this user whose SHA-256 and size are the
+    ones its sidecar records and which is a well-formed shared object (:func:`_well_formed`);
+    None if it is missing, truncated, corrupt, replaced or unrecorded."""
+    try:
+        fd = os.open(_sidecar(so), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        with os.fdopen(fd, "rb") as f:
+            recorded, size = f.read(256).decode("ascii").split()[:2]  # "<sha256> <size>  <name>"
+            size = int(size)
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
     try:
         fd = os.open(so, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
     except OSError:
         return None
     with os.fdopen(fd, "rb") as f:
         st = os.fstat(f.fileno())
-        if (not stat.S_ISREG(st.st_mode) or st.st_uid != os.geteuid() or not 0 < st.st_size <= _MAX_LIB_BYTES):
+        if (not stat.S_ISREG(st.st_mode) or st.st_uid != os.geteuid() or not 0 < st.st_size <= _MAX_LIB_BYTES
+                or st.st_size != size):
             return None
         data = f.read(_MAX_LIB_BYTES + 1)
-    try:
-        fd = os.open(_sidecar(so), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-        with os.fdopen(fd, "rb") as f:
-            recorded = f.read(256).split()[0].decode("ascii")
-    except (OSError, IndexError, UnicodeDecodeError):
-        return None
     digest = hashlib.sha256(data).hexdigest()
-    return (data, digest) if hmac.compare_digest(digest, recorded) else None
+    if len(data) != size or not hmac.compare_digest(digest, recorded) or not _well_formed(data):
+        return None
+    return data, digest
+
+
+def _well_formed(data: bytes) -> bool:
+    """Whether ``data`` is a complete shared object for this platform, checked before it is mapped.
+
+    A digest only says the bytes are the recorded ones; a record written for a truncated file
+    matches it, and the dynamic loader maps a segment that ends past the end of the file and then
+    dies of SIGBUS on touching it. ELF: magic, this platform's class and byte order, type ET_DYN,
+    and the file covers the program and section header tables and every segment's file bytes.
+    Mach-O (macOS): the magic of a thin or fat binary (dyld checks segment bounds itself).
+    """
+    if sys.platform == "darwin":
+        return data[:4] in (b"\xcf\xfa\xed\xfe", b"\xce\xfa\xed\xfe", b"\xca\xfe\xba\xbe")
+    if sys.platform == "win32":
+        return data[:2] == b"MZ"  # PE (a MinGW build, say): the magic only
+    size, wide = len(data), sys.maxsize > 2**32
+    if size < 64 or data[:4] != b"\x7fELF" or data[4] != (2 if wide else 1) \
+            or data[5] != (1 if sys.byteorder == "little" else 2):  # EI_CLASS, EI_DATA
+        return False
+    e, w = ("<" if sys.byteorder == "little" else ">"), ("Q" if wide else "I")
+    # Elf64_Ehdr: e_type at 16, e_phoff and e_shoff at 32, e_phentsize … e_shnum at 54 (Elf32: 28, 42)
+    (e_type,) = struct.unpack_from(e + "H", data, 16)
+    phoff, shoff = struct.unpack_from(e + 2 * w, data, 32 if wide else 28)
+    phentsize, phnum, shentsize, shnum = struct.unpack_from(e + "4H", data, 54 if wide else 42)
+    if e_type != 3 or phnum == 0 or phentsize < (56 if wide else 32):  # ET_DYN, with segments
+        return False
+    if phoff + phnum * phentsize > size or shoff + shnum * shentsize > size:
+        return False
+    at_offset, at_filesz = (8, 32) if wide else (4, 16)  # p_offset, p_filesz in Elf64/32_Phdr
+    for ph in range(phoff, phoff + phnum * phentsize, phentsize):
+        (offset,), (filesz,) = (struct.unpack_from(e + w, data, ph + at) for at in (at_offset, at_filesz))
+        if offset + filesz > size:
+            return False
+    return True
 
 
 @contextlib.contextmanager
-def _dir_lock(base: Path):
-    """Advisory lock on the cache directory: one builder at a time, across processes."""
+def _dir_lock(base: Path, timeout: float):
+    """Advisory lock on the cache directory: one builder at a time, across processes.
+
+    Yields True once the lock is held, False if another process held it for all of ``timeout``
+    seconds: a stuck or stopped process holding it must not hang the first solve.
+    """
     if fcntl is None:
-        yield
+        yield True
         return
     fd = os.open(base / ".lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
+        held, deadline = False, time.monotonic() + timeout
+        while True:  # poll: a blocking flock cannot time out
+            with contextlib.suppress(BlockingIOError):
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                held = True
+            if held or time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+        yield held
     finally:
         os.close(fd)  # releases the lock
 
@@ -208,9 +286,9 @@ def _compile(cc: str, so: Path) -> None:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if done.returncode != 0:
             raise RuntimeError(f"compiling {_SOURCE.name} failed: {done.stderr.strip()[:500]}")
-        digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
+        data = Path(tmp).read_bytes()
         with open(os.open(side_tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "w") as f:
-            f.write(f"{digest}  {so.name}\n")
+            f.write(f"{hashlib.sha256(data).hexdigest()} {len(data)}  {so.name}\n")
         os.replace(side_tmp, _sidecar(so))  # atomic: a reader sees the old or the new record,
         os.replace(tmp, so)                 # and a record that does not match is rebuilt
     finally:
@@ -248,17 +326,27 @@ def _build():
     so = base / f"qp_native-{_tag(src, cc, ident)}.so"
     found = _read_verified(so)
     if found is None:
-        with _dir_lock(base):
-            found = _read_verified(so)  # another process may have built it meanwhile
-            if found is None:
-                _compile(cc, so)
-                found = _read_verified(so)
-                if found is None:
-                    raise RuntimeError(f"{so} failed its SHA-256 check right after being built")
+        timeout = float(os.environ.get("SAFE_TORCHRL_LOCK_TIMEOUT", LOCK_TIMEOUT))
+        with _dir_lock(base, timeout) as held:
+            if held:
+                found = _read_verified(so) or _compile_verified(cc, so)  # another process may have built it
+        if found is None:  # the lock stayed held elsewhere: build privately rather than wait on
+            so = _private_tmp() / so.name
+            why = f"cache lock {base / '.lock'} held by another process for {timeout:g} s; built in {so.parent}"
+            warnings.warn(f"safe_torchrl native kernel: {why}", RuntimeWarning, stacklevel=4)
+            found = _compile_verified(cc, so)
     data, digest = found
     lib = _bind(_dlopen(data, so))
     where = f"{so}, sha256 {digest[:16]}"
     return lib, where + (f"; {why}" if why else "")
+
+
+def _compile_verified(cc: str, so: Path):
+    _compile(cc, so)
+    found = _read_verified(so)
+    if found is None:
+        raise RuntimeError(f"{so} failed its checks right after being built")
+    return found
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:

@@ -1,13 +1,17 @@
 """What the exact backend does not take on trust from its compiled kernel (safe_torchrl.safety.native).
 
 * the cache directory: created private (0700, this user), refused otherwise, never a shared
-  predictable fallback;
-* the library file: named by a hash of source, compiler and flags, verified against the SHA-256
-  recorded when it was built; truncated, corrupt or foreign files are rebuilt, never loaded;
+  predictable fallback; a cache lock held elsewhere is waited on for a bounded time only;
+* the library file: named by a hash of source, compiler (its bytes included) and flags, verified
+  against the SHA-256 and size recorded when it was built and checked to be a complete ELF shared
+  object; truncated (even with a matching record), corrupt or foreign files are rebuilt, never loaded;
 * the answers: the KKT certificate of every kernel answer is recomputed in torch and the
   elements that fail it are solved by the torch implementation, so a wrong kernel (a planted
   library that passes the file checks, or a patched ``native.forward``) never yields a wrong
   answer reported as certified;
+* the gradients: the residual of the kernel's implicit-gradient solve and the closed form of its
+  gradients are recomputed in torch (on one block per call of a large batch), so a planted
+  library whose backward doubles its gradients still gives the right ones;
 * the stack: many rows work from a thread with a small stack.
 """
 
@@ -20,6 +24,7 @@ import stat
 import subprocess
 import sys
 import threading
+import warnings
 from pathlib import Path
 
 import pytest
@@ -53,6 +58,34 @@ int sqp_backward(int64_t b, int n, int m, const double *Q, int64_t qs, const dou
     return 0;
 }
 """
+
+
+# The kernel's own source with a backward that doubles every gradient it writes (qp_native.c included).
+DOUBLER_C = r"""
+#define sqp_backward sqp_backward_honest
+#include "%s"
+#undef sqp_backward
+int sqp_backward(int64_t b, int n, int m, const double *Q, int64_t qs, const double *G, const int64_t *rows,
+                 const double *z, const double *lam_s, const double *gz, const double *glam, double *gQ,
+                 double *gp, double *gG, double *gh, int threads)
+{
+    int rc = sqp_backward_honest(b, n, m, Q, qs, G, rows, z, lam_s, gz, glam, gQ, gp, gG, gh, threads);
+    double *out[4] = {gQ, gp, gG, gh};
+    const int64_t len[4] = {b * n * n, b * n, b * m * n, b * m};
+    for (int k = 0; k < 4; ++k)
+        for (int64_t i = 0; out[k] && i < len[k]; ++i)
+            out[k][i] *= 2.0;
+    return rc;
+}
+""" % native._SOURCE
+
+# One solve in a fresh process: prints native.status() and the answer (a crash shows as its return code).
+SOLVE_AND_REPORT = (
+    "import warnings; warnings.simplefilter('always');"
+    "from safe_torchrl.safety import native, solve_qp_full; import torch;"
+    "s = solve_qp_full(torch.eye(2, dtype=torch.float64), torch.tensor([[-2.0, 0.0]], dtype=torch.float64),"
+    " torch.tensor([[[1.0, 0.0]]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64));"
+    "print(native.status()); print(s.z.tolist(), bool(s.ok.all()))")
 
 
 def _torch_solve(*args, **kw):
@@ -145,12 +178,7 @@ def test_a_refused_cache_still_gives_the_kernel_and_says_so(tmp_path):
     bad = tmp_path / "shared"
     bad.mkdir()
     bad.chmod(0o777)
-    code = ("import warnings; warnings.simplefilter('always');"
-            "from safe_torchrl.safety import native, solve_qp_full; import torch;"
-            "s = solve_qp_full(torch.eye(2, dtype=torch.float64), torch.tensor([[-2.0, 0.0]], dtype=torch.float64),"
-            " torch.tensor([[[1.0, 0.0]]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64));"
-            "print(native.status()); print(s.z.tolist(), bool(s.ok.all()))")
-    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "SAFE_TORCHRL_CACHE": str(bad)},
+    out = subprocess.run([sys.executable, "-c", SOLVE_AND_REPORT], env={**os.environ, "SAFE_TORCHRL_CACHE": str(bad)},
                          capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr
     status, answer = out.stdout.strip().splitlines()
@@ -161,29 +189,80 @@ def test_a_refused_cache_still_gives_the_kernel_and_says_so(tmp_path):
     assert os.listdir(bad) == []
 
 
+@needs_cc
+def test_a_cache_lock_held_elsewhere_does_not_hang_the_first_solve(tmp_path):
+    """The old build waited on the lock for ever; now it waits SAFE_TORCHRL_LOCK_TIMEOUT seconds,
+    then builds in a private temporary directory, and says so once."""
+    fcntl = pytest.importorskip("fcntl")
+    cache = tmp_path / "cache"
+    cache.mkdir(mode=0o700)
+    held = os.open(cache / ".lock", os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(held, fcntl.LOCK_EX)  # the child's flock on its own descriptor conflicts with this one
+        env = {**os.environ, "SAFE_TORCHRL_CACHE": str(cache), "SAFE_TORCHRL_LOCK_TIMEOUT": "0.5"}
+        out = subprocess.run([sys.executable, "-c", SOLVE_AND_REPORT], env=env, capture_output=True, text=True,
+                             timeout=120)  # (the old code: TimeoutExpired)
+    finally:
+        os.close(held)
+    assert out.returncode == 0, out.stderr
+    status, answer = out.stdout.strip().splitlines()
+    assert status.startswith("native") and "held by another process for 0.5 s" in status
+    assert answer == "[[1.0, 0.0]] True"
+    assert not status.split(",")[0].split(": ", 1)[1].startswith(str(cache))  # built elsewhere
+    assert "RuntimeWarning" in out.stderr and out.stderr.count("held by another process") == 1
+    assert os.listdir(cache) == [".lock"]  # nothing half-written into the locked cache
+
+
 # ---------------------------------------------------------------------------------------------
 # the library file
 # ---------------------------------------------------------------------------------------------
 
 
 def test_library_name_covers_source_compiler_and_flags(monkeypatch):
-    ident = ("/usr/bin/gcc-12", b"gcc (Debian 12.2.0) 12.2.0\n", b"")
+    ident = ("/usr/bin/gcc-12", "ab" * 32, b"gcc (Debian 12.2.0) 12.2.0\n", b"")
     base = native._tag(b"src", "/usr/bin/cc", ident)
     assert native._tag(b"src", "/usr/bin/cc", ident) == base
     assert native._tag(b"src2", "/usr/bin/cc", ident) != base
     assert native._tag(b"src", "/usr/local/bin/cc", ident) != base
     assert native._tag(b"src", "/usr/bin/cc", ("/usr/bin/gcc-13",) + ident[1:]) != base
-    assert native._tag(b"src", "/usr/bin/cc", (ident[0], b"gcc 12.3.0\n", b"")) != base
+    assert native._tag(b"src", "/usr/bin/cc", (ident[0], "cd" * 32) + ident[2:]) != base
+    assert native._tag(b"src", "/usr/bin/cc", ident[:2] + (b"gcc 12.3.0\n", b"")) != base
     monkeypatch.setattr(native, "FLAGS", native.FLAGS + ("-DX",))
     assert native._tag(b"src", "/usr/bin/cc", ident) != base
 
 
-def _compile_liar(tmp_path: Path) -> bytes:
-    src = tmp_path / "liar.c"
-    src.write_text(LIAR_C)
-    out = tmp_path / "liar.so"
-    subprocess.run([CC, "-O1", "-shared", "-fPIC", "-o", str(out), str(src)], check=True, capture_output=True)
+@needs_cc
+def test_a_compiler_wrapper_edited_in_place_gets_a_new_library(tmp_path, monkeypatch):
+    """Same path, same resolved path, same --version output: only the wrapper's bytes differ."""
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f'#!/bin/sh\nexec {CC} "$@"\n')
+    wrapper.chmod(0o755)
+    monkeypatch.setenv("CC", str(wrapper))
+    src = native._SOURCE.read_bytes()
+    cc, ident = native._compiler()
+    wrapper.write_text(f'#!/bin/sh\nexec {CC} -ffast-math "$@"\n')
+    cc2, ident2 = native._compiler()
+    assert cc2 == cc and ident2[0] == ident[0] and ident2[-2:] == ident[-2:]
+    assert native._tag(src, cc2, ident2) != native._tag(src, cc, ident)
+
+
+def _compile_c(tmp_path: Path, name: str, code: str, *flags: str) -> bytes:
+    src = tmp_path / f"{name}.c"
+    src.write_text(code)
+    out = tmp_path / f"{name}.so"
+    subprocess.run([CC, "-O1", "-shared", "-fPIC", "-o", str(out), str(src), *flags], check=True,
+                   capture_output=True)
     return out.read_bytes()
+
+
+def _compile_liar(tmp_path: Path) -> bytes:
+    return _compile_c(tmp_path, "liar", LIAR_C)
+
+
+def _plant(so: Path, data: bytes):
+    """Replace the library and write the record a build would write for it (digest and size)."""
+    so.write_bytes(data)
+    Path(str(so) + ".sha256").write_text(f"{hashlib.sha256(data).hexdigest()} {len(data)}  {so.name}\n")
 
 
 def _damage(kind: str, so: Path, tmp_path: Path):
@@ -198,7 +277,12 @@ def _damage(kind: str, so: Path, tmp_path: Path):
     elif kind == "no-record":
         Path(str(so) + ".sha256").unlink()
     elif kind == "bad-record":
-        Path(str(so) + ".sha256").write_text("0" * 64 + "  " + so.name + "\n")
+        Path(str(so) + ".sha256").write_text(f"{'0' * 64} {len(data)}  {so.name}\n")
+    elif kind == "wrong-size-record":
+        digest = hashlib.sha256(data).hexdigest()
+        Path(str(so) + ".sha256").write_text(f"{digest} {len(data) + 1}  {so.name}\n")
+    elif kind == "old-record":  # digest only, as earlier versions wrote it
+        Path(str(so) + ".sha256").write_text(f"{hashlib.sha256(data).hexdigest()}  {so.name}\n")
 
 
 def _with_library(monkeypatch, lib, where):
@@ -224,7 +308,8 @@ def _copy_cache(template: Path, to: Path) -> Path:
 
 
 @needs_cc
-@pytest.mark.parametrize("kind", ["truncated", "garbage", "other-library", "no-record", "bad-record"])
+@pytest.mark.parametrize("kind", ["truncated", "garbage", "other-library", "no-record", "bad-record",
+                                  "wrong-size-record", "old-record"])
 def test_a_damaged_library_is_rebuilt_never_loaded(tmp_path, monkeypatch, kind, built_cache):
     monkeypatch.setenv("SAFE_TORCHRL_CACHE", str(_copy_cache(built_cache, tmp_path / "cache")))
     (so,) = (tmp_path / "cache").glob("qp_native-*.so")
@@ -238,7 +323,7 @@ def test_a_damaged_library_is_rebuilt_never_loaded(tmp_path, monkeypatch, kind, 
     assert builds == [1], "the damaged file was not rebuilt"
     recorded = Path(str(so) + ".sha256").read_text().split()[0]
     assert hashlib.sha256(so.read_bytes()).hexdigest() == recorded
-    assert loaded == [so.read_bytes()] and (kind in ("no-record", "bad-record") or loaded[0] != damaged)
+    assert loaded == [so.read_bytes()] and (kind.endswith("record") or loaded[0] != damaged)
     assert str(so) in where and recorded[:16] in where
     _with_library(monkeypatch, lib, where)
     Q, p, G, h = hocbf_problems(300, 3, 5, seed=7)
@@ -250,19 +335,43 @@ def test_a_damaged_library_is_rebuilt_never_loaded(tmp_path, monkeypatch, kind, 
 def test_a_truncated_library_does_not_kill_the_process(tmp_path, built_cache):
     """The old loader mapped a truncated file and died of SIGBUS; now it is rebuilt."""
     env = {**os.environ, "SAFE_TORCHRL_CACHE": str(_copy_cache(built_cache, tmp_path / "cache"))}
-    code = ("from safe_torchrl.safety import native, solve_qp_full; import torch;"
-            "s = solve_qp_full(torch.eye(2, dtype=torch.float64), torch.tensor([[-2.0, 0.0]], dtype=torch.float64),"
-            " torch.tensor([[[1.0, 0.0]]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64));"
-            "print(native.status()); print(s.z.tolist(), bool(s.ok.all()))")
     (so,) = (tmp_path / "cache").glob("qp_native-*.so")
     size = so.stat().st_size
     with open(so, "r+b") as f:
         f.truncate(size // 2)
-    again = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=240)
+    again = subprocess.run([sys.executable, "-c", SOLVE_AND_REPORT], env=env, capture_output=True, text=True,
+                           timeout=240)
     assert again.returncode == 0, (again.returncode, again.stderr)
     status, answer = again.stdout.strip().splitlines()
     assert status.startswith("native") and answer == "[[1.0, 0.0]] True"
     assert so.stat().st_size == size
+
+
+@needs_cc
+def test_a_truncated_library_with_a_matching_record_is_rebuilt_not_loaded(tmp_path, built_cache):
+    """The record matches the truncated bytes, so the digest passes; mapped, the file's last
+    segment ends past its end and the loader dies of SIGBUS. The ELF bounds check refuses it."""
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(_copy_cache(built_cache, tmp_path / "cache"))}
+    (so,) = (tmp_path / "cache").glob("qp_native-*.so")
+    whole = so.read_bytes()
+    _plant(so, whole[:len(whole) // 2])
+    out = subprocess.run([sys.executable, "-c", SOLVE_AND_REPORT], env=env, capture_output=True, text=True,
+                         timeout=240)
+    assert out.returncode == 0, (out.returncode, out.stderr)  # −7: SIGBUS
+    status, answer = out.stdout.strip().splitlines()
+    assert status.startswith("native") and answer == "[[1.0, 0.0]] True"
+    assert so.read_bytes() == whole  # rebuilt (the build is reproducible)
+
+
+@needs_cc
+def test_only_a_complete_elf_shared_object_is_well_formed(built_cache):
+    (so,) = built_cache.glob("qp_native-*.so")
+    data = so.read_bytes()
+    assert native._well_formed(data)
+    for cut in (1, 16, 63, 64, 4096, len(data) // 2, len(data) - 1):  # any truncation
+        assert not native._well_formed(data[:cut]), cut
+    for at, byte in ((0, 0x7E), (4, 3 - data[4]), (5, 3 - data[5]), (16, 2)):  # magic, class, order, ET_EXEC
+        assert not native._well_formed(data[:at] + bytes([byte]) + data[at + 1:]), at
 
 
 @needs_cc
@@ -272,9 +381,7 @@ def test_a_planted_library_that_passes_the_file_checks_cannot_certify_a_wrong_an
     monkeypatch.setenv("SAFE_TORCHRL_CACHE", str(tmp_path / "cache"))
     native._build()
     (so,) = (tmp_path / "cache").glob("qp_native-*.so")
-    liar = _compile_liar(tmp_path)
-    so.write_bytes(liar)
-    Path(str(so) + ".sha256").write_text(f"{hashlib.sha256(liar).hexdigest()}  {so.name}\n")
+    _plant(so, _compile_liar(tmp_path))
     lib, where = native._build()
     _with_library(monkeypatch, lib, where)
     Q, p, G, h = _drone_at_obstacle(4)
@@ -376,6 +483,86 @@ def test_ok_is_the_recomputed_certificate_not_the_kernels_claim(monkeypatch):
     torch_calls.clear()
     solve_qp_full(Q, p, G, h)
     assert torch_calls == []  # an honest kernel costs no torch solve
+
+
+# ---------------------------------------------------------------------------------------------
+# the gradients
+# ---------------------------------------------------------------------------------------------
+
+
+@needs_cc
+def test_a_planted_library_whose_backward_doubles_its_gradients_gives_the_right_ones(tmp_path, monkeypatch,
+                                                                                     built_cache):
+    """Planted with a matching record, the doubler loads (its forward is the real one); the
+    residual of its gradient solve fails, and the gradients come from torch, with one warning."""
+    from safe_torchrl.safety._qp import _native as bridge
+
+    monkeypatch.setenv("SAFE_TORCHRL_CACHE", str(_copy_cache(built_cache, tmp_path / "cache")))
+    (so,) = (tmp_path / "cache").glob("qp_native-*.so")
+    _plant(so, _compile_c(tmp_path, "doubler", DOUBLER_C, "-std=c99", "-pthread", "-lm"))
+    lib, where = native._build()
+    _with_library(monkeypatch, lib, where)
+    monkeypatch.setattr(bridge, "_warned_grads", False)
+    Q, p, G, h = hocbf_problems(300, 3, 5, seed=4)
+    with native.disabled():
+        ref = [t.clone().requires_grad_() for t in (Q, p, G, h)]
+        sol = solve_qp_full(*ref)
+        (sol.z.sin().sum() + sol.lam.sum()).backward()
+    for shared in (True, False):  # one Q for the batch, and one Q per element
+        ins = [t.clone().requires_grad_() for t in (Q if shared else Q.expand(300, 3, 3), p, G, h)]
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            sol = solve_qp_full(*ins)
+            (sol.z.sin().sum() + sol.lam.sum()).backward()
+        for x, y in zip(ins, ref):
+            g = x.grad.sum(0) if x.grad.shape != y.grad.shape else x.grad
+            assert torch.allclose(g, y.grad, atol=1e-8), x.shape
+        said = [w for w in caught if w.category is RuntimeWarning and "implicit-gradient check" in str(w.message)]
+        assert len(said) == (1 if shared else 0)  # once per process
+        if shared:
+            assert "for 300 of 300 elements" in str(said[0].message)  # every element was doubled
+    # the doubler is the library in use: its own gradients are twice the torch ones
+    Qc, Gc = Q.reshape(3, 3), G
+    z, rows, lam_s, _ = native.forward(Qc, True, p, Gc, h, 64)
+    _, gp, _, _ = native.backward(Qc, True, Gc, rows, z, lam_s, torch.ones(300, 3, dtype=F64), None,
+                                  (False, True, False, False))
+    with native.disabled():
+        ins = [t.clone().requires_grad_() for t in (Q, p, G, h)]
+        solve_qp_full(*ins).z.sum().backward()
+    assert torch.allclose(gp, 2 * ins[1].grad, atol=1e-8)
+
+
+@needs_kernel
+def test_beyond_the_sample_size_the_block_that_holds_a_wrong_gradient_finds_it(monkeypatch):
+    """A batch larger than GRAD_SAMPLE has one block checked per call (the next block on the next
+    call): the call whose block holds the wrong element checks them all and repairs it."""
+    from safe_torchrl.safety._qp import _native as bridge
+
+    monkeypatch.setattr(bridge, "_round", 0)
+    monkeypatch.setattr(bridge, "_warned_grads", False)
+    Q, p, G, h = hocbf_problems(200, 3, 5, seed=9)
+    ref = p.clone().requires_grad_()
+    _torch_solve(Q, ref, G, h).z.sum().backward()
+    e = 128 + int((ref.grad[128:192].abs().sum(-1) > 0.1).nonzero()[0])  # in the third block, ∂p ≠ 0
+    real = native.backward
+
+    def wrong_on_e(*args):
+        out = [None if t is None else t.clone() for t in real(*args)]
+        for t in out:
+            if t is not None:
+                t[e] *= 2
+        return tuple(out)
+
+    monkeypatch.setattr(native, "backward", wrong_on_e)
+    right, warned = [], []
+    for _ in range(4):  # blocks 0-63, 64-127, 128-191, 192-199
+        x = p.clone().requires_grad_()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            solve_qp_full(Q, x, G, h).z.sum().backward()
+        right.append(torch.allclose(x.grad, ref.grad, atol=1e-8))
+        warned.append(sum("implicit-gradient check" in str(w.message) for w in caught))
+    assert bridge.GRAD_SAMPLE == 64 and right == [False, False, True, False] and warned == [0, 0, 1, 0]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,14 +17,21 @@ certificate is kept; ``ok`` is always the re-checked certificate.  A kernel
 that returns wrong answers (a bug, a miscompiled or mismatched library, a
 patched entry point) can therefore cost time but never make a wrong answer
 look certified.  The backward pass runs the kernel's gradient solve on the
-certified slots and sums its gradients back to the inputs' shapes; those
-gradients, like any native code in the process, are protected by the
-library checks of :mod:`safe_torchrl.safety.native`, not re-verified here.
+certified slots and checks it here, in torch (:func:`_grads_wrong`): the
+solution [a; b] it implies (a = −∂p, b = ∂h) must solve the implicit-gradient
+system of the certified active set to a small normwise residual, and ∂Q, ∂G
+must be its closed form.  That costs a few dozen small torch ops a call,
+so a batch of more than :data:`GRAD_SAMPLE` elements has one block of that
+many checked per call (the next block on the next call), and every element
+when the block fails.  Elements that fail get the gradients of a torch solve
+of their system, with one warning per process; the gradients are summed back
+to the inputs' shapes.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 
@@ -34,6 +41,18 @@ from safe_torchrl.safety._qp._exact import _solve_exact
 from safe_torchrl.safety._qp._kkt import _residual
 from safe_torchrl.safety._qp._problem import _on_rows, _Problem
 from safe_torchrl.safety._qp._tolerances import default_tol
+
+#: Largest accepted normwise relative residual of the kernel's gradient solve, and deviation of its
+#: gradients from the closed form of that solve (:func:`_grads_wrong`). The kernel solves in
+#: whitened coordinates without refinement, which leaves a residual of order cond(L)·eps (L the
+#: Cholesky factor of Q); a wrong gradient leaves O(1). Failing it costs one small torch solve.
+GRAD_TOL = 1e-8
+
+#: Elements whose kernel gradients each backward pass checks: the whole batch up to this size,
+#: else a block of this many, the next block on the next call (so that repeated calls cover every
+#: position); a failure in the block has the whole batch checked. The check costs a few dozen small
+#: torch ops whatever the block's size, so a block bounds its cost on large batches.
+GRAD_SAMPLE = 64
 
 
 def _recheck(Q, shared, p, G, h, z, rows, lam_s, out_dtype):
@@ -58,10 +77,12 @@ def _recheck(Q, shared, p, G, h, z, rows, lam_s, out_dtype):
     occ = torch.ge(rows.T, 0, out=torch.empty(n, b, dtype=dt))
     zt = z.T.contiguous()
     lt = torch.mul(lam_s.T, occ, out=torch.empty(n, b, dtype=dt))  # an empty slot contributes nothing
+    # the dense multipliers of the slots as the backward pass reads them (the caller rounds the
+    # output; with one slot per row, rounding commutes with the scatter)
+    lam = torch.zeros(m, b, dtype=dt).scatter_add_(0, rc, lt)
     if out_dtype != dt:  # certify the answer as it is returned
         zt, lt = zt.to(out_dtype).to(dt), lt.to(out_dtype).to(dt)
     counts = torch.zeros(m, b, dtype=dt).scatter_add_(0, rc, occ)
-    lam = torch.zeros(m, b, dtype=dt).scatter_add_(0, rc, lt)
     Gt = G.permute(2, 1, 0).contiguous()  # [n, m, b]: coordinate k of row i
     Qs = 0.5 * (Q + Q.mT)
     P = _Problem(n=n, dtype=dt, shared=shared, Q=Qs if shared else Qs.permute(1, 2, 0).contiguous(),
@@ -107,7 +128,7 @@ def _native_forward(ctx, Q, p, G, h, opts):
             active = active.index_copy(0, idx, active2.T[better])
             res = res.index_copy(0, idx, res2[better])
     if any(ctx.needs_input_grad[:4]):
-        ctx.save_for_backward(Qc, Gc, rows, z, lam_s)
+        ctx.save_for_backward(Qc, Gc, rows, z, lam_s, lam, active)
         ctx.shared = shared
         ctx.set_materialize_grads(False)  # an unused output (often lam) sends None, not zeros
     ctx.meta = (batch, n, m, b, Q.shape, p.shape, G.shape, h.shape)
@@ -117,14 +138,114 @@ def _native_forward(ctx, Q, p, G, h, opts):
     return outs
 
 
+def _closed_form(a, gh, lam, z):
+    """−[∂Q; ∂G] [k, n + m, n] in closed form (_autograd's docstring) from the solution [a; b] of the
+    implicit-gradient system, b dense over the rows (gh, zero off S), and the dense multipliers
+    lam [k, m], as one product:  [[z, a]/2; [λ, b]] [a, z]ᵀ = [(a zᵀ + z aᵀ)/2; λ aᵀ + b zᵀ]."""
+    left = torch.cat([torch.stack([z, a], -1).mul_(0.5), torch.stack([lam, gh], -1)], 1)
+    return left @ torch.stack([a, z], 1)
+
+
+def _mv(M, x):
+    """M x for batched matrices M [k, r, c] (or one [r, c]) and vectors x [k, c]."""
+    return (M @ x.unsqueeze(-1)).squeeze(-1)
+
+
+def _grads_wrong(Q, G, act, lam, z, v, glam, gQ, gp, gG, gh):
+    """Which of k elements' kernel gradients are not the implicit-gradient ones: bool [k].
+
+    Batch-first: Q [n, n] or [k, n, n], G [k, m, n], act [k, m] (the certified active rows S),
+    lam [k, m] (their multipliers), z and v [k, n], glam [k, m] or None, and the kernel's gradients
+    (gQ, gG None where not computed). a = −∂p and b = ∂h are the kernel's solution of
+    Q a + G_Sᵀ b_S = v,  G_S a = v_λ,S,  b = 0 off S: the normwise residual of the first two,
+    relative to |Q||a| + |G_S|ᵀ|b_S| + |v| and |G_S||a| + |v_λ,S|, must be at most
+    :data:`GRAD_TOL`, b exactly 0 off S (the kernel writes zeros there), and ∂Q, ∂G the closed
+    form of (a, b) within GRAD_TOL of their largest entry. NaN anywhere fails.
+    """
+    n, tiny = z.shape[1], torch.finfo(z.dtype).tiny
+    a, Qs, GA = gp.neg(), 0.5 * (Q + Q.mT), G.abs()  # (the objective sees Q's symmetric part)
+    Qa, Ga = _mv(Qs, a), _mv(G, a)
+    Gb = (gh.unsqueeze(1) @ G).squeeze(1)  # = G_Sᵀ b_S, gh being exactly 0 off S (checked below)
+    r = torch.cat([Qa + Gb - v, (Ga if glam is None else Ga - glam) * act], 1)
+    # the scale of each equation: |Q||a| + |G_S|ᵀ|b_S| + |v|, |G_S||a| + |v_λ,S| (cancellation in Q a
+    # or G a, with an ill-conditioned Q, must not make rounding look like a wrong answer)
+    s2 = _mv(GA, a.abs()) if glam is None else _mv(GA, a.abs()) + glam.abs()
+    s1 = _mv(Qs.abs(), a.abs()) + (gh.abs().unsqueeze(1) @ GA).squeeze(1) + v.abs()
+    scale = torch.maximum(s1.amax(1), (s2 * act).amax(1))
+    err = r.abs_().amax(1) / scale.clamp_min(tiny)
+    if gQ is not None or gG is not None:
+        F = _closed_form(a, gh, lam, z)
+        if gQ is not None and gG is not None:
+            got = torch.cat([gQ, gG], 1)
+        else:
+            got, F = (gQ, F[:, :n]) if gG is None else (gG, F[:, n:])
+        err = torch.maximum(err, (got + F).abs_().amax((1, 2)) / F.abs().amax((1, 2)).clamp_min(tiny))
+    return ~(err <= GRAD_TOL) | gh.masked_fill(act, 0).ne(0).any(1)
+
+
+def _torch_grads(Q, G, rows, lam, z, v, glam):
+    """(∂Q, ∂p, ∂G, ∂h) of k elements, solved in torch on their certified slots (batch-first).
+
+    K [a; b_S] = [v; v_λ,S] with K = [[Q, G_Sᵀ], [G_S, D]], D diagonal with 1 on an empty slot
+    (whose row of G_S is zero, so that b is 0 there), by SVD least squares, which a dependent set
+    of active rows cannot make fail.
+    """
+    (k, n), m = v.shape, G.shape[1]
+    occ = (rows >= 0).to(v.dtype)
+    rc = rows.clamp_min(0)
+    w = glam.gather(1, rc) * occ if glam is not None else torch.zeros_like(occ)
+    GS = G.gather(1, rc.unsqueeze(-1).expand(k, n, n)) * occ.unsqueeze(-1)
+    Qs = (0.5 * (Q + Q.mT)).expand(k, n, n)
+    K = torch.cat([torch.cat([Qs, GS.mT], 2), torch.cat([GS, torch.diag_embed(1.0 - occ)], 2)], 1)
+    x = torch.linalg.lstsq(K, torch.cat([v, w], 1).unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
+    a, gh = x[:, :n], v.new_zeros(k, m).scatter_add_(1, rc, x[:, n:] * occ)
+    F = _closed_form(a, gh, lam, z).neg_()
+    return F[:, :n], -a, F[:, n:], gh
+
+
+_warned_grads = False
+_round = 0  # sampled backward calls so far: which block is next
+
+
 def _native_backward(ctx, gz, glam):
-    Qc, Gc, rows, z, lam_s = ctx.saved_tensors
+    """The kernel's gradients, checked in torch (:func:`_grads_wrong`) on every element of a batch
+    of up to :data:`GRAD_SAMPLE`, else on a block of that many, and then on every element if the
+    block has a failure. The elements that fail get the gradients of a torch solve
+    (:func:`_torch_grads`), with one warning per process.
+    """
+    global _warned_grads, _round
+    Qc, Gc, rows, z, lam_s, lam, act = ctx.saved_tensors
     batch, n, m, b, Qshape, pshape, Gshape, hshape = ctx.meta
-    gz = None if gz is None else gz.reshape(b, n)
-    glam = None if glam is None else glam.reshape(b, m)
+    v = torch.zeros(b, n, dtype=z.dtype) if gz is None else gz.reshape(b, n).to(z.dtype)
+    glam = None if glam is None else glam.reshape(b, m).to(z.dtype)
     need = ctx.needs_input_grad[:4]
-    gQ, gp, gG, gh = native.backward(Qc, ctx.shared, Gc, rows, z, lam_s, gz, glam, need)
+    # ∂p and ∂h always: they carry the solution [a; b] that the check verifies
+    g = list(native.backward(Qc, ctx.shared, Gc, rows, z, lam_s, v, glam, (need[0], True, need[2], True)))
+
+    def per(sl, *ts):  # the per-element inputs of the check or of a torch solve, for elements sl
+        return (Qc if ctx.shared else Qc[sl], *(None if t is None else t[sl] for t in ts))
+
+    def wrong(sl):  # (slices are views: the block costs no copies)
+        return _grads_wrong(*per(sl, Gc, act, lam, z, v, glam, *g))
+
+    if b > GRAD_SAMPLE:  # a contiguous block (views stay contiguous), the next one on the next call
+        start = _round % -(-b // GRAD_SAMPLE) * GRAD_SAMPLE
+        _round += 1
+        bad = wrong(slice(start, start + GRAD_SAMPLE)).nonzero().squeeze(-1) + start
+        if bad.numel():  # a kernel found wrong in the block is checked everywhere
+            bad = wrong(slice(None)).nonzero().squeeze(-1)
+    else:
+        bad = wrong(slice(None)).nonzero().squeeze(-1)
+    if bad.numel():
+        if not _warned_grads:
+            _warned_grads = True
+            warnings.warn(f"safe_torchrl native kernel: its backward pass failed the implicit-gradient check "
+                          f"for {bad.numel()} of {b} elements; their gradients were computed in torch instead "
+                          f"(warned once per process)", RuntimeWarning, stacklevel=3)
+        for i, t in enumerate(_torch_grads(*per(bad, Gc, rows, lam, z, v, glam))):
+            if g[i] is not None:
+                g[i] = g[i].index_copy(0, bad, t)
     out = []
-    for g, tail, shape in ((gQ, (n, n), Qshape), (gp, (n,), pshape), (gG, (m, n), Gshape), (gh, (m,), hshape)):
-        out.append(None if g is None else _reduce(g.reshape(batch + tail), shape))
+    for gi, want, tail, shape in zip(g, need, ((n, n), (n,), (m, n), (m,)), (Qshape, pshape, Gshape, hshape)):
+        out.append(_reduce(gi.reshape(batch + tail), shape) if want else None)
     return (*out, None)
