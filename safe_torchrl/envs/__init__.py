@@ -4,7 +4,7 @@ from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.envs.sampling import SceneSamplingError, sample_scene
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.observation import DroneObservationEncoder, encode_observation, observation_size
-from safe_torchrl.envs.simulator import DroneSimulator
+from safe_torchrl.envs.simulator import DroneSimulator, SceneTooLargeError, estimate_reset_bytes
 from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
 
 __all__ = [
@@ -18,6 +18,8 @@ __all__ = [
     "to_frame",
     "from_frame",
     "DroneSimulator",
+    "SceneTooLargeError",
+    "estimate_reset_bytes",
     "MultiDroneEnv",
     "MultiDroneParallelEnv",
 ]

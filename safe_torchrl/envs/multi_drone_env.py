@@ -39,6 +39,12 @@ class MultiDroneEnv(EnvBase):
         num_envs: batch size.
         seed: seed of the scene generator (random when None).
         device: torch device of every tensor.
+        memory_limit_bytes: bound on the memory a reset may need (None: ``$SAFE_TORCHRL_MAX_BYTES``,
+            else 8 GiB; ``math.inf``: none). The all-pairs observation makes that grow as B·N² (B·N³
+            for the route layout), so a scene over the bound is refused with
+            :class:`~safe_torchrl.envs.simulator.SceneTooLargeError` before anything is allocated,
+            naming the estimate (:func:`~safe_torchrl.envs.simulator.estimate_reset_bytes`, measured
+            1.3–5× the peak RSS growth of construction and reset) and the bound.
 
     Examples:
         >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
@@ -46,6 +52,10 @@ class MultiDroneEnv(EnvBase):
         >>> td = env.rollout(10)
         >>> td["next", "agents", "reward"].shape
         torch.Size([4, 10, 3, 1])
+        >>> MultiDroneEnv(DroneScenario(n_drones=20000, n_obstacles=0, world_size=1e4))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        safe_torchrl.envs.simulator.SceneTooLargeError: 1 scene(s) of 20000 drones and 0 obstacles ...
     """
 
     def __init__(
@@ -54,6 +64,7 @@ class MultiDroneEnv(EnvBase):
         num_envs: int = 1,
         seed: Optional[int] = None,
         device: torch.device | str = "cpu",
+        memory_limit_bytes: "float | None" = None,
     ) -> None:
         scenario = DroneScenario() if scenario is None else scenario
         if not isinstance(scenario, DroneScenario):
@@ -63,7 +74,8 @@ class MultiDroneEnv(EnvBase):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.scenario = scenario
         self.num_envs = num_envs
-        self.sim = DroneSimulator(scenario, num_envs, device=self.device, seed=seed)
+        self.sim = DroneSimulator(scenario, num_envs, device=self.device, seed=seed,
+                                  memory_limit_bytes=memory_limit_bytes)
         self._make_specs()
 
     # ------------------------------------------------------------------ specs

@@ -10,9 +10,10 @@ ways, chosen from the scene's numbers alone (so a scene always gets the same dra
   once, then only the entities in conflict (too near a body of an earlier stage, or the later of
   two too near each other) drawn again, round after round.
 
-The loops run over sampling rounds, never over environments or agents. A stage that finds no
-valid draw within ``scenario.max_sampling_rounds`` rounds raises, so an impossible scene fails
-loudly instead of hanging.
+The loops run over sampling rounds, never over environments or agents, and the all-pairs distance
+checks run in blocks of at most :data:`BLOCK_BYTES`, so a swarm's sampling needs no N×N tensor. A
+stage that finds no valid draw within ``scenario.max_sampling_rounds`` rounds raises, so an
+impossible scene fails loudly instead of hanging.
 """
 
 from __future__ import annotations
@@ -24,27 +25,46 @@ import torch
 
 from safe_torchrl.envs.scenario import DroneScenario
 
-__all__ = ["sample_scene", "SceneSamplingError"]
+__all__ = ["sample_scene", "sampling_bytes", "SceneSamplingError"]
 
 
 class SceneSamplingError(RuntimeError):
     """No valid initial scene was found within the sampling budget."""
 
 
-def _min_pairwise_distance(x: torch.Tensor) -> torch.Tensor:
-    """Smallest distance between distinct entities. x: [..., K, d] -> [...] (inf when K < 2)."""
-    if x.shape[-2] < 2:
-        return x.new_full(x.shape[:-2], float("inf"))
-    dist = torch.cdist(x, x)
-    eye = torch.eye(x.shape[-2], dtype=torch.bool, device=x.device)
-    return dist.masked_fill(eye, float("inf")).amin(dim=(-1, -2))
+#: Bytes the distance block of one piece of all-pairs work may take (4 per distance, 2 for the
+#: comparisons). Larger work is split into pieces, so a swarm's sampling stays within a few times this.
+BLOCK_BYTES = 16 * 2**20
 
 
-def _min_cross_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Smallest distance between an entity of x [..., K, d] and one of y [..., L, d]."""
-    if x.shape[-2] == 0 or y.shape[-2] == 0:
-        return x.new_full(x.shape[:-2], float("inf"))
-    return torch.cdist(x, y).amin(dim=(-1, -2))
+def _any_within(x: torch.Tensor, y: torch.Tensor, r: float, pairs: str = "all") -> torch.Tensor:
+    """[..., K] bool: whether x_i [..., K, d] lies within ``r`` of some y_j [..., L, d] (batch dims
+    broadcast), over the pairs ``"all"``, ``"distinct"`` (j ≠ i) or ``"earlier"`` (j < i), computed
+    in blocks of batch entries and rows that keep the [.., L] distances within :data:`BLOCK_BYTES`.
+
+    Split or not, every distance comes out bit-identical, so a scene's draw does not depend on the
+    split (measured on CPU: cdist's matrix-product kernel rounds a block of ≥ 4 rows as it does the
+    whole, while 1 or 2 rows take another kernel; hence row blocks of equal size, ≥ 4 rows each).
+    """
+    batch = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    (k, d), n_y = x.shape[-2:], y.shape[-2]
+    out = torch.zeros(*batch, k, dtype=torch.bool, device=x.device)
+    if k == 0 or n_y == 0:
+        return out
+    x = x.expand(*batch, k, d).reshape(-1, k, d)  # [P, K, d], as cdist flattens broadcast batches itself
+    y = y.expand(*batch, n_y, d).reshape(-1, n_y, d)
+    flat = out.view(-1, k)
+    rows = min(k, max(8, BLOCK_BYTES // (6 * n_y)))
+    blocks = -(-k // rows)
+    entries = max(1, BLOCK_BYTES // (6 * n_y * rows))
+    cols = torch.arange(n_y, device=x.device)
+    for i, j in ((k * b // blocks, k * (b + 1) // blocks) for b in range(blocks)):
+        ids = torch.arange(i, j, device=x.device).unsqueeze(-1)
+        keep = None if pairs == "all" else (cols != ids) if pairs == "distinct" else (cols < ids)
+        for e in range(0, x.shape[0], entries):
+            near = torch.cdist(x[e:e + entries, i:j], y[e:e + entries]) <= r
+            flat[e:e + entries, i:j] = (near if keep is None else near & keep).any(-1)
+    return out
 
 
 def _draw(
@@ -113,13 +133,12 @@ def _draw_entities(scenario: DroneScenario, n_envs: int, count: int, edge: float
     of their own stage (None: not checked)."""
     d, span = scenario.dim, scenario.world_size - 2 * edge
     x = edge + span * torch.rand(n_envs, count, d, generator=generator, device=device, dtype=dtype)
-    earlier = torch.ones(count, count, dtype=torch.bool, device=device).tril(-1)  # [i, j]: j < i
     for _ in range(scenario.max_sampling_rounds):
         bad = torch.zeros(n_envs, count, dtype=torch.bool, device=device)
-        if fixed is not None and fixed.shape[-2] > 0:
-            bad |= (torch.cdist(x, fixed) <= r_fixed).any(-1)
-        if r_pair is not None and count > 1:
-            bad |= ((torch.cdist(x, x) <= r_pair) & earlier).any(-1)
+        if fixed is not None:
+            bad |= _any_within(x, fixed, r_fixed)
+        if r_pair is not None:
+            bad |= _any_within(x, x, r_pair, "earlier")
         n_bad = int(bad.sum())
         if n_bad == 0:
             return x
@@ -130,6 +149,35 @@ def _draw_entities(scenario: DroneScenario, n_envs: int, count: int, edge: float
         f"(n_drones={scenario.n_drones}, n_obstacles={scenario.n_obstacles}, world_size={scenario.world_size}, "
         f"init={scenario.init!r}); lower the counts or radii, or raise world_size"
     )
+
+
+def _stages(sc: DroneScenario):
+    """(what, count, edge, r_pair, r_fixed) of the three stages, in order; the obstacles are the
+    fixed bodies of the other two."""
+    team = sc.team_safety_distance if sc.init == "safe" else None
+    return (("obstacles", sc.n_obstacles, sc.obstacle_radius, 2 * sc.obstacle_radius, 0.0),
+            ("drones", sc.n_drones, sc.drone_radius, team, sc.obstacle_safety_distance),
+            ("targets", sc.n_drones, sc.drone_radius, sc.team_safety_distance, sc.obstacle_safety_distance))
+
+
+def _whole_scenes(sc: DroneScenario, count, edge, r_pair, n_fixed, r_fixed, candidates) -> bool:
+    """Whether a stage is drawn as whole scenes: a whole proposal stands a chance."""
+    return 10 * candidates * _whole_scene_odds(sc, count, r_pair, n_fixed, r_fixed, edge) >= 1.0
+
+
+def sampling_bytes(scenario: DroneScenario, n_envs: int, candidates: int = 32) -> int:
+    """Rough peak memory of :func:`sample_scene` in float32, bytes: its largest stage's proposals
+    (twice those of the first round: later rounds draw more per environment, for fewer of them)
+    and four times their distance block (at most :data:`BLOCK_BYTES`; the allocator holds on to
+    some of the blocks freed before: peak RSS growth measured up to 3.1 blocks)."""
+    peak = 0
+    for what, count, edge, r_pair, r_fixed in _stages(scenario):
+        n_fixed = 0 if what == "obstacles" else scenario.n_obstacles
+        whole = _whole_scenes(scenario, count, edge, r_pair, n_fixed, r_fixed, candidates)
+        proposals = 2 * n_envs * (candidates if whole else 1)
+        block = 4 * min(BLOCK_BYTES, 6 * proposals * count * max(count, n_fixed))
+        peak = max(peak, 4 * proposals * (2 * count + n_fixed) * scenario.dim + block)
+    return peak
 
 
 def sample_scene(
@@ -156,22 +204,24 @@ def sample_scene(
     if obstacle_radius is None:
         obstacle_radius = torch.full((n_envs, sc.n_obstacles), sc.obstacle_radius, device=device, dtype=dtype)
 
-    def stage(count, edge, r_pair, fixed, r_fixed, what):
+    def stage(what, count, edge, r_pair, r_fixed, fixed=None):
         """One stage, whole scenes where a whole proposal stands a chance, else entity by entity."""
         n_fixed = 0 if fixed is None else fixed.shape[-2]
-        if 10 * candidates * _whole_scene_odds(sc, count, r_pair, n_fixed, r_fixed, edge) >= 1.0:
+        if _whole_scenes(sc, count, edge, r_pair, n_fixed, r_fixed, candidates):
             def valid(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
-                ok = (torch.ones(x.shape[:2], dtype=torch.bool, device=x.device) if fixed is None
-                      else _min_cross_distance(x, fixed[envs, None]) > r_fixed)
-                return ok & (_min_pairwise_distance(x) > r_pair) if r_pair is not None else ok
+                bad = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
+                if fixed is not None:
+                    bad |= _any_within(x, fixed[envs, None], r_fixed).any(-1)
+                if r_pair is not None:
+                    bad |= _any_within(x, x, r_pair, "distinct").any(-1)
+                return ~bad
             return _draw(sc, n_envs, count, edge, valid, what, **kw)
         return _draw_entities(sc, n_envs, count, edge, r_pair, fixed, r_fixed, what, generator, device, dtype)
 
-    obstacles = stage(sc.n_obstacles, sc.obstacle_radius, 2 * sc.obstacle_radius, None, 0.0, "obstacles")
-    team = sc.team_safety_distance if sc.init == "safe" else None
-    position = stage(sc.n_drones, sc.drone_radius, team, obstacles, sc.obstacle_safety_distance, "drones")
-    target = stage(sc.n_drones, sc.drone_radius, sc.team_safety_distance, obstacles, sc.obstacle_safety_distance,
-                   "targets")
+    obstacle_rules, drone_rules, target_rules = _stages(sc)
+    obstacles = stage(*obstacle_rules)
+    position = stage(*drone_rules, fixed=obstacles)
+    target = stage(*target_rules, fixed=obstacles)
     return {
         "position": position,
         "velocity": torch.zeros_like(position),

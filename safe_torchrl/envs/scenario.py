@@ -14,10 +14,18 @@ import numbers
 from dataclasses import dataclass
 from typing import Tuple
 
+import torch
+
 __all__ = ["DroneScenario"]
 
 _INITS = ("safe", "unsafe")
 from safe_torchrl.envs.observation import LAYOUTS as _OBSERVATIONS, observation_size
+
+# The simulator, the reward and the shield compute in float32: every number they derive from the
+# scene must be a normal float32 (finite, and not so small that it rounds to 0 or loses its digits).
+_F32 = torch.finfo(torch.float32)
+_F32_RANGE = f"[{_F32.tiny:.3g}, {_F32.max:.3g}] (float32's normal range, the simulator's dtype)"
+_MAX_COUNT = 2**31 - 1  # no memory holds more drones; 10**400 would overflow the floats the checks use
 
 
 def _is_number(value) -> bool:
@@ -67,7 +75,14 @@ class DroneScenario:
             ``target_tolerance`` are finite numbers > 0 and ``barrier_margin`` a finite number
             ≥ 0 (numbers, not bools); ``reward_weights`` five finite weights ≥ 0;
             ``team_bonus`` finite; ``init`` and ``observation`` one of their names; an obstacle's
-            safety disc fits in the world and the safety discs fit in its volume.
+            safety disc fits in the world and the safety discs fit in its volume. The simulator
+            computes in float32, so the counts are at most 2³¹ − 1, every length, time and bound
+            lies in float32's normal range [1.18e-38, 3.4e38] (``barrier_margin`` may be 0; the
+            weights and ``team_bonus`` are at most 3.4e38 in size), and so do the quantities derived
+            from them: 0.5·dt², u_max·dt, 0.5·u_max·dt², v_max·dt, v_max/u_max, the
+            stopping distance v_max²/u_max, dim·world_size², the world's volume per drone, δ_t² and
+            δ_o², and (from 0) the largest return max_steps·(β1·diagonal + β2 + β3 + β4·|bonus| + β5);
+            such a refusal names every field the quantity comes from.
 
     Examples:
         >>> sc = DroneScenario(n_drones=4, dim=3)
@@ -122,20 +137,63 @@ class DroneScenario:
         need(self.dim in (2, 3), "dim", "2 or 3")
         need(self.max_steps >= 1, "max_steps", ">= 1")
         need(self.max_sampling_rounds >= 1, "max_sampling_rounds", ">= 1")
+        for name in ("n_drones", "n_obstacles", "max_steps"):
+            need(getattr(self, name) <= _MAX_COUNT, name, f"<= {_MAX_COUNT}")
         for name in ("world_size", "drone_radius", "obstacle_radius", "dt", "v_max", "u_max",
                      "target_tolerance"):
             need(_is_finite(getattr(self, name)) and getattr(self, name) > 0, name, "a finite number > 0")
+            need(_F32.tiny <= getattr(self, name) <= _F32.max, name, f"in {_F32_RANGE}")
         need(_is_finite(self.barrier_margin) and self.barrier_margin >= 0, "barrier_margin", "a finite number >= 0")
+        need(self.barrier_margin == 0 or _F32.tiny <= self.barrier_margin <= _F32.max, "barrier_margin",
+             f"0 or in {_F32_RANGE}")
         need(isinstance(self.init, str) and self.init in _INITS, "init", f"one of {_INITS}")
         need(isinstance(self.observation, str) and self.observation in _OBSERVATIONS, "observation",
              f"one of {_OBSERVATIONS}")
         weights = self.reward_weights
         need(isinstance(weights, tuple) and len(weights) == 5 and all(_is_finite(w) and w >= 0 for w in weights),
              "reward_weights", "five finite weights >= 0 (β1..β5)")
+        need(all(w <= _F32.max for w in weights), "reward_weights", f"five weights in [0, {_F32.max:.3g}] (float32)")
         need(_is_finite(self.team_bonus), "team_bonus", "a finite number")
+        need(abs(self.team_bonus) <= _F32.max, "team_bonus", f"in [-{_F32.max:.3g}, {_F32.max:.3g}] (float32)")
+        self._check_derived()
         need(self.obstacle_safety_distance < self.world_size / 2, "obstacle_radius",
              f"small enough that an obstacle's safety disc fits in the world (< {self.world_size / 2})")
         self._check_packable()
+
+    def _check_derived(self) -> None:
+        """Each quantity the simulator, the reward or the shield derives from several fields must be a
+        normal float32 too (Python floats overflow to inf here, never raise, so every product can be
+        formed and compared)."""
+        dt, v, u, side, n = self.dt, self.v_max, self.u_max, self.world_size, self.n_drones
+        b1, b2, b3, b4, b5 = self.reward_weights
+        reward = b1 * self.world_diagonal + b2 + b3 + b4 * abs(self.team_bonus) + b5
+        # (max_steps·dt needs no row: max_steps < 2³¹ and 0.5·dt² ≤ 3.4e38 keep it below 6e28)
+        derived = (  # (fields, quantity, its value, whether it must be > 0)
+            (("dt",), "0.5·dt² (the step's position term)", 0.5 * dt * dt, True),
+            (("dt", "u_max"), "u_max·dt (the speed one step adds)", u * dt, True),
+            (("dt", "u_max"), "0.5·u_max·dt² (the distance one step's push adds)", 0.5 * u * dt * dt, True),
+            (("dt", "v_max"), "v_max·dt (the distance flown in a step)", v * dt, True),
+            (("v_max", "u_max"), "v_max/u_max (the time to stop)", v / u, True),
+            (("v_max", "u_max"), "v_max²/u_max (the stopping distance)", v * v / u, True),
+            (("world_size",), "dim·world_size² (the squared world diagonal)", self.dim * side * side, True),
+            (("world_size", "n_drones"), "world_size^dim/n_drones (the world's volume per drone)",
+             side * side * (side if self.dim == 3 else 1.0) / n, True),
+            (("drone_radius", "barrier_margin"), "δ_t² (the shield's squared team safety distance)",
+             self.team_safety_distance * self.team_safety_distance, True),
+            (("drone_radius", "obstacle_radius", "barrier_margin"),
+             "δ_o² (the shield's squared obstacle safety distance)",
+             self.obstacle_safety_distance * self.obstacle_safety_distance, True),
+            (("reward_weights", "team_bonus", "world_size", "max_steps"),
+             "max_steps·(β1·world diagonal + β2 + β3 + β4·|team_bonus| + β5) (the largest |return|)",
+             self.max_steps * reward, False),
+        )
+        for names, what, value, positive in derived:
+            if not (_F32.tiny if positive else 0.0) <= value <= _F32.max:
+                got = ", ".join(f"{name}={getattr(self, name)!r}" for name in names)
+                allowed = _F32_RANGE if positive else f"[0, {_F32.max:.3g}] (float32, the simulator's dtype)"
+                fields = names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
+                raise ValueError(f"DroneScenario.{fields} must keep {what} in {allowed}, "
+                                 f"got {got} ({what.split(' (')[0]} = {value:.3g})")
 
     def _check_packable(self) -> None:
         """Reject scenes whose safety discs cannot fit: a necessary area condition.

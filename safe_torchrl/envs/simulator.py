@@ -7,16 +7,94 @@ translate its tensors into TensorDicts or PettingZoo dicts, so the two APIs cann
 
 from __future__ import annotations
 
+import math
+import os
 from typing import Dict, Optional
 
 import torch
 
 from safe_torchrl.envs import dynamics
 from safe_torchrl.envs.observation import encode_observation
-from safe_torchrl.envs.sampling import sample_scene
+from safe_torchrl.envs.sampling import sample_scene, sampling_bytes
 from safe_torchrl.envs.scenario import DroneScenario
 
-__all__ = ["DroneSimulator"]
+__all__ = ["DroneSimulator", "SceneTooLargeError", "estimate_reset_bytes", "check_reset_memory", "memory_limit"]
+
+#: Default bound on :func:`estimate_reset_bytes` (8 GiB), below the 24 GB of the machines we run on.
+DEFAULT_MEMORY_LIMIT = 8 * 2**30
+MEMORY_LIMIT_VARIABLE = "SAFE_TORCHRL_MAX_BYTES"
+
+
+class SceneTooLargeError(ValueError):
+    """A scene (with its batch size) whose reset would need more memory than the bound."""
+
+
+def estimate_reset_bytes(scenario: DroneScenario, num_envs: int) -> int:
+    """Upper-ish estimate, in bytes, of the peak memory that building a :class:`MultiDroneEnv` of
+    ``num_envs`` scenes and resetting it takes (float32; a step takes no more).
+
+    Every drone sees every other drone and target, so the N² terms dominate: the observation
+    [B, N, obs] (obs ≈ (3d+1)N in the route layout, 2dN in the paper's), of which the env's spec keeps
+    two more (its bounds), and :func:`~safe_torchrl.envs.dynamics.geometry`'s offsets and distances
+    [d, B, N, N + M] with the observation's parts; the route layout adds its overlap and arc matrices
+    [B, N, K, K] over the K = N − 1 + M discs round each drone (an N³ term: a 20,000-drone scene
+    would need about 3·10^14 bytes), and sampling adds :func:`sampling_bytes`. The coefficients are
+    fitted to the peak RSS growth of construction and reset, measured on N = 3…1024, M = 0…160,
+    B = 1…4096, both layouts, d = 2 and 3, crowded and sparse, and rounded up: the estimate was
+    1.3–5.1× the measured peak of every scene that grew by more than 32 MiB (1.3–1.8× for the paper
+    layout, for crowded route scenes and for small scenes in large batches; 3.5–5.1× for sparse
+    route scenes, as the arc matrices are sized for a drone whose blocking cluster takes in every
+    disc, which the allocator's leftovers can make 1.5× larger still). Below 32 MiB the 16 MiB floor
+    dominates.
+    """
+    sc, b = scenario, num_envs
+    n, m, d = sc.n_drones, sc.n_obstacles, sc.dim
+    observation = 4 * b * n * sc.observation_size
+    evaluate = (40 * d + 8) * b * n * (n + m) + 8 * n * n  # geometry and the observation's parts; the cached roll index
+    if sc.observation == "route":
+        k = n - 1 + m
+        evaluate += 48 * b * n * k * k + 64 * d * b * n * k  # overlap and arc matrices; per-disc offsets and angles
+    # the observation spec's bounds are two observations, four while they are built, and the heap
+    # they leave behind is not all reused by the reset that follows
+    return 16 * 2**20 + 4 * observation + max(sampling_bytes(sc, b), evaluate)
+
+
+def memory_limit(limit: "float | None" = None) -> float:
+    """The bound on :func:`estimate_reset_bytes`: ``limit`` if given, else ``$SAFE_TORCHRL_MAX_BYTES``,
+    else :data:`DEFAULT_MEMORY_LIMIT` (8 GiB); ``math.inf`` lifts it."""
+    source = "memory_limit_bytes"
+    if limit is None and os.environ.get(MEMORY_LIMIT_VARIABLE, "").strip():
+        source, limit = MEMORY_LIMIT_VARIABLE, os.environ[MEMORY_LIMIT_VARIABLE]
+        try:
+            limit = float(limit)
+        except ValueError:
+            raise ValueError(f"{MEMORY_LIMIT_VARIABLE} must be a number of bytes, got {limit!r}") from None
+    if limit is None:
+        return DEFAULT_MEMORY_LIMIT
+    if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not limit > 0:
+        raise ValueError(f"{source} must be a number of bytes > 0 (math.inf: no bound), got {limit!r}")
+    return limit
+
+
+def _size(n: float) -> str:
+    unit = min(max(1, int(math.log(max(n, 1), 1024))), 4)
+    return f"{n / 1024**unit:.3g} {('KiB', 'MiB', 'GiB', 'TiB')[unit - 1]}"
+
+
+def check_reset_memory(scenario: DroneScenario, num_envs: int, limit: "float | None" = None) -> int:
+    """Raise :class:`SceneTooLargeError` when ``estimate_reset_bytes`` exceeds :func:`memory_limit`
+    (before anything is allocated); returns the estimate."""
+    need, bound = estimate_reset_bytes(scenario, num_envs), memory_limit(limit)
+    if need > bound:
+        sc = scenario
+        raise SceneTooLargeError(
+            f"{num_envs} scene(s) of {sc.n_drones} drones and {sc.n_obstacles} obstacles (dim={sc.dim}, "
+            f"observation={sc.observation!r}) would need about {_size(need)} ({need:.3g} bytes) to reset, over the "
+            f"bound of {_size(bound)} ({bound:.3g} bytes); lower n_drones, n_obstacles or num_envs"
+            + (", or use observation='paper' (no N^3 route term)" if sc.observation == "route" else "")
+            + f", or raise the bound (memory_limit_bytes= or ${MEMORY_LIMIT_VARIABLE})"
+        )
+    return need
 
 
 class DroneSimulator:
@@ -24,6 +102,11 @@ class DroneSimulator:
 
     Attributes (all [num_envs, ...]): ``position``, ``velocity``, ``target`` [B, N, d];
     ``obstacle_position`` [B, M, d]; ``obstacle_radius`` [B, M]; ``step_count`` [B].
+
+    A scene whose :func:`estimate_reset_bytes` with this ``num_envs`` exceeds ``memory_limit_bytes``
+    (None: ``$SAFE_TORCHRL_MAX_BYTES``, else 8 GiB; ``math.inf``: no bound) is refused with
+    :class:`SceneTooLargeError` before anything is allocated, instead of growing until the system
+    kills the process (the estimate counts the env's specs too, so it is higher for the simulator alone).
     """
 
     def __init__(
@@ -33,9 +116,11 @@ class DroneSimulator:
         device: torch.device | str = "cpu",
         seed: Optional[int] = None,
         dtype: torch.dtype = torch.float32,
+        memory_limit_bytes: "float | None" = None,
     ) -> None:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        check_reset_memory(scenario, num_envs, memory_limit_bytes)
         self.scenario, self.num_envs = scenario, num_envs
         self.device, self.dtype = torch.device(device), dtype
         self.generator = torch.Generator(device=self.device)
