@@ -225,7 +225,7 @@ def test_saved_configs_are_upgraded_or_refused_by_name():
 
     today = OmegaConf.create({"env": {"observation": "route"}, "shield": {"poles": [0.4, 0.4], "rows": "discrete"},
                               "model": {"hidden": [256, 128], "route_assist": [15, 60], "encoder": None,
-                                        "action": "acceleration"},
+                                        "action": "acceleration", "target_hold": None},
                               "optim": {"gamma": 0.95}})
     assert upgrade_config(today) == today  # a run of today's recipe is read as it is
     # runs from before the discrete-time rows were shielded by the paper's continuous-time rows
