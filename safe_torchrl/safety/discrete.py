@@ -93,7 +93,10 @@ class StepModel:
         """The exact zero-order-hold double integrator with period ``dt`` (the drone env's step)."""
         if not (_is_finite(dt) and dt > 0):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
-        return cls(alpha_v=float(dt), alpha_u=0.5 * float(dt) ** 2, beta_v=1.0, beta_u=float(dt))
+        half_square = 0.5 * float(dt) * float(dt)
+        if not (math.isfinite(half_square) and half_square > 0):  # (the step's α_u; float overflow or underflow)
+            raise ValueError(f"dt={dt!r} is out of range: the step's ½·dt² = {half_square!r} must be finite and > 0")
+        return cls(alpha_v=float(dt), alpha_u=half_square, beta_v=1.0, beta_u=float(dt))
 
     @classmethod
     def semi_implicit(cls, dt: float, substeps: int = 1, drag: float = 0.0) -> "StepModel":

@@ -276,3 +276,9 @@ def test_margin_zero_in_a_large_world_makes_no_contact_where_a_guard_relative_to
     assert contacts_and_slack() == (0, 0)
     monkeypatch.setattr(discrete, "rounding_bound", lambda position, *a, **k: position.new_zeros(position.shape[:-1]))
     assert contacts_and_slack()[0] > 0  # the scene is one where rounding matters
+
+
+@pytest.mark.parametrize("dt", [1e-300, 1e300])
+def test_a_period_whose_step_overflows_or_vanishes_is_refused_naming_dt(dt):
+    with pytest.raises(ValueError, match=r"dt=.*out of range"):
+        StepModel.zoh(dt)
