@@ -156,7 +156,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--large", type=int, default=0, metavar="K", help="K random large-world configurations instead")
-    parser.add_argument("--envs", type=int, default=24)
+    parser.add_argument("--envs", type=int, default=None,
+                        help="scenes per cell (24; 8 with --quick) or per --large configuration (8)")
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--out", default=str(OUT / "bench_discrete.json"))
@@ -164,8 +165,8 @@ def main() -> None:
     torch.set_num_threads(2)
     if args.large:
         out = args.out if args.out != str(OUT / "bench_discrete.json") else str(OUT / "bench_discrete_large.json")
-        return large_worlds(args.large, 8 if args.envs == 24 else args.envs, args.seed, out)
-    envs = 8 if args.quick else args.envs
+        return large_worlds(args.large, args.envs or 8, args.seed, out)
+    envs = args.envs or (8 if args.quick else 24)
     cells = list(itertools.product(DTS, POLES, U_MAX, SCENES, POLICIES, ROWS))
     if args.quick:
         cells = [c for c in cells if c[-1] == "discrete" or c[0] == 0.5]

@@ -24,21 +24,18 @@ from safe_torchrl.assist import RouteAssist
 from safe_torchrl.hold import TargetHold
 from safe_torchrl.evaluation import evaluate, failure_modes
 
-from safe_torchrl.training import load_policy, make_env, refuse_unknown_keys
+from safe_torchrl.training import load_policy, make_env
 
 
 @hydra.main(config_path=".", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    refuse_unknown_keys(cfg, open_keys=("shield", "env"))  # those two are checked against the saved run
     if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
         raise ValueError(f"config episodes={cfg.episodes!r} is invalid: must be a positive int")
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    assist = cfg.get("route_assist", "as_trained")
-    if not (assist in ("as_trained", None) or (OmegaConf.is_list(assist) and len(assist) == 2)):
-        raise ValueError(f"config route_assist={assist!r} is invalid: must be as_trained, null or [θ0, θ1] degrees")
-    hold = cfg.get("target_hold", "as_trained")
-    if not (hold in ("as_trained", None) or (OmegaConf.is_list(hold) and len(hold) == 2)):
-        raise ValueError(f"config target_hold={hold!r} is invalid: must be as_trained, null or [r_in, r_out]")
+    assist, hold = (cfg.get(key, "as_trained") for key in ("route_assist", "target_hold"))
+    for key, value, pair in (("route_assist", assist, "[θ0, θ1] degrees"), ("target_hold", hold, "[r_in, r_out]")):
+        if not (value in ("as_trained", None) or (OmegaConf.is_list(value) and len(value) == 2)):
+            raise ValueError(f"config {key}={value!r} is invalid: must be as_trained, null or {pair}")
     overrides, env_overrides = ({} if not cfg.get(g, None) else OmegaConf.to_container(cfg[g], resolve=True)
                                 for g in ("shield", "env"))
     actor, scenario, train_cfg, ckpt = load_policy(cfg.checkpoint, cfg.device, assist=assist, shield=overrides,

@@ -33,8 +33,7 @@ from safe_torchrl.envs import MultiDroneEnv
 from safe_torchrl.evaluation import evaluate, shield_metrics
 from safe_torchrl.safety import HOCBFSafetyTransform
 
-from safe_torchrl.training import (RunLogger, make_scenario, refuse_unknown_keys, register_schema, require,
-                                  require_positive_ints)
+from safe_torchrl.training import RunLogger, make_scenario, register_schema, require, require_positive_ints
 
 # env.* and shield_kwargs.* default to the library's own values (ippo_shielded.yaml)
 register_schema(groups={"env": "env", "shield_kwargs": "shield"})
@@ -90,8 +89,7 @@ def validate(cfg: DictConfig) -> None:
 
 @hydra.main(config_path=".", config_name="ippo_shielded", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    refuse_unknown_keys(cfg)
-    validate(cfg)
+    validate(cfg)  # (unknown +keys were refused before this, by the yaml's RecipeCheck callback)
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -31,7 +31,7 @@ from safe_torchrl.checkpoint import RESUME_KEYS, atomic_save, export_policy, loa
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
 from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env,
-                                  make_scenario, refuse_unknown_keys, register_schema, validate_config)
+                                  make_scenario, register_schema, validate_config)
 
 register_schema()  # env.*, shield.*, model.* default to the library's own values (maddpg_cbf.yaml)
 
@@ -43,7 +43,7 @@ def crossed(before: int, after: int, every: int) -> bool:
 
 @hydra.main(config_path=".", config_name="maddpg_cbf", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    refuse_unknown_keys(cfg)
+    # (unknown +keys and a bad resume were refused before this, by the yaml's RecipeCheck callback)
     validate_config(cfg)
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     ckpt_path = run_dir / "checkpoints" / "last.pt"

@@ -22,7 +22,7 @@ Example:
     >>> load(path)
     Traceback (most recent call last):
     ...
-    safe_torchrl.checkpoint.CheckpointError: ...ckpt.pt is not a torch checkpoint: a torch.save file is a zip archive, this one starts with b'not a ch'
+    safe_torchrl.checkpoint.CheckpointError: ...ckpt.pt is not a torch checkpoint: ... starts with b'not a ch'
 """
 
 from __future__ import annotations

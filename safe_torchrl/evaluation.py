@@ -319,11 +319,11 @@ def _motion(rollout: TensorDictBase, scenario: DroneScenario) -> Dict[str, Optio
             "executed": executed, "nominal": nominal}
 
 
-def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: list) -> Dict[str, np.ndarray]:
-    """Numpy arrays for plots; see :func:`evaluate` for the list."""
+def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: list,
+                  motion: dict) -> Dict[str, np.ndarray]:
+    """Numpy arrays for plots; see :func:`evaluate` for the list (``motion``: :func:`_motion` of the rollout)."""
     a = lambda x: x.detach().cpu().numpy()  # noqa: E731
     first = rollout[:, 0]
-    motion = _motion(rollout, scenario)
     position, target, executed, nominal = (motion[k] for k in ("position", "target", "executed", "nominal"))
     obstacles = first.get(("obstacles", "position"))
     radius = first.get(("obstacles", "radius"))
@@ -685,9 +685,10 @@ def evaluate(
         )
     metrics = episode_metrics(rollout, scenario)
     per_episode = metrics.pop("per_episode")
-    motion = {k: v.detach().cpu().numpy() for k, v in _motion(rollout, scenario).items() if v is not None}
+    motion = _motion(rollout, scenario)
+    numpy = lambda key: motion[key].detach().cpu().numpy()  # noqa: E731
     efficiency = efficiency_metrics(
-        {"positions": motion["position"], "targets": motion["target"], "actions": motion["executed"],
+        {"positions": numpy("position"), "targets": numpy("target"), "actions": numpy("executed"),
          "reached": rollout.get(("next", *_INFO, "reached")).squeeze(-1).bool().cpu().numpy()},
         scenario,
     )
@@ -695,7 +696,7 @@ def evaluate(
     per_episode["completion_step"] = [None if math.isnan(c) else int(c) for c in efficiency["completion_step"]]
     metrics["per_episode"] = per_episode
     if record:
-        metrics["trajectories"] = _trajectories(rollout, scenario, metrics["per_episode"]["success"])
+        metrics["trajectories"] = _trajectories(rollout, scenario, metrics["per_episode"]["success"], motion)
     return metrics
 
 

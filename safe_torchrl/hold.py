@@ -58,7 +58,8 @@ class TargetHold(TensorDictModuleBase):
         super().__init__()
         low, high = (float(r) for r in radii)
         if not (0.0 <= low < high):
-            raise ValueError(f"radii must be (r_in, r_out) target tolerances with 0 <= r_in < r_out, got {tuple(radii)}")
+            raise ValueError(f"radii must be (r_in, r_out) target tolerances with 0 <= r_in < r_out, "
+                             f"got {tuple(radii)}")
         if not (0.0 < float(omega_dt) <= 1.0):
             raise ValueError(f"omega_dt must be in (0, 1], got {omega_dt!r}")
         if len(in_keys) != 4:

@@ -43,8 +43,8 @@ class MultiDroneEnv(EnvBase):
             else 8 GiB; ``math.inf``: none). The all-pairs observation makes that grow as B·N² (B·N³
             for the route layout), so a scene over the bound is refused with
             :class:`~safe_torchrl.envs.simulator.SceneTooLargeError` before anything is allocated,
-            naming the estimate (:func:`~safe_torchrl.envs.simulator.estimate_reset_bytes`, measured
-            1.3–5× the peak RSS growth of construction and reset) and the bound.
+            naming the estimate (:func:`~safe_torchrl.envs.simulator.estimate_reset_bytes`, an upper
+            estimate of the peak memory of construction and reset) and the bound.
 
     Examples:
         >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv

@@ -37,15 +37,12 @@ def estimate_reset_bytes(scenario: DroneScenario, num_envs: int) -> int:
     [B, N, obs] (obs ≈ (3d+1)N in the route layout, 2dN in the paper's), of which the env's spec keeps
     two more (its bounds), and :func:`~safe_torchrl.envs.dynamics.geometry`'s offsets and distances
     [d, B, N, N + M] with the observation's parts; the route layout adds its overlap and arc matrices
-    [B, N, K, K] over the K = N − 1 + M discs round each drone (an N³ term: a 20,000-drone scene
-    would need about 3·10^14 bytes), and sampling adds :func:`sampling_bytes`. The coefficients are
-    fitted to the peak RSS growth of construction and reset, measured on N = 3…1024, M = 0…160,
-    B = 1…4096, both layouts, d = 2 and 3, crowded and sparse, and rounded up: the estimate was
-    1.3–5.1× the measured peak of every scene that grew by more than 32 MiB (1.3–1.8× for the paper
-    layout, for crowded route scenes and for small scenes in large batches; 3.5–5.1× for sparse
-    route scenes, as the arc matrices are sized for a drone whose blocking cluster takes in every
-    disc, which the allocator's leftovers can make 1.5× larger still). Below 32 MiB the 16 MiB floor
-    dominates.
+    [B, N, K, K] over the K = N − 1 + M discs round each drone (an N³ term), and sampling adds
+    :func:`sampling_bytes`. The coefficients are fitted to the peak RSS growth of construction and
+    reset over N = 3…1024, M = 0…160, B = 1…4096, both layouts, d = 2 and 3, crowded and sparse,
+    and rounded up so that the estimate stays above the measured peak (the arc matrices are sized
+    for a drone whose blocking cluster takes in every disc, so sparse route scenes are
+    over-estimated most); docs/security.md gives the fit. Below 32 MiB the 16 MiB floor dominates.
     """
     sc, b = scenario, num_envs
     n, m, d = sc.n_drones, sc.n_obstacles, sc.dim

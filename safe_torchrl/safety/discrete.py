@@ -53,8 +53,8 @@ from safe_torchrl.safety.barriers import _dot, _is_finite, _is_int, _nearest, _p
 
 __all__ = ["StepModel", "discrete_rows", "stopping_barriers", "decay_from_pole", "rounding_bound", "ROUNDING_GUARD"]
 
-#: Relative part of the guard added to every safety distance: δ·(1 + guard) plus the absolute part
-#: that covers the simulator's own rounding at the bodies' coordinates (:func:`rounding_bound`).
+#: Relative guard on every safety distance: the rows keep at least δ·(1 + guard), more where the
+#: simulator's own rounding at the bodies' coordinates needs it (:func:`rounding_bound`, :func:`_guards`).
 #: Within the guard a row asks only "no nearer", which braking always meets; 1e-4·δ is 3 cm at δ = 0.3 km.
 ROUNDING_GUARD = 1e-4
 
@@ -142,7 +142,7 @@ def rounding_bound(position: torch.Tensor, reach: torch.Tensor, *, state_eps: fl
         e = √d·ε·(updates·S + c·(updates + d + 3)/2·v_max).
 
     That is the position rounding that grows with |p|, which a guard relative to δ alone does
-    not cover in large worlds (3.6 cm at 720 km with float32).
+    not cover in large worlds.
     """
     d = position.shape[-1]
     ends = torch.maximum(position.abs().amax(-1), (position + reach).abs().amax(-1)) + motion
@@ -374,7 +374,8 @@ def discrete_rows(
         other = _others(n, device).expand(*batch, n, n - 1)
         base = 2 * drone_radius + margin
         # both drones of a pair round: the pair's η is the sum, the same seen from either side
-        inflation, tolerance = _guards(base, err.unsqueeze(-1) + err.gather(-1, other.flatten(-2)).view_as(other), gamma)
+        pair_err = err.unsqueeze(-1) + err.gather(-1, other.flatten(-2)).view_as(other)
+        inflation, tolerance = _guards(base, pair_err, gamma)
         delta_t = base + inflation
         terms = _team_terms(position, reach, other, delta_t)
         if max_neighbours is not None and max_neighbours < n - 1:

@@ -23,8 +23,8 @@ from safe_torchrl.models import ACTIONS, DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST, E
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
-           "route_assist", "target_hold", "upgrade_config", "require", "require_positive_ints", "validate_config", "unknown_keys",
-           "refuse_unknown_keys"]
+           "route_assist", "target_hold", "upgrade_config", "require", "require_positive_ints", "validate_config",
+           "unknown_keys", "refuse_unknown_keys"]
 
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
@@ -165,6 +165,12 @@ def require_positive_ints(cfg: DictConfig, keys) -> None:
         require(cfg, isinstance(value, int) and not isinstance(value, bool) and value > 0, key, "a positive int")
 
 
+def _increasing_pair(value, high: float = float("inf")) -> bool:
+    """Whether ``value`` is a list [a, b] of numbers (not bools, which are ints) with 0 <= a < b <= high."""
+    numbers = OmegaConf.is_list(value) and all(type(v) in (int, float) for v in value)
+    return numbers and len(value) == 2 and 0 <= value[0] < value[1] <= high
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Fail at start, with the config key, on values that would fail (or mislead) later."""
     need = partial(require, cfg)
@@ -177,16 +183,14 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.model.get("action", "acceleration") in ACTIONS, "model.action", f"one of {ACTIONS}")
     blend = cfg.model.get("route_assist", None)
     if blend is not None:
-        angles = OmegaConf.is_list(blend) and all(type(b) in (int, float) for b in blend)  # bools are ints
-        need(angles and len(blend) == 2 and 0 <= blend[0] < blend[1] <= 180, "model.route_assist",
+        need(_increasing_pair(blend, 180.0), "model.route_assist",
              "null or [θ0, θ1] degrees with 0 <= θ0 < θ1 <= 180")
         need(cfg.env.observation == "route", "model.route_assist",
              f"null unless env.observation=route (the assist reads the route from the observation): with "
              f"env.observation={cfg.env.observation} add model.route_assist=null")
     radii = cfg.model.get("target_hold", None)
     if radii is not None:
-        numbers = OmegaConf.is_list(radii) and all(type(r) in (int, float) for r in radii)
-        need(numbers and len(radii) == 2 and 0 <= radii[0] < radii[1], "model.target_hold",
+        need(_increasing_pair(radii), "model.target_hold",
              "null or [r_in, r_out] target tolerances with 0 <= r_in < r_out")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
                                 "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",

@@ -45,11 +45,11 @@ class RecipeCheck(Callback):
         self.open_keys = tuple(open_keys)
 
     def on_run_start(self, config: DictConfig, config_name: str = None, **kwargs) -> None:
-        self._refuse(self._check_keys, config, config_name)
+        self._refuse(refuse_unknown_keys, config, self.open_keys, config_name)
         self._refuse(self._check_resume, config)
 
     def on_multirun_start(self, config: DictConfig, config_name: str = None, **kwargs) -> None:
-        self._refuse(self._check_keys, config, config_name)
+        self._refuse(refuse_unknown_keys, config, self.open_keys, config_name)
 
     @staticmethod
     def _refuse(check, *args) -> None:
@@ -57,9 +57,6 @@ class RecipeCheck(Callback):
             check(*args)
         except (ValueError, OSError) as err:  # SystemExit passes hydra's catch-all; nothing was written
             raise SystemExit(f"{type(err).__name__}: {err}") from None
-
-    def _check_keys(self, config: DictConfig, config_name: str) -> None:
-        refuse_unknown_keys(config, self.open_keys, config_name=config_name)
 
     @staticmethod
     def _check_resume(config: DictConfig) -> None:
