@@ -1,13 +1,20 @@
 """Evaluate a trained policy, deterministically and shielded as it was trained.
 
     python recipes/evaluate.py checkpoint=results/default/policy.pt episodes=100 seed=1000
+    python recipes/evaluate.py checkpoint=outputs/.../checkpoints/policy.pt      # a recipes/ippo_shielded.py run
     python recipes/evaluate.py checkpoint=... route_assist=null      # the learned actor alone, without the route assist
     python recipes/evaluate.py checkpoint=... target_hold=[1,2]      # with a smooth hold at the target (null: without)
     python recipes/evaluate.py checkpoint=... +shield.rows=discrete  # behind another shield (any shield.* key)
     python recipes/evaluate.py checkpoint=... ++env.world_size=3.0   # on another scene (any DroneScenario field
                                                                      # the policy's networks are not sized to)
 
-Writes ``eval.json`` (the same keys as the training run's) to the hydra run directory.
+Either recipe's checkpoint evaluates (``safe_torchrl.training.load_policy`` reads which from its config):
+the DDPG actor, with its layer under ``safety=hocbf``; or the PPO actor acting with its TanhNormal's
+deterministic sample. Under ``safety=filter`` the env has the shield appended, as in training, and under
+``none`` it has none. A PPO policy has no route assist or target hold to change.
+
+Writes ``eval.json`` (the same keys as the training run's, and the same for either recipe) to the hydra run
+directory.
 """
 
 from __future__ import annotations

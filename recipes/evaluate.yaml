@@ -1,5 +1,5 @@
 # Evaluate a saved policy: python recipes/evaluate.py checkpoint=PATH episodes=100 seed=1000
-checkpoint: ???          # checkpoints/last.pt or checkpoints/policy.pt written by recipes/maddpg_cbf.py
+checkpoint: ???          # checkpoints/policy.pt (or last.pt) written by recipes/maddpg_cbf.py or ippo_shielded.py
 episodes: 100
 seed: 1000
 device: cpu

@@ -1,18 +1,28 @@
 """IPPO (or MAPPO) on MultiDroneEnv with the HOCBF shield as an env transform.
 
-    python recipes/ippo_shielded.py                  # shielded
-    python recipes/ippo_shielded.py shield=false     # the same PPO, unshielded
+    python recipes/ippo_shielded.py                           # shielded IPPO (safety=filter)
+    python recipes/ippo_shielded.py safety=none               # the same PPO, unshielded
+    python recipes/ippo_shielded.py centralised_critic=true   # MAPPO
+    python recipes/ippo_shielded.py shield.poles=[0.2,0.2]    # any HOCBFSafetyLayer keyword under shield.*
+
+The vocabulary is the DDPG recipe's (``recipes/maddpg_cbf.py``): ``safety=filter`` appends the shield to
+the env, ``safety=none`` runs without it, and ``shield.*`` holds its options at the library's defaults;
+``safety=hocbf`` (the differentiable layer inside the actor) is the DDPG recipe's alone, PPO's actor has no
+layer. The earlier ``shield=true|false`` and ``shield_kwargs.*`` are refused with the names to write.
 
 This is TorchRL's multi-agent PPO recipe (ClipPPOLoss, GAE, Collector) unchanged except for one
-line, ``env.append_transform(HOCBFSafetyTransform...)``: the policy and its log-probabilities stay
-those of the nominal action, and the env executes the shielded one — the shield as a drop-in
-safety filter for an algorithm it was not written around. Loop: collect → GAE → PPO epochs → log
-→ evaluate. The run directory gets ``eval.json``, ``checkpoints/policy.pt`` and the logs.
+line, ``env.append_transform(HOCBFSafetyTransform...)`` (``make_env`` with ``safety=filter``): the policy
+and its log-probabilities stay those of the nominal action, and the env executes the shielded one — the
+shield as a drop-in safety filter for an algorithm it was not written around. Loop: collect → GAE → PPO
+epochs → log → evaluate. The run directory gets ``eval.json``, ``checkpoints/policy.pt`` (the actor, the
+config and the counters: ``recipes/evaluate.py`` evaluates it behind the shield it was trained with) and
+the logs.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -20,49 +30,33 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
-from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 from tqdm import tqdm
 
 from safe_torchrl.checkpoint import atomic_save
-from safe_torchrl.envs import MultiDroneEnv
-from safe_torchrl.evaluation import evaluate, shield_metrics
-from safe_torchrl.safety import HOCBFSafetyTransform
+from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
+from safe_torchrl.training import (PPO_LOG_PROB, RunLogger, build_ppo_actor, make_env, make_scenario,
+                                   refuse_renamed_overrides, register_schema, require, require_positive_ints)
 
-from safe_torchrl.training import RunLogger, make_scenario, register_schema, require, require_positive_ints
+# env.* and shield.* default to the library's own values (ippo_shielded.yaml); model.* is this recipe's own
+register_schema(groups={"env": "env", "shield": "shield"})
 
-# env.* and shield_kwargs.* default to the library's own values (ippo_shielded.yaml)
-register_schema(groups={"env": "env", "shield_kwargs": "shield"})
-
-LOG_PROB = ("agents", "action_log_prob")
-
-
-def make_env(cfg: DictConfig, scenario, num_envs: int, seed: int):
-    env = MultiDroneEnv(scenario, num_envs=num_envs, seed=seed, device=cfg.device)
-    if cfg.shield:
-        kw = OmegaConf.to_container(cfg.shield_kwargs, resolve=True)
-        env = env.append_transform(HOCBFSafetyTransform.from_scenario(scenario, **{**kw, "poles": tuple(kw["poles"])}))
-    return env
+#: The recipe's safety modes: the shield in the env, or none (no layer in PPO's actor for hocbf).
+SAFETY = ("filter", "none")
 
 
-def make_policy(scenario, cfg: DictConfig) -> ProbabilisticActor:
-    sc = scenario
-    net = nn.Sequential(
-        MultiAgentMLP(n_agent_inputs=sc.observation_size, n_agent_outputs=2 * sc.dim, n_agents=sc.n_drones,
-                      centralized=False, share_params=cfg.model.share_params, device=cfg.device,
-                      depth=len(cfg.model.hidden), num_cells=list(cfg.model.hidden), activation_class=nn.Tanh),
-        NormalParamExtractor(),
-    )
-    module = TensorDictModule(net, in_keys=[("agents", "observation")], out_keys=[("agents", "loc"), ("agents", "scale")])
-    return ProbabilisticActor(
-        module, in_keys=[("agents", "loc"), ("agents", "scale")], out_keys=[("agents", "action")],
-        distribution_class=TanhNormal, distribution_kwargs={"low": -sc.u_max, "high": sc.u_max},
-        return_log_prob=True, log_prob_key=LOG_PROB,
-    )
+def algorithm_name(centralised_critic: bool) -> str:
+    """The run's name for RunLogger, eval.json and the run directory: MAPPO with the centralised critic."""
+    return "mappo" if centralised_critic else "ippo"
+
+
+# hydra.run.dir reads it (ippo_shielded.yaml), before the task runs
+OmegaConf.register_new_resolver("ppo_algorithm", algorithm_name, replace=True)
 
 
 def make_critic(scenario, cfg: DictConfig) -> TensorDictModule:
@@ -76,8 +70,15 @@ def make_critic(scenario, cfg: DictConfig) -> TensorDictModule:
 
 
 def validate(cfg: DictConfig) -> None:
+    """Fail at start, naming the key, on values that would fail (or mislead) later."""
     need = partial(require, cfg)
-    need(isinstance(cfg.shield, bool), "shield", "true or false")
+    need(cfg.safety != "hocbf", "safety", "filter or none: safety=hocbf is the DDPG recipe's differentiable layer "
+         "inside the actor (recipes/maddpg_cbf.py), and PPO's actor has none; use safety=filter, the shield appended "
+         "to the env")
+    need(cfg.safety in SAFETY, "safety", "filter (the shield appended to the env) or none")
+    need(isinstance(cfg.centralised_critic, bool), "centralised_critic", "true (MAPPO) or false (IPPO)")
+    need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
+    need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "ppo.epochs",
                                 "ppo.minibatch_size", "eval.episodes", "eval.interval", "threads"))
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",
@@ -89,20 +90,19 @@ def validate(cfg: DictConfig) -> None:
 
 @hydra.main(config_path=".", config_name="ippo_shielded", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    validate(cfg)  # (unknown +keys were refused before this, by the yaml's RecipeCheck callback)
+    validate(cfg)  # (renamed options and unknown +keys were refused before hydra wrote anything)
     run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    with open_dict(cfg):  # the names RunLogger and eval.json use
-        cfg.algorithm = "mappo" if cfg.centralised_critic else "ippo"
-        cfg.safety = "filter" if cfg.shield else "none"
+    with open_dict(cfg):  # the name RunLogger, eval.json and the checkpoint's config use
+        cfg.algorithm = algorithm_name(cfg.centralised_critic)
     scenario = make_scenario(cfg)
 
-    env = make_env(cfg, scenario, cfg.env.num_envs, cfg.seed)
-    policy, critic = make_policy(scenario, cfg), make_critic(scenario, cfg)
+    env = make_env(cfg, scenario, cfg.env.num_envs, cfg.seed)  # with safety=filter the shield is part of it
+    policy, critic = build_ppo_actor(cfg, scenario), make_critic(scenario, cfg)
     loss = ClipPPOLoss(policy, critic, clip_epsilon=cfg.ppo.clip_epsilon, entropy_coeff=cfg.ppo.entropy_coef,
                        normalize_advantage=False)
-    loss.set_keys(reward=("agents", "reward"), action=("agents", "action"), sample_log_prob=LOG_PROB,
+    loss.set_keys(reward=("agents", "reward"), action=("agents", "action"), sample_log_prob=PPO_LOG_PROB,
                   value=("agents", "state_value"), done=("agents", "done"), terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.ppo.gamma, lmbda=cfg.ppo.lmbda)
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr)
@@ -113,10 +113,15 @@ def main(cfg: DictConfig) -> None:
     logger = RunLogger(cfg, run_dir)
 
     n = scenario.n_drones
-    frames, collisions, start, last_eval = 0, 0.0, time.perf_counter(), None
-    bar = tqdm(total=cfg.collector.total_frames, unit="frame", desc=f"{cfg.algorithm}-shield={cfg.shield}")
-    for iteration, data in enumerate(collector, 1):
-        frames += data.numel()
+    # the DDPG recipe's counters, so that a PPO checkpoint evaluates into the same eval.json
+    state = {"frames": 0, "iteration": 0, "collisions_team": 0.0, "collisions_obstacle": 0.0, "wall": 0.0,
+             "train_episodes": 0}
+    start, last_eval = time.perf_counter(), None
+    bar = tqdm(total=cfg.collector.total_frames, unit="frame", desc=f"{cfg.algorithm}-{cfg.safety}")
+    for data in collector:
+        state["frames"] += data.numel()
+        state["iteration"] += 1
+        state["train_episodes"] += data.shape[0]
         with torch.no_grad():
             loss.value_estimator(data, params=loss.critic_network_params,
                                  target_params=loss.target_critic_network_params)
@@ -131,35 +136,43 @@ def main(cfg: DictConfig) -> None:
         collector.update_policy_weights_()
 
         info = data["next", "agents", "info"]
-        collisions += float((info["collision_team"].sum() + info["collision_obstacle"].sum())) / n
+        state["collisions_team"] += float(info["collision_team"].sum()) / n
+        state["collisions_obstacle"] += float(info["collision_obstacle"].sum()) / n
+        collisions = state["collisions_team"] + state["collisions_obstacle"]
+        state["wall"] = time.perf_counter() - start
         metrics = {
             "train/episode_reward_per_drone": float(data["next", "agents", "reward"].sum(dim=1).mean()),
             "train/collisions_per_drone_cum": collisions,
             "train/reached_end": float(info["reached"][:, -1].all(dim=-2).float().mean()),
             "loss/objective": float(out["loss_objective"].detach()), "loss/critic": float(out["loss_critic"].detach()),
-            "perf/frames_per_s": frames / (time.perf_counter() - start),
-            **{f"shield/{k}": v for k, v in shield_metrics(data).items() if isinstance(v, float)},
+            "perf/frames_per_s": state["frames"] / state["wall"],
+            **{f"shield/{k}": v for k, v in shield_metrics(data).items() if k in SHIELD_METRICS and v is not None},
         }
-        final = frames + cfg.collector.frames_per_batch > cfg.collector.total_frames
-        if iteration % cfg.eval.interval == 0 or final:
+        final = state["frames"] + cfg.collector.frames_per_batch > cfg.collector.total_frames
+        if state["iteration"] % cfg.eval.interval == 0 or final:
             last_eval = evaluate(policy, scenario, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                                  env=make_env(cfg, scenario, cfg.eval.episodes, cfg.eval.seed))
             metrics.update({f"eval/{k}": v for k, v in last_eval.items()
                             if isinstance(v, (int, float)) and not isinstance(v, bool)})
-        logger.log(metrics, step=frames)
+        logger.log(metrics, step=state["frames"])
         bar.update(data.numel())
         bar.set_postfix(R=f"{metrics['train/episode_reward_per_drone']:.1f}", coll=f"{collisions:.1f}",
                         succ="-" if last_eval is None else f"{last_eval['success_rate']:.2f}")
     bar.close()
     collector.shutdown()
 
-    atomic_save({"policy": policy.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True)},
-                run_dir / "checkpoints" / "policy.pt")
+    # what recipes/evaluate.py (safe_torchrl.training.load_policy) rebuilds the policy from: the
+    # checkpoint keys of the DDPG recipe's policy.pt, the config telling it which actor and shield
+    atomic_save({"actor": policy.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True),
+                 "state": dict(state)}, run_dir / "checkpoints" / "policy.pt")
     summary = {
         **{k: v for k, v in last_eval.items() if isinstance(v, (int, float, str)) or v is None},
-        "frames": frames, "train_collisions_per_drone": collisions,
+        "frames": state["frames"],
+        "train_collisions_per_drone": state["collisions_team"] + state["collisions_obstacle"],
+        "train_collisions_team_per_drone": state["collisions_team"],
+        "train_collisions_obstacle_per_drone": state["collisions_obstacle"],
         "test_collisions_per_drone": last_eval["collisions_per_drone"],
-        "wall_time_s": time.perf_counter() - start, "algorithm": cfg.algorithm, "shield": cfg.shield,
+        "wall_time_s": state["wall"], "algorithm": cfg.algorithm, "safety": cfg.safety,
         "init": cfg.env.init, "seed": cfg.seed, "completed": True,
     }
     (run_dir / "eval.json").write_text(json.dumps(summary, indent=2))
@@ -170,4 +183,8 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    try:  # shield=false would fail inside hydra's parser with a message about bools, before any check of ours
+        refuse_renamed_overrides(sys.argv[1:], SAFETY)
+    except ValueError as err:
+        raise SystemExit(f"ValueError: {err}") from None
     main()

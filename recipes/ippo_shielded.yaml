@@ -1,20 +1,22 @@
 # IPPO / MAPPO on MultiDroneEnv, the HOCBF shield appended to the env as a TorchRL transform.
-#   python recipes/ippo_shielded.py                 # shielded IPPO
-#   python recipes/ippo_shielded.py shield=false    # the same PPO without the shield
-defaults:                # env.* and shield_kwargs.*: the library's own defaults (safe_torchrl/training/config.py)
+#   python recipes/ippo_shielded.py                          # shielded IPPO
+#   python recipes/ippo_shielded.py safety=none              # the same PPO without the shield
+#   python recipes/ippo_shielded.py centralised_critic=true  # MAPPO
+defaults:                # env.* and shield.*: the library's own defaults (safe_torchrl/training/config.py)
   - env: library
-  - shield_kwargs: library
+  - shield: library
   - _self_
 
 seed: 0
-shield: true             # append HOCBFSafetyTransform to the env (the only safety-specific line)
+safety: filter           # filter (HOCBFSafetyTransform appended to the env: the only safety-specific line) | none
+                         # (hocbf, the DDPG recipe's layer inside the actor, has no PPO counterpart)
 centralised_critic: false  # false: IPPO, true: MAPPO
 device: cpu
 threads: 2
 
 env:                     # any DroneScenario field (safe_torchrl/envs/scenario.py)
   num_envs: 64           # parallel scenes in the batched env
-# shield_kwargs.*: any HOCBFSafetyLayer keyword, for HOCBFSafetyTransform.from_scenario
+# shield.*: any HOCBFSafetyLayer keyword (safe_torchrl/safety/layer.py), e.g. shield.poles=[0.2,0.2]
 
 model:
   hidden: [128, 128]
@@ -46,9 +48,10 @@ logger:
 
 hydra:
   run:
-    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_ippo_shield-${shield}_s${seed}
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${ppo_algorithm:${centralised_critic}}_${safety}_s${seed}
   job:
     chdir: false
   callbacks:
-    recipe_check:        # unknown +keys are refused before the run directory is written
+    recipe_check:        # unknown +keys are refused before the run directory is written (renamed options
+                         # such as shield=false before hydra parses them: ippo_shielded.py)
       _target_: safe_torchrl.training.RecipeCheck

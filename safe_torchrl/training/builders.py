@@ -5,14 +5,21 @@ from __future__ import annotations
 from functools import partial
 
 from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 
 from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
 from safe_torchrl.models import make_actor
-from safe_torchrl.training.config import make_scenario, route_assist, shield_kwargs, target_hold, upgrade_config
+from safe_torchrl.training.config import (make_scenario, route_assist, shield_kwargs, target_hold, trained_with_ppo,
+                                          upgrade_config)
 
-__all__ = ["base_env", "make_env", "env_factory", "build_actor", "load_policy"]
+__all__ = ["base_env", "make_env", "env_factory", "build_actor", "build_ppo_actor", "load_policy", "PPO_LOG_PROB"]
+
+#: Where the PPO actor writes the log-probability of its action (ClipPPOLoss's ``sample_log_prob``).
+PPO_LOG_PROB = ("agents", "action_log_prob")
 
 
 def base_env(env):
@@ -46,15 +53,44 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained", h
                       target_hold=pick(hold, target_hold(cfg)))
 
 
+def build_ppo_actor(cfg: DictConfig, scenario: DroneScenario) -> ProbabilisticActor:
+    """The actor of ``recipes/ippo_shielded.py``: per-drone tanh MLPs (``model.hidden``, ``model.share_params``)
+    → the location and scale of a TanhNormal in the box ±u_max, sampled into ``("agents", "action")`` with its
+    log-probability at :data:`PPO_LOG_PROB`. Under TorchRL's ``ExplorationType.DETERMINISTIC`` (what
+    :func:`~safe_torchrl.evaluation.evaluate` sets) it acts with the distribution's deterministic sample, the
+    squashed location u_max·tanh(loc). No shield is part of it: PPO's shield is the env's (``safety=filter``)."""
+    sc = scenario
+    net = nn.Sequential(
+        MultiAgentMLP(n_agent_inputs=sc.observation_size, n_agent_outputs=2 * sc.dim, n_agents=sc.n_drones,
+                      centralized=False, share_params=cfg.model.share_params, device=cfg.device,
+                      depth=len(cfg.model.hidden), num_cells=list(cfg.model.hidden), activation_class=nn.Tanh),
+        NormalParamExtractor(),
+    )
+    module = TensorDictModule(net, in_keys=[("agents", "observation")],
+                              out_keys=[("agents", "loc"), ("agents", "scale")])
+    return ProbabilisticActor(
+        module, in_keys=[("agents", "loc"), ("agents", "scale")], out_keys=[("agents", "action")],
+        distribution_class=TanhNormal, distribution_kwargs={"low": -sc.u_max, "high": sc.u_max},
+        return_log_prob=True, log_prob_key=PPO_LOG_PROB,
+    )
+
+
 def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env=None, hold="as_trained"):
     """(actor, scenario, training config, checkpoint) of a saved run, the actor shielded as trained
     (``assist``, ``hold``: see :func:`build_actor`), or with the shield options in ``shield`` (a mapping,
     e.g. ``{"rows": "discrete"}``) or the scene's fields in ``env`` (e.g. ``{"world_size": 3.0}``)
     changed; the returned config says which.
 
+    A checkpoint of either recipe loads: ``recipes/maddpg_cbf.py``'s (its actor from :func:`build_actor`)
+    and ``recipes/ippo_shielded.py``'s (:func:`build_ppo_actor`, acting deterministically under
+    :func:`~safe_torchrl.evaluation.evaluate`; it has no route assist or target hold, so ``assist`` and
+    ``hold`` must be "as_trained" or None). Either way the shield of a ``safety=filter`` run is the env's,
+    built from the returned config by :func:`make_env`.
+
     Raises:
-        ValueError: an unknown ``shield``/``env`` key, a bad value, or a scene the saved actor cannot
-            fly (its networks are sized to the drones, obstacles and dimension it was trained on).
+        ValueError: an unknown ``shield``/``env`` key, a bad value, a scene the saved actor cannot
+            fly (its networks are sized to the drones, obstacles and dimension it was trained on), or a
+            route assist or target hold asked of a PPO policy.
     """
     ckpt = load(path)
     cfg = upgrade_config(OmegaConf.create(ckpt["config"]))
@@ -77,6 +113,13 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
             raise ValueError(f"this policy's networks are sized to the scene it was trained on ({', '.join(sized)}), "
                              f"so it cannot fly another {what}; change only the other env.* fields "
                              "(world_size, dt, max_steps, init, ...)")
-    actor, _ = build_actor(cfg, scenario, assist, hold)
+    if trained_with_ppo(cfg):
+        for key, given in (("route_assist", assist), ("target_hold", hold)):
+            if given not in ("as_trained", None):
+                raise ValueError(f"{key}={given!r}: a PPO policy (recipes/ippo_shielded.py) has no {key}, its actor "
+                                 "is the TanhNormal MLP alone; leave it as_trained (or null)")
+        actor = build_ppo_actor(cfg, scenario)
+    else:
+        actor, _ = build_actor(cfg, scenario, assist, hold)
     actor.load_state_dict(ckpt["actor"])
     return actor, scenario, cfg, ckpt

@@ -24,7 +24,7 @@ from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
            "route_assist", "target_hold", "upgrade_config", "require", "require_positive_ints", "validate_config",
-           "unknown_keys", "refuse_unknown_keys"]
+           "unknown_keys", "refuse_unknown_keys", "refuse_renamed_overrides", "trained_with_ppo"]
 
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
@@ -69,8 +69,7 @@ def register_schema(name: str = "library", groups: Optional[Dict[str, str]] = No
     ``model/library``, for a yaml's ``defaults: [{env: library}, {shield: library}, {model: library}, _self_]``.
 
     ``groups`` maps the config groups to store to the schema's (default: all three under their own
-    names), e.g. ``{"env": "env", "shield_kwargs": "shield"}`` for a recipe whose ``shield`` key is
-    something else (the PPO recipe's on/off switch: a ``shield`` group would capture ``shield=false``)."""
+    names), e.g. ``{"env": "env", "shield": "shield"}`` for a recipe with its own ``model`` (the PPO recipe)."""
     from hydra.core.config_store import ConfigStore
 
     for group, schema in (groups or {g: g for g in SCHEMA}).items():
@@ -83,6 +82,48 @@ RETIRED = {
     "shield.escape_mode": "add", "shield.escape_merge": False, "shield.gradient_leak": 0.0,
     "optim.intervention_coef": 0.0, "optim.saturation_coef": 0.0,
 }
+
+
+def refuse_renamed_overrides(overrides, safety=("filter", "none")) -> None:
+    """Raise a ValueError naming today's option for every command-line override that uses a renamed one: the
+    PPO recipe's ``shield=true|false`` switch and its ``shield_kwargs.*`` became the DDPG recipe's ``safety``
+    and ``shield.*``.
+
+    ``overrides``: hydra's command-line arguments (``sys.argv[1:]``; flags such as ``-m`` and ``--cfg job``
+    pass). ``shield=VALUE`` (also ``+shield=``, a sweep's ``shield=true,false``) is refused for any VALUE but
+    ``library``, since ``shield`` is now the group of the shield's options, and ``shield_kwargs[.KEY]=VALUE``
+    always; ``shield.KEY=VALUE`` passes. ``safety``: the recipe's safety modes, for the message.
+
+    A recipe calls this before hydra: hydra reads ``shield=false`` as a choice in the ``shield`` group and
+    fails on the bool ("Config group override must be a string or a list. Got bool") before any callback
+    (:class:`~safe_torchrl.training.RecipeCheck`) could say what to write instead; so nothing is written.
+    """
+    modes = "|".join(safety)
+    bad = []
+    for override in overrides:
+        if override.startswith("-") or "=" not in override:
+            continue
+        key, value = override.lstrip("+~").split("=", 1)
+        group, _, sub = key.partition(".")
+        if key == "shield" and value != "library":
+            # shield=true appended the shield to the env (today's filter), shield=false ran without it
+            switch = [{"true": "filter", "false": "none", **{m: m for m in safety}}.get(v.strip().lower())
+                      for v in value.split(",")]
+            instead = f"safety={','.join(switch)}" if all(switch) else f"safety={modes}"
+            bad.append(f"config {override} is a renamed option: write {instead} (safety={modes} switches the "
+                       "shield, filter appending it to the env; shield.* holds its options, e.g. "
+                       "shield.poles=[0.2,0.2])")
+        elif group == "shield_kwargs":
+            instead = f"shield.{sub}={value}" if sub else "shield.KEY=VALUE"
+            bad.append(f"config {override} is a renamed option: write {instead} (shield.* holds the shield's "
+                       f"options, any HOCBFSafetyLayer keyword; safety={modes} switches it)")
+    if bad:
+        raise ValueError("; ".join(bad))
+
+
+def trained_with_ppo(cfg) -> bool:
+    """Whether a run's config is ``recipes/ippo_shielded.py``'s (it has a ``ppo`` group), not the DDPG recipe's."""
+    return "ppo" in cfg
 
 
 def upgrade_config(cfg: DictConfig) -> DictConfig:
@@ -106,16 +147,19 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
     observation = cfg.env.get("observation", "paper")
     if observation not in ("paper", "route"):
         refuse(f"env.observation={observation!r}")
-    # the frame now follows the observation; runs from before model.action_frame (and the assist)
-    # existed acted in the heading frame
-    if "action_frame" in cfg.model or "route_assist" not in cfg.model:
-        frame = cfg.model.pop("action_frame", "heading")
-        if observation == "route" and frame != "route":
-            refuse(f"model.action_frame={frame!r} with the route observation")
-    cfg.model.setdefault("route_assist", None)  # runs from before the assist had none
-    cfg.model.setdefault("encoder", None)  # runs from before the swarm encoder
-    cfg.model.setdefault("action", "acceleration")  # and before velocity setpoints
-    cfg.model.setdefault("target_hold", None)  # and before the target hold
+    # the PPO recipe's runs have their own model group, an actor acting in world coordinates: none
+    # of the DDPG actor's frame, assist, encoder or hold applies to them
+    if not trained_with_ppo(cfg):
+        # the frame now follows the observation; runs from before model.action_frame (and the assist)
+        # existed acted in the heading frame
+        if "action_frame" in cfg.model or "route_assist" not in cfg.model:
+            frame = cfg.model.pop("action_frame", "heading")
+            if observation == "route" and frame != "route":
+                refuse(f"model.action_frame={frame!r} with the route observation")
+        cfg.model.setdefault("route_assist", None)  # runs from before the assist had none
+        cfg.model.setdefault("encoder", None)  # runs from before the swarm encoder
+        cfg.model.setdefault("action", "acceleration")  # and before velocity setpoints
+        cfg.model.setdefault("target_hold", None)  # and before the target hold
     if "shield" in cfg and "rows" not in cfg.shield:  # runs from before the discrete-time rows used the paper's
         cfg.shield.rows = "continuous"
     return cfg

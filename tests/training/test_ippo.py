@@ -1,9 +1,13 @@
-"""recipes/ippo_shielded.py: TorchRL's PPO with the shield appended to the env, and without it."""
+"""recipes/ippo_shielded.py: TorchRL's PPO with the shield appended to the env, and without it; the DDPG
+recipe's vocabulary (safety, shield.*); its checkpoint evaluated by recipes/evaluate.py."""
 
 import json
 from pathlib import Path
 
 import pytest
+import torch
+
+from safe_torchrl.evaluation import SHIELD_METRICS
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = [
@@ -26,9 +30,9 @@ def run(run_script):
 def test_shielded_ppo_trains_without_a_contact(tmp_path, init, run):
     # UI starts drones inside each other's unsafe set: contacts at the start are possible there,
     # so only SI is held to zero; UI must still write everything and shield the actions.
-    run(tmp_path, "shield=true", f"env.init={init}")
+    run(tmp_path, "safety=filter", f"env.init={init}")
     summary = json.loads((tmp_path / "eval.json").read_text())
-    assert summary["frames"] == 1920 and summary["completed"] and summary["shield"]
+    assert summary["frames"] == 1920 and summary["completed"] and summary["safety"] == "filter" and summary["shield"]
     assert summary["slack_share"] is not None  # the shield's accounting is reported
     if init == "safe":
         assert summary["train_collisions_per_drone"] == 0.0
@@ -38,9 +42,9 @@ def test_shielded_ppo_trains_without_a_contact(tmp_path, init, run):
 
 
 def test_unshielded_ppo_and_mappo_run(tmp_path, run):
-    run(tmp_path / "a", "shield=false")
+    run(tmp_path / "a", "safety=none")
     summary = json.loads((tmp_path / "a" / "eval.json").read_text())
-    assert summary["shield"] is False and summary["slack_share"] is None
+    assert summary["safety"] == "none" and summary["shield"] is False and summary["slack_share"] is None
     run(tmp_path / "b", "centralised_critic=true", "collector.total_frames=640")
     assert json.loads((tmp_path / "b" / "eval.json").read_text())["algorithm"] == "mappo"
 
@@ -48,3 +52,104 @@ def test_unshielded_ppo_and_mappo_run(tmp_path, run):
 def test_bad_config_fails_at_start(tmp_path, run):
     proc = run(tmp_path, "ppo.minibatch_size=100000", check=False)
     assert proc.returncode != 0 and "ppo.minibatch_size" in proc.stderr
+
+
+def test_the_old_names_are_refused_naming_the_new_ones_before_anything_is_written(tmp_path, run):
+    proc = run(tmp_path / "run", "shield=false", "shield_kwargs.poles=[0.2,0.2]", check=False)
+    assert proc.returncode != 0
+    assert "config shield=false is a renamed option: write safety=none" in proc.stderr, proc.stderr[-2000:]
+    assert "config shield_kwargs.poles=[0.2,0.2] is a renamed option: write shield.poles=[0.2,0.2]" in proc.stderr
+    assert "Got bool" not in proc.stderr  # not hydra's own failure on shield=false
+    assert not (tmp_path / "run").exists()  # refused before hydra wrote .hydra/
+
+
+def test_refuse_renamed_overrides_maps_each_old_name_and_passes_the_new_ones():
+    from safe_torchrl.training import refuse_renamed_overrides
+
+    refuse_renamed_overrides(["-m", "--cfg", "job", "shield=library", "shield.poles=[0.3,0.3]", "safety=none",
+                              "+env.world_size=3", "hydra.run.dir=out/shield=false"])  # today's names pass
+    for override, instead in [("shield=true", "safety=filter"), ("+shield=false", "safety=none"),
+                              ("shield=true,false", "safety=filter,none"), ("shield=filter", "safety=filter"),
+                              ("shield=on", "safety=filter|none"),
+                              ("shield_kwargs.rows=discrete", "shield.rows=discrete"),
+                              ("++shield_kwargs.poles=[1,1]", "shield.poles=[1,1]"),
+                              ("shield_kwargs={}", "shield.KEY=VALUE")]:
+        with pytest.raises(ValueError) as err:
+            refuse_renamed_overrides([override])
+        assert f"config {override} is a renamed option: write {instead} (" in str(err.value)
+
+
+@pytest.fixture(scope="module")
+def recipe():
+    """recipes/ippo_shielded.py as a module, and its config composed in-process (its yaml on the library's schema)."""
+    import importlib.util
+
+    from hydra import compose, initialize_config_dir
+
+    spec = importlib.util.spec_from_file_location("ippo_shielded", ROOT / "recipes" / "ippo_shielded.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # registers the schema and the run directory's resolver
+
+    def go(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
+            return compose(config_name="ippo_shielded", overrides=list(overrides), return_hydra_config=True)
+
+    module.compose = go
+    return module
+
+
+def test_the_config_takes_the_ddpg_recipes_vocabulary(recipe):
+    from omegaconf import OmegaConf
+
+    from safe_torchrl.training import SCHEMA
+
+    cfg = recipe.compose()
+    assert cfg.safety == "filter" and not cfg.centralised_critic and "shield_kwargs" not in cfg
+    assert cfg.shield == OmegaConf.structured(SCHEMA["shield"])  # the library's defaults, as in the DDPG recipe
+    recipe.validate(cfg)
+    recipe.validate(recipe.compose("safety=none", "shield.poles=[0.2,0.2]"))
+    assert cfg.hydra.run.dir.endswith("_ippo_filter_s0")
+    assert recipe.compose("centralised_critic=true", "safety=none", "seed=3").hydra.run.dir.endswith("_mappo_none_s3")
+    with pytest.raises(ValueError, match=r"safety='hocbf' is invalid: must be filter or none: .* use safety=filter"):
+        recipe.validate(recipe.compose("safety=hocbf"))
+    with pytest.raises(ValueError, match=r"safety='shielded' is invalid: must be filter .* or none"):
+        recipe.validate(recipe.compose("safety=shielded"))
+
+
+def test_a_ppo_checkpoint_evaluates_as_trained_into_the_ddpg_keys(tmp_path, run_script):
+    """Both safeties trained in one multirun, evaluated with the shipped DDPG policy in another."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from safe_torchrl.envs import MultiDroneEnv
+    from safe_torchrl.training import load_policy
+
+    train, out = tmp_path / "train", tmp_path / "eval"
+    run_script("recipes/ippo_shielded.py", "-m", "safety=filter,none", "env.num_envs=4", "env.max_steps=20",
+               "collector.frames_per_batch=80", "collector.total_frames=80", "ppo.minibatch_size=40", "ppo.epochs=1",
+               "eval.episodes=4", "model.hidden=[16,16]", "threads=1", "logger.backend=csv",
+               f"hydra.sweep.dir={train}", "hydra.sweep.subdir=${safety}")
+    ckpts = [train / s / "checkpoints" / "policy.pt" for s in ("filter", "none")]
+    run_script("recipes/evaluate.py", "-m", f"checkpoint={','.join(map(str, ckpts))},results/default/policy.pt",
+               "episodes=4", "seed=1000", f"hydra.sweep.dir={out}")  # jobs 0, 1, 2 in that order
+    ddpg = json.loads((out / "2" / "eval.json").read_text())
+    assert ddpg["algorithm"] == "maddpg"
+    for job, (safety, ckpt) in enumerate(zip(("filter", "none"), ckpts)):
+        trained, evaluated = (json.loads((d / "eval.json").read_text()) for d in (train / safety, out / str(job)))
+        assert set(evaluated) == set(ddpg)
+        assert (evaluated["algorithm"], evaluated["safety"], evaluated["frames"]) == ("ippo", safety, 80)
+        # = the training's last evaluation (same seed, 4 episodes): the same deterministic policy, the same shield
+        for key in ("success_rate", "reward_per_drone_mean", "collisions_per_drone", "slack_share",
+                    "intervention_mean"):
+            assert evaluated[key] == trained[key], (safety, key)
+        # the shield's diagnostics are there exactly when the shield is
+        assert evaluated["shield"] is (safety == "filter")
+        assert all((evaluated[k] is not None) is (safety == "filter") for k in SHIELD_METRICS), safety
+
+    # the loader alone: the deterministic action is the TanhNormal's squashed location, not a sample
+    actor, scenario, cfg, _ = load_policy(ckpts[0])
+    td = MultiDroneEnv(scenario, num_envs=2, seed=0).reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        acted = actor(td)
+    assert torch.equal(acted["agents", "action"], scenario.u_max * torch.tanh(acted["agents", "loc"]))
+    with pytest.raises(ValueError, match="a PPO policy .* has no route_assist"):
+        load_policy(ckpts[0], assist=[15, 60])
