@@ -56,12 +56,16 @@ def _cell(value, fmt: str) -> str:
     return "–" if value is None else format(value, fmt)
 
 
-def compare(policies: dict, scenario, episodes: int, seed: int, reference: str = ROUTE) -> dict:
+def compare(policies: dict, scenario, episodes: int, seed: int, reference: str = ROUTE, envs=None) -> dict:
     """Evaluate every policy on the same test scenes; print and return success, collisions, slack, failure
-    classes, the efficiency metrics and the completion-time ratio to ``reference`` on the episodes both solve."""
+    classes, the efficiency metrics and the completion-time ratio to ``reference`` on the episodes both solve.
+
+    ``envs``: name → the env to evaluate that policy in, for a policy whose shield is the env's (``make_env`` of
+    a ``safety=filter`` run); the others run in evaluate's plain env of ``scenario``."""
     rows, solved, completion = {}, {}, {}
     for name, policy in policies.items():
-        m = evaluate(policy, scenario, episodes=episodes, seed=seed, record=True)
+        env = (envs or {}).get(name)
+        m = evaluate(policy, scenario, episodes=episodes, seed=seed, env=env, record=True)
         rows[name] = {k: m[k] for k in ("success_rate", "success_ci_low", "success_ci_high",
                                          "collisions_per_drone", "slack_share", *EFFICIENCY_METRICS)}
         rows[name]["failure_modes"] = failure_modes(m["trajectories"], scenario)
@@ -78,7 +82,7 @@ def compare(policies: dict, scenario, episodes: int, seed: int, reference: str =
     print("|---|---|---:|---:|" + "---:|" * len(classes))
     for name, r in rows.items():
         print(f"| {name} | {r['success_rate']:.2f} [{r['success_ci_low']:.2f}, {r['success_ci_high']:.2f}] | "
-              f"{r['collisions_per_drone']:.3g} | {r['slack_share']:.4%} | "
+              f"{r['collisions_per_drone']:.3g} | {_cell(r['slack_share'], '.4%')} | "  # None: no shield
               + " | ".join(str(r["failure_modes"][c]) for c in classes) + " |")
     print(f"\nHow fast and smoothly (dt = {scenario.dt} s, u_max = {scenario.u_max} km/s²); completion over "
           f"{reference!r} on the episodes both solve (their count):\n")
