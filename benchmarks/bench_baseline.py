@@ -4,7 +4,7 @@
 
 Refreshing the committed references (benchmarks/results/):
 
-    python benchmarks/bench_baseline.py --out benchmarks/results/bench_baseline.json
+    python benchmarks/bench_baseline.py --episodes 200 --out benchmarks/results/bench_baseline.json
     python benchmarks/bench_baseline.py --seed 2000 --episodes 200 --out benchmarks/results/bench_baseline_seed2000.json
     python benchmarks/bench_baseline.py --seed 3000 --episodes 200 --out benchmarks/results/bench_baseline_seed3000.json
     python benchmarks/bench_baseline.py --checkpoint results/scene_3d/policy.pt \

@@ -16,7 +16,8 @@ threads: 2               # torch intra-op threads
 # env.*    any DroneScenario field (safe_torchrl/envs/scenario.py), e.g. env.dim=3 env.init=unsafe;
 #          env.num_envs: parallel scenes in the batched env (32)
 # shield.* any HOCBFSafetyLayer keyword (safe_torchrl/safety/layer.py), e.g. shield.poles=[0.3,0.3]
-# model.*  hidden (256 x 128), share_params, route_assist ([15, 60] degrees; null: the learned actor alone)
+# model.*  hidden (256 x 128), share_params, route_assist ([15, 60] degrees; null: the learned actor alone),
+#          action (velocity: a setpoint; acceleration: the paper's), encoder, target_hold
 # docs/defaults.md gives every value and why; +experiment=paper is the paper's own form.
 
 collector:

@@ -55,6 +55,8 @@ ENCODERS = (None, "swarm")
 #: paper); "velocity": a velocity setpoint that a fixed proportional law turns into the
 #: acceleration (:class:`VelocitySetpoint`), so that holding still is an output of zero.
 ACTIONS = ("acceleration", "velocity")
+#: The default ``action=``: velocity setpoints (the paper's form, ``+experiment=paper``, keeps "acceleration").
+DEFAULT_ACTION = "velocity"
 #: Hidden layers of the actor's and the critic's per-drone MLPs (the paper: 128 × 64).
 DEFAULT_HIDDEN = (256, 128)
 #: (θ₀, θ₁) degrees of the route assist: the route follower takes over as the route turns from the target.
@@ -185,7 +187,7 @@ def make_actor(
     layer_kwargs: Optional[dict] = None,
     route_assist: Optional[Tuple[float, float]] = DEFAULT_ROUTE_ASSIST,
     encoder: Optional[str] = None,
-    action: str = "acceleration",
+    action: str = DEFAULT_ACTION,
     target_hold: Optional[Tuple[float, float]] = None,
 ) -> Tuple[TensorDictSequential, TensorDictModule]:
     """The deterministic actor, and its last module (the safety layer or the identity).
@@ -209,7 +211,7 @@ def make_actor(
         >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
         >>> actor, layer = make_actor(DroneScenario())
         >>> [type(m).__name__ for m in actor]
-        ['TensorDictModule', 'TanhModule', 'FrameToWorld', 'RouteAssist', 'HOCBFSafetyLayer']
+        ['TensorDictModule', 'TanhModule', 'FrameToWorld', 'VelocitySetpoint', 'RouteAssist', 'HOCBFSafetyLayer']
         >>> td = actor(MultiDroneEnv(DroneScenario(), num_envs=2, seed=0).reset())
         >>> td["agents", "action"].shape, td["agents", "nominal_action"].shape
         (torch.Size([2, 3, 2]), torch.Size([2, 3, 2]))

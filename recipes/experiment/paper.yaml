@@ -13,6 +13,7 @@ collector:
 model:
   hidden: [128, 64]
   route_assist: null
+  action: acceleration   # the paper's: the network outputs the acceleration
 shield:
   rows: continuous
   team_mode: reciprocal

@@ -6,6 +6,8 @@
 resume: auto
 env:
   dim: 3
+model:
+  action: acceleration   # as results/scene_3d was trained (the default became velocity setpoints after it)
 collector:
   total_frames: 960000   # at the default 480k this scene did not learn (0.00; docs/experiment_log.md)
 logger:

@@ -19,7 +19,7 @@ from typing import Dict, Optional
 from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.envs import DroneScenario
-from safe_torchrl.models import ACTIONS, DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST, ENCODERS
+from safe_torchrl.models import ACTIONS, DEFAULT_ACTION, DEFAULT_HIDDEN, DEFAULT_ROUTE_ASSIST, ENCODERS
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
@@ -56,7 +56,7 @@ class ModelConfig:
     share_params: bool = False
     route_assist: typing.Any = DEFAULT_ROUTE_ASSIST
     encoder: typing.Any = None  # null: the observation vector (sized to the scene); swarm: any N and M
-    action: str = "acceleration"  # what the network outputs: acceleration | velocity (a setpoint)
+    action: str = DEFAULT_ACTION  # what the network outputs: velocity (a setpoint) | acceleration (the paper's)
     target_hold: typing.Any = None  # null, or [r_in, r_out] target tolerances: a smooth PD hold at the target
 
 

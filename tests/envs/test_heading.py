@@ -68,13 +68,14 @@ def test_route_observation_is_invariant_under_a_rotation_of_the_scene(dim):
     assert (world - world_turned).abs().max() > 0.1
 
 
+@pytest.mark.parametrize("action", ["acceleration", "velocity"])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_route_frame_actor_turns_its_action_with_the_scene(dim):
+def test_route_frame_actor_turns_its_action_with_the_scene(dim, action):
     """Exact equivariance under the world box's own symmetries (quarter turns): the box rescaling
-    in FrameToWorld commutes with them."""
+    in FrameToWorld, and the velocity setpoint's clipping to the box, commute with them."""
     sc = DroneScenario(dim=dim)
     torch.manual_seed(0)
-    actor, _ = make_actor(sc, "none", route_assist=None)
+    actor, _ = make_actor(sc, "none", route_assist=None, action=action)
     q = _rotation(dim, math.pi / 2, torch.float32)
     centre = 0.5 * sc.world_size
     s = _scene(dim, dtype=torch.float32)
@@ -86,7 +87,8 @@ def test_route_frame_actor_turns_its_action_with_the_scene(dim):
                                  sc.world_size, sc.v_max, "route", target_tolerance=sc.target_tolerance,
                                  route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
         td = TensorDict({("agents", "observation"): obs, ("agents", "position"): state["position"],
-                         ("agents", "target"): state["target"]}, batch_size=obs.shape[:1])
+                         ("agents", "velocity"): state["velocity"], ("agents", "target"): state["target"]},
+                        batch_size=obs.shape[:1])
         return actor(td)["agents", "nominal_action"].detach()
 
     a, b = act(s), act(turned)
