@@ -4,11 +4,17 @@
     python recipes/ippo_shielded.py safety=none               # the same PPO, unshielded
     python recipes/ippo_shielded.py centralised_critic=true   # MAPPO
     python recipes/ippo_shielded.py shield.poles=[0.2,0.2]    # any HOCBFSafetyLayer keyword under shield.*
+    python recipes/ippo_shielded.py intervention_penalty=0.1  # the reward pays λ·‖u_safe − u‖²/u_max² per step
 
 The vocabulary is the DDPG recipe's (``recipes/maddpg_cbf.py``): ``safety=filter`` appends the shield to
 the env, ``safety=none`` runs without it, and ``shield.*`` holds its options at the library's defaults;
 ``safety=hocbf`` (the differentiable layer inside the actor) is the DDPG recipe's alone, PPO's actor has no
 layer. The earlier ``shield=true|false`` and ``shield_kwargs.*`` are refused with the names to write.
+``intervention_penalty`` (λ ≥ 0, default 0: none; the transform's, not the layer's, so not under
+``shield.*``) makes the training env's shield subtract λ·‖u_safe − u‖²/u_max² from each drone's reward
+(:class:`~safe_torchrl.safety.HOCBFSafetyTransform`), so that the policy learns where the shield acts;
+``train/episode_reward_per_drone`` includes it, the evaluations (their envs built without it) do not.
+It is refused with ``safety=none``.
 
 This is TorchRL's multi-agent PPO recipe (ClipPPOLoss, GAE, Collector) unchanged except for one
 line, ``env.append_transform(HOCBFSafetyTransform...)`` (``make_env`` with ``safety=filter``): the policy
@@ -41,7 +47,8 @@ from tqdm import tqdm
 from safe_torchrl.checkpoint import atomic_save
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.training import (PPO_LOG_PROB, RunLogger, build_ppo_actor, make_env, make_scenario,
-                                   refuse_renamed_overrides, register_schema, require, require_positive_ints)
+                                   refuse_renamed_overrides, register_schema, require, require_intervention_penalty,
+                                   require_positive_ints)
 
 # env.* and shield.* default to the library's own values (ippo_shielded.yaml); model.* is this recipe's own
 register_schema(groups={"env": "env", "shield": "shield"})
@@ -76,6 +83,7 @@ def validate(cfg: DictConfig) -> None:
          "inside the actor (recipes/maddpg_cbf.py), and PPO's actor has none; use safety=filter, the shield appended "
          "to the env")
     need(cfg.safety in SAFETY, "safety", "filter (the shield appended to the env) or none")
+    require_intervention_penalty(cfg)  # a finite number >= 0, and 0 with safety=none
     need(isinstance(cfg.centralised_critic, bool), "centralised_critic", "true (MAPPO) or false (IPPO)")
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
     need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
@@ -98,7 +106,8 @@ def main(cfg: DictConfig) -> None:
         cfg.algorithm = algorithm_name(cfg.centralised_critic)
     scenario = make_scenario(cfg)
 
-    env = make_env(cfg, scenario, cfg.env.num_envs, cfg.seed)  # with safety=filter the shield is part of it
+    # with safety=filter the shield is part of it, and subtracts the intervention penalty from the reward
+    env = make_env(cfg, scenario, cfg.env.num_envs, cfg.seed, training=True)
     policy, critic = build_ppo_actor(cfg, scenario), make_critic(scenario, cfg)
     loss = ClipPPOLoss(policy, critic, clip_epsilon=cfg.ppo.clip_epsilon, entropy_coeff=cfg.ppo.entropy_coef,
                        normalize_advantage=False)

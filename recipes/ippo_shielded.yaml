@@ -10,6 +10,8 @@ defaults:                # env.* and shield.*: the library's own defaults (safe_
 seed: 0
 safety: filter           # filter (HOCBFSafetyTransform appended to the env: the only safety-specific line) | none
                          # (hocbf, the DDPG recipe's layer inside the actor, has no PPO counterpart)
+intervention_penalty: 0.0  # λ >= 0: the training reward pays λ·‖u_safe − u‖²/u_max² per drone and step (at most
+                         # 4·dim·λ); 0: none. The shield's transform's, not shield.*; needs safety=filter
 centralised_critic: false  # false: IPPO, true: MAPPO
 device: cpu
 threads: 2

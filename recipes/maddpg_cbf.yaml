@@ -9,6 +9,7 @@ defaults:                # env.*, shield.*, model.*: the library's own defaults 
 seed: 0
 algorithm: maddpg        # maddpg (centralised critic) | iddpg (decentralised critic)
 safety: hocbf            # hocbf (differentiable layer in the actor) | filter (shield in the env, gradient stops) | none
+intervention_penalty: 0.0  # safety=filter only: the training reward pays λ·‖u_safe − u‖²/u_max² per drone and step
 device: cpu
 resume: false            # continue the run in hydra.run.dir from checkpoints/last.pt; auto: if it exists
 threads: 2               # torch intra-op threads

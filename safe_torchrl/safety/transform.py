@@ -8,6 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from safe_torchrl.safety.barriers import _check_positive
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.layer import HOCBFSafetyLayer, _check_key
 
@@ -49,17 +50,45 @@ class HOCBFSafetyTransform(Transform):
     :class:`HOCBFSafetyLayer`; every key is configurable, so any env that exposes positions,
     velocities and obstacles (under whatever names) can be shielded.
 
+    Intervention penalty (opt-in): a policy behind the shield never sees that an action was
+    changed, so nothing tells it where the safe set is. With ``intervention_penalty`` λ > 0 every
+    step's reward of each drone i, at ``("next", *reward_key)``, becomes
+
+        r_i ← r_i − λ · ‖u_safe,i − u_i‖² / u_max²
+
+    with u_i the policy's action (as given, under ``action_key``), u_safe,i the executed one and
+    u_max the layer's box bound, so the term is dimensionless. It is the layer's ``intervention``
+    diagnostic squared (‖u_safe − u‖, reported as before; the term itself is not reported
+    separately): ``term = λ · intervention² / u_max²``, subtracted. The reward's change is thus
+    ≤ 0: exactly 0 where the executed action is the policy's (neither the escape nor the QP
+    changed it), < 0 wherever the shield changed it (down to the reward's rounding: a change of
+    the solver's round-off may vanish in it). Both QP stages keep the box ±u_max per axis as hard
+    rows, so for a policy action inside the box (the env's action spec; e.g. a TanhNormal in
+    ±u_max) each coordinate differs by at most 2·u_max and the term is at most 4d·λ per drone and
+    step (8λ in 2-D, 12λ in 3-D: the box's squared diagonal over u_max²; up to the QP's tolerance
+    where ``qp_ok`` is False). An action outside the box also pays for its distance to the box
+    (the layer clips it into the box before projecting it), without bound.
+    The reward spec (shape, dtype) is unchanged; the reward must have the diagnostics' shape
+    [*B, N, 1] or [*B, N]. The term acts in the env's step only (not in :meth:`forward`, the
+    offline use, nor at a reset, which has no reward). λ = 0, the default, changes nothing,
+    bit for bit. An evaluation meant to report the env's task reward wants λ = 0.
+
     Args:
         layer: the projection (build one with :meth:`HOCBFSafetyLayer.from_scenario` or by hand);
             its ``action_key`` is replaced by this transform's ``action_key``.
         action_key: the action the policy writes and the env reads.
         safe_action_key: where the executed (safe) action is reported.
+        intervention_penalty: λ ≥ 0 of the intervention penalty above (0: none, the default).
+        reward_key: the per-drone reward the penalty is subtracted from (read only when λ > 0).
 
     Raises:
         TypeError: ``layer`` is not an :class:`HOCBFSafetyLayer`.
         ValueError: a key that is not a str or a tuple of str, or a ``safe_action_key`` equal to
             ``action_key`` or to one of the layer's state or diagnostics keys (it would overwrite
-            them). Every other option is the layer's, validated when it is built.
+            them), or (λ > 0) to ``reward_key``; an ``intervention_penalty`` that is not a finite
+            number ≥ 0 (NaN, inf, negative, a bool). Every other option is the layer's, validated
+            when it is built. At the first step with λ > 0: a reward of another shape.
+        KeyError: at the first step with λ > 0, no reward under ``("next", *reward_key)``.
 
     Examples:
         >>> import torch
@@ -74,6 +103,20 @@ class HOCBFSafetyTransform(Transform):
         False
         >>> rollout["next", "agents", "shield", "slack"].shape
         torch.Size([16, 50, 3, 1])
+
+        The intervention penalty (λ = 1): the same scenes and actions, rewards lower by exactly
+        λ·intervention²/u_max² (0 where the shield did not act):
+
+        >>> def shielded_rollout(penalty):
+        ...     env = MultiDroneEnv(sc, num_envs=8, seed=0)
+        ...     env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, intervention_penalty=penalty))
+        ...     _ = torch.manual_seed(0)  # the same random actions
+        ...     return env.rollout(30)
+        >>> plain, taught = shielded_rollout(0.0), shielded_rollout(1.0)
+        >>> term = (1.0 / sc.u_max**2) * plain["next", "agents", "shield", "intervention"].square()
+        >>> reward = ("next", "agents", "reward")
+        >>> torch.equal(taught[reward], plain[reward] - term), bool((term > 0).any())
+        (True, True)
     """
 
     def __init__(
@@ -81,6 +124,8 @@ class HOCBFSafetyTransform(Transform):
         layer: HOCBFSafetyLayer,
         action_key: NestedKey = ("agents", "action"),
         safe_action_key: NestedKey = ("agents", "safe_action"),
+        intervention_penalty: float = 0.0,
+        reward_key: NestedKey = ("agents", "reward"),
     ) -> None:
         owner = type(self).__name__
         if not isinstance(layer, HOCBFSafetyLayer):
@@ -88,9 +133,13 @@ class HOCBFSafetyTransform(Transform):
                             f"got {type(layer).__name__}")
         _check_key(owner, "action_key", action_key)
         _check_key(owner, "safe_action_key", safe_action_key)
+        _check_key(owner, "reward_key", reward_key)
+        _check_positive(owner, "intervention_penalty", intervention_penalty, strict=False)
         state_names = ("position_key", "velocity_key", "obstacle_position_key", "obstacle_radius_key")
         taken = {"action_key": action_key, **{f"the layer's {n}": k for n, k in zip(state_names, layer.state_keys)}}
         taken.update({f"the layer's diagnostics key {name!r}": (*layer.diagnostics_key, name) for name in _DIAGNOSTICS})
+        if intervention_penalty > 0:
+            taken["reward_key"] = reward_key
         for name, key in taken.items():
             if _as_tuple(safe_action_key) == _as_tuple(key):
                 raise ValueError(f"{owner}: safe_action_key must differ from {name}, got {safe_action_key!r} for both")
@@ -100,14 +149,20 @@ class HOCBFSafetyTransform(Transform):
         self.safe_action_key = safe_action_key
         self.diagnostics_key = layer.diagnostics_key
         self._diag_keys = [(*self.diagnostics_key, name) for name in _DIAGNOSTICS]
+        #: λ of the intervention penalty (0: the reward passes untouched)
+        self.intervention_penalty = float(intervention_penalty)
+        self.reward_key = reward_key
 
     @classmethod
     def from_scenario(cls, scenario, action_key: NestedKey = ("agents", "action"),
-                      safe_action_key: NestedKey = ("agents", "safe_action"), **layer_kwargs) -> "HOCBFSafetyTransform":
-        """Shield for a :class:`DroneScenario`; ``layer_kwargs`` go to :class:`HOCBFSafetyLayer`."""
+                      safe_action_key: NestedKey = ("agents", "safe_action"), intervention_penalty: float = 0.0,
+                      reward_key: NestedKey = ("agents", "reward"), **layer_kwargs) -> "HOCBFSafetyTransform":
+        """Shield for a :class:`DroneScenario`; ``layer_kwargs`` go to :class:`HOCBFSafetyLayer`, the
+        intervention penalty and its ``reward_key`` to the transform."""
         layer_kwargs.setdefault("differentiable", False)  # in the env, nothing backpropagates
         return cls(HOCBFSafetyLayer.from_scenario(scenario, action_key=action_key, **layer_kwargs),
-                   action_key=action_key, safe_action_key=safe_action_key)
+                   action_key=action_key, safe_action_key=safe_action_key,
+                   intervention_penalty=intervention_penalty, reward_key=reward_key)
 
     # ------------------------------------------------------------------ data path
     def _shield(self, tensordict: TensorDictBase) -> dict:
@@ -128,7 +183,27 @@ class HOCBFSafetyTransform(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         for key in (self.safe_action_key, *self._diag_keys):
             next_tensordict.set(key, tensordict.get(key))
+        if self.intervention_penalty > 0:
+            self._penalise(next_tensordict)
         return next_tensordict
+
+    def _penalise(self, next_tensordict: TensorDictBase) -> None:
+        """r ← r − λ·intervention²/u_max² at ``reward_key`` (the class docstring's intervention penalty)."""
+        owner = type(self).__name__
+        reward = next_tensordict.get(self.reward_key, None)
+        if reward is None:
+            raise KeyError(f"{owner}: intervention_penalty={self.intervention_penalty} needs the env's reward at "
+                           f"{('next', *_as_tuple(self.reward_key))!r}, which the env's step did not write; set "
+                           f"reward_key to the env's per-drone reward key")
+        intervention = next_tensordict.get(self._diag_keys[_DIAGNOSTICS.index("intervention")])
+        term = (self.intervention_penalty / self.layer.row_kwargs["u_max"] ** 2) * intervention.square()
+        if reward.shape != term.shape:
+            if reward.shape != term.shape[:-1]:
+                raise ValueError(f"{owner}: intervention_penalty needs a per-drone reward at "
+                                 f"{('next', *_as_tuple(self.reward_key))!r} of shape {tuple(term.shape)} or "
+                                 f"{tuple(term.shape[:-1])}, got {tuple(reward.shape)}")
+            term = term.squeeze(-1)
+        next_tensordict.set(self.reward_key, reward - term.to(reward.dtype))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         # Nothing was executed yet: report a zero action and a quiet shield.
@@ -157,4 +232,5 @@ class HOCBFSafetyTransform(Transform):
         return observation_spec
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(action_key={self.action_key}, backend={self.layer.backend!r})"
+        penalty = f", intervention_penalty={self.intervention_penalty}" if self.intervention_penalty > 0 else ""
+        return f"{type(self).__name__}(action_key={self.action_key}, backend={self.layer.backend!r}{penalty})"

@@ -13,8 +13,8 @@ from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
 from safe_torchrl.models import make_actor
-from safe_torchrl.training.config import (make_scenario, route_assist, shield_kwargs, target_hold, trained_with_ppo,
-                                          upgrade_config)
+from safe_torchrl.training.config import (intervention_penalty, make_scenario, route_assist, shield_kwargs,
+                                          target_hold, trained_with_ppo, upgrade_config)
 
 __all__ = ["base_env", "make_env", "env_factory", "build_actor", "build_ppo_actor", "load_policy", "PPO_LOG_PROB"]
 
@@ -27,14 +27,21 @@ def base_env(env):
     return getattr(env, "base_env", env)
 
 
-def make_env(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int):
-    """The batched env of a run; with ``safety=filter`` the shield is part of it."""
-    return env_factory(cfg, scenario, num_envs, seed)()
+def make_env(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int, training: bool = False):
+    """The batched env of a run; with ``safety=filter`` the shield is part of it.
+
+    ``training=True``: the env the run learns from, whose shield also subtracts the config's
+    ``intervention_penalty`` (:class:`~safe_torchrl.safety.HOCBFSafetyTransform`'s; none when 0 or absent)
+    from the reward. The default builds it without the penalty, so an evaluation's reward is the env's task
+    reward whatever the run trained with."""
+    return env_factory(cfg, scenario, num_envs, seed, training)()
 
 
-def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int):
+def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int, training: bool = False):
     """A picklable zero-argument callable building :func:`make_env`'s env (for workers, Ray actors)."""
     shield = shield_kwargs(cfg) if cfg.safety == "filter" else None  # the losses never see this shield
+    if shield is not None and training and intervention_penalty(cfg) > 0:
+        shield["intervention_penalty"] = intervention_penalty(cfg)  # the transform's, not the layer's
     return partial(build_env, scenario, num_envs, seed, cfg.device, shield)
 
 

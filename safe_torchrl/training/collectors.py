@@ -26,6 +26,7 @@ def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frame
     worker keeps collecting while the learner updates, and every batch is one worker's
     [env.num_envs / K, max_steps] (``frames_per_batch / K`` frames); off-policy DDPG does not
     mind that a batch may come from weights one update old.
+    The envs are :func:`make_env`'s training envs (their shield adds the config's ``intervention_penalty``).
     ``seed_offset`` moves the workers' scene streams (a resumed multi-worker run must not replay
     the scenes of its start; a one-process run restores its env generator exactly instead).
     """
@@ -36,8 +37,8 @@ def make_collector(cfg: DictConfig, scenario: DroneScenario, policy, total_frame
     common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=total_frames,
                   reset_at_each_iter=True, **kwargs)
     if cfg.collector.backend == "local" and k == 1:
-        return Collector(make_env(cfg, scenario, cfg.env.num_envs, cfg.seed), policy, **common)
-    env_fns = [env_factory(cfg, scenario, cfg.env.num_envs // k, cfg.seed + 7919 * (i + 1) + seed_offset)
+        return Collector(make_env(cfg, scenario, cfg.env.num_envs, cfg.seed, training=True), policy, **common)
+    env_fns = [env_factory(cfg, scenario, cfg.env.num_envs // k, cfg.seed + 7919 * (i + 1) + seed_offset, training=True)
                for i in range(k)]
     if cfg.collector.backend == "local":
         # atomic: a worker copies each new set of weights between two policy calls, so no call reads

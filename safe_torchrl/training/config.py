@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import typing
 from functools import partial
 from typing import Dict, Optional
@@ -23,7 +24,8 @@ from safe_torchrl.models import ACTIONS, DEFAULT_ACTION, DEFAULT_HIDDEN, DEFAULT
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
-           "route_assist", "target_hold", "upgrade_config", "require", "require_positive_ints", "validate_config",
+           "route_assist", "target_hold", "intervention_penalty", "upgrade_config", "require", "require_positive_ints",
+           "require_intervention_penalty", "validate_config",
            "unknown_keys", "refuse_unknown_keys", "refuse_renamed_overrides", "trained_with_ppo"]
 
 ALGORITHMS = ("maddpg", "iddpg")
@@ -185,6 +187,12 @@ def shield_kwargs(cfg: DictConfig) -> dict:
     return kw
 
 
+def intervention_penalty(cfg: DictConfig) -> float:
+    """λ of the env shield's intervention penalty (``HOCBFSafetyTransform(intervention_penalty=...)``), the
+    config's top-level ``intervention_penalty``; 0.0 (none) for a config without it, e.g. an older run's."""
+    return float(cfg.get("intervention_penalty", 0.0))
+
+
 def target_hold(cfg: DictConfig):
     """The target hold's (r_in, r_out) in target tolerances, or None."""
     radii = cfg.model.get("target_hold", None)
@@ -209,6 +217,19 @@ def require_positive_ints(cfg: DictConfig, keys) -> None:
         require(cfg, isinstance(value, int) and not isinstance(value, bool) and value > 0, key, "a positive int")
 
 
+def require_intervention_penalty(cfg: DictConfig) -> None:
+    """``intervention_penalty``: a finite number >= 0, and 0 unless ``safety=filter`` (the penalty is the env
+    shield's, :class:`~safe_torchrl.safety.HOCBFSafetyTransform`'s). A config without the key passes."""
+    value = cfg.get("intervention_penalty", 0.0)
+    require(cfg, type(value) in (int, float) and math.isfinite(value) and value >= 0, "intervention_penalty",
+            "a finite number >= 0 (λ of the env shield's intervention penalty; 0: none)")
+    why = {"none": "there is no shield to intervene",
+           "hocbf": "the penalty is the env's shield's (safety=filter); with hocbf the layer inside the actor makes "
+                    "the actor's action the safe one"}
+    require(cfg, value == 0 or cfg.safety == "filter", "intervention_penalty",
+            f"0 with safety={cfg.safety}: {why.get(cfg.safety, 'the penalty is the shield of safety=filter')}")
+
+
 def _increasing_pair(value, high: float = float("inf")) -> bool:
     """Whether ``value`` is a list [a, b] of numbers (not bools, which are ints) with 0 <= a < b <= high."""
     numbers = OmegaConf.is_list(value) and all(type(v) in (int, float) for v in value)
@@ -223,6 +244,7 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
     need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
     need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
+    require_intervention_penalty(cfg)
     need(cfg.model.get("encoder", None) in ENCODERS, "model.encoder", "null or swarm")
     need(cfg.model.get("action", "acceleration") in ACTIONS, "model.action", f"one of {ACTIONS}")
     blend = cfg.model.get("route_assist", None)

@@ -2,6 +2,7 @@
 recipe's vocabulary (safety, shield.*); its checkpoint evaluated by recipes/evaluate.py."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -114,6 +115,32 @@ def test_the_config_takes_the_ddpg_recipes_vocabulary(recipe):
         recipe.validate(recipe.compose("safety=hocbf"))
     with pytest.raises(ValueError, match=r"safety='shielded' is invalid: must be filter .* or none"):
         recipe.validate(recipe.compose("safety=shielded"))
+
+
+def test_the_intervention_penalty_is_the_training_envs_and_needs_the_shield(recipe):
+    from safe_torchrl.training import make_env, make_scenario
+
+    cfg = recipe.compose("intervention_penalty=0.5")
+    recipe.validate(cfg)
+    recipe.validate(recipe.compose("safety=none", "intervention_penalty=0"))
+    assert recipe.compose().intervention_penalty == 0.0  # the default: none
+    # the transform's option, not the layer's: not under shield.*
+    assert "intervention_penalty" not in cfg.shield
+    for overrides, message in [
+        (("safety=none", "intervention_penalty=0.5"),
+         "config intervention_penalty=0.5 is invalid: must be 0 with safety=none: there is no shield to intervene"),
+        (("intervention_penalty=-1",), "config intervention_penalty=-1 is invalid: must be a finite number >= 0"),
+        (("intervention_penalty=nan",), "config intervention_penalty=nan is invalid"),
+        (("intervention_penalty=inf",), "config intervention_penalty=inf is invalid"),
+        (("intervention_penalty=true",), "config intervention_penalty=True is invalid"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            recipe.validate(recipe.compose(*overrides))
+    # the training env's shield subtracts it; an evaluation env (make_env's default) reports the task reward
+    sc = make_scenario(cfg)
+    assert make_env(cfg, sc, 2, 0, training=True).transform.intervention_penalty == 0.5
+    assert make_env(cfg, sc, 2, 0).transform.intervention_penalty == 0.0
+    assert make_env(recipe.compose(), sc, 2, 0, training=True).transform.intervention_penalty == 0.0
 
 
 def test_a_ppo_checkpoint_evaluates_as_trained_into_the_ddpg_keys(tmp_path, run_script):

@@ -100,6 +100,10 @@ BAD_CONFIGS = [
     ("model.route_assist=[false,true]", "model.route_assist"),
     ("model.encoder=graph", "model.encoder"), ("model.action=jerk", "model.action"),
     ("model.target_hold=[2,1]", "model.target_hold"), ("model.target_hold=[1]", "model.target_hold"),
+    ("intervention_penalty=0.1", "intervention_penalty=0.1 is invalid: must be 0 with safety=hocbf"),
+    ("safety=none intervention_penalty=0.1", "must be 0 with safety=none: there is no shield to intervene"),
+    ("safety=filter intervention_penalty=-0.1", "intervention_penalty=-0.1 is invalid: must be a finite number"),
+    ("safety=filter intervention_penalty=nan", "intervention_penalty=nan is invalid"),
 ]
 
 
@@ -126,6 +130,21 @@ def test_bad_config_is_refused_with_a_clear_message(override, message, compose_r
     with pytest.raises(Exception) as err:  # hydra refuses unknown keys, validate_config the rest
         validate_config(compose_recipe(*override.split()))
     assert message in str(err.value) + str(err.value.__cause__ or "")
+
+
+def test_the_intervention_penalty_reaches_the_training_collectors_env_only(compose_recipe):
+    from safe_torchrl.training import build_actor, make_collector, make_env, make_scenario, validate_config
+
+    cfg = compose_recipe("safety=filter", "intervention_penalty=0.2")
+    validate_config(cfg)
+    sc = make_scenario(cfg)
+    collector = make_collector(cfg, sc, build_actor(cfg, sc)[0], cfg.collector.frames_per_batch,
+                               auto_register_policy_transforms=False)
+    try:
+        assert collector.env.transform.intervention_penalty == 0.2
+    finally:
+        collector.shutdown()
+    assert make_env(cfg, sc, 2, 0).transform.intervention_penalty == 0.0  # what the evaluations use
 
 
 @pytest.mark.parametrize("override, message", [BAD_CONFIGS[0], BAD_CONFIGS[5], BAD_CONFIGS[14]])
