@@ -99,6 +99,13 @@ def compare(policies: dict, scenario, episodes: int, seed: int, reference: str =
     return rows
 
 
+def route_follower(scenario) -> GoToTargetController:
+    """GoToTargetController along the route, with the route radii the route observation of ``scenario`` uses."""
+    routed = scenario.replace(observation="route")
+    return GoToTargetController.from_scenario(scenario, route_radius=routed.route_radius,
+                                              route_team_radius=routed.route_team_radius)
+
+
 def load_hocbf_policy(path):
     """(actor, scenario, training config) of a checkpoint whose actor ends in the safety layer."""
     actor, scenario, cfg, _ = load_policy(path)
@@ -139,10 +146,7 @@ def main() -> None:
         kwargs = {**shield_kwargs(cfg), "escape_distance": escape}
         return TensorDictSequential(nominal, HOCBFSafetyLayer.from_scenario(scenario, **kwargs))
 
-    greedy = GoToTargetController.from_scenario(scenario)
-    routed = scenario.replace(observation="route")
-    route = GoToTargetController.from_scenario(scenario, route_radius=routed.route_radius,
-                                               route_team_radius=routed.route_team_radius)
+    greedy, route = GoToTargetController.from_scenario(scenario), route_follower(scenario)
     policies = {
         "greedy + shield": shielded(greedy, None),
         "greedy + shield + escape": shielded(greedy, args.escape),

@@ -32,7 +32,7 @@ from tensordict.nn import TensorDictSequential
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "out"  # git-ignored; the committed references are in benchmarks/results/
 
-from bench_baseline import ROUTE, _cell, checkpoint_label, compare, write
+from bench_baseline import ROUTE, _cell, checkpoint_label, compare, route_follower, write
 from safe_torchrl.baselines import GoToTargetController
 from safe_torchrl.safety import HOCBFSafetyLayer
 from safe_torchrl.training import load_policy, make_env, shield_kwargs
@@ -59,11 +59,8 @@ def sweep_policies(folder: Path, init: str, episodes: int, seed: int):
         policies[name], envs[name] = actor, make_env(cfg, sc, episodes, seed)
         checkpoints[name] = checkpoint_label(path)
     layer = lambda: HOCBFSafetyLayer.from_scenario(scenario, **shield_kwargs(cbf_cfg))  # noqa: E731
-    routed = scenario.replace(observation="route")  # the route radii the route observation would use
-    route = GoToTargetController.from_scenario(scenario, route_radius=routed.route_radius,
-                                               route_team_radius=routed.route_team_radius)
     hand_written = {"greedy + shield": TensorDictSequential(GoToTargetController.from_scenario(scenario), layer()),
-                    ROUTE: TensorDictSequential(route, layer())}
+                    ROUTE: TensorDictSequential(route_follower(scenario), layer())}
     return {**hand_written, **policies}, envs, scenario, checkpoints
 
 

@@ -47,8 +47,8 @@ from tqdm import tqdm
 from safe_torchrl.checkpoint import atomic_save
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
 from safe_torchrl.training import (PPO_LOG_PROB, RunLogger, build_ppo_actor, make_env, make_scenario,
-                                   refuse_renamed_overrides, register_schema, require, require_intervention_penalty,
-                                   require_positive_ints)
+                                   refuse_renamed_overrides, register_schema, require, require_positive_ints,
+                                   validate_shared)
 
 # env.* and shield.* default to the library's own values (ippo_shielded.yaml); model.* is this recipe's own
 register_schema(groups={"env": "env", "shield": "shield"})
@@ -83,10 +83,8 @@ def validate(cfg: DictConfig) -> None:
          "inside the actor (recipes/maddpg_cbf.py), and PPO's actor has none; use safety=filter, the shield appended "
          "to the env")
     need(cfg.safety in SAFETY, "safety", "filter (the shield appended to the env) or none")
-    require_intervention_penalty(cfg)  # a finite number >= 0, and 0 with safety=none
+    validate_shared(cfg)  # the backends, and the intervention penalty: a finite number >= 0, 0 with safety=none
     need(isinstance(cfg.centralised_critic, bool), "centralised_critic", "true (MAPPO) or false (IPPO)")
-    need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
-    need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "ppo.epochs",
                                 "ppo.minibatch_size", "eval.episodes", "eval.interval", "threads"))
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",

@@ -152,6 +152,7 @@ class HOCBFSafetyTransform(Transform):
         #: λ of the intervention penalty (0: the reward passes untouched)
         self.intervention_penalty = float(intervention_penalty)
         self.reward_key = reward_key
+        self._intervention_key = (*self.diagnostics_key, "intervention")
 
     @classmethod
     def from_scenario(cls, scenario, action_key: NestedKey = ("agents", "action"),
@@ -195,7 +196,7 @@ class HOCBFSafetyTransform(Transform):
             raise KeyError(f"{owner}: intervention_penalty={self.intervention_penalty} needs the env's reward at "
                            f"{('next', *_as_tuple(self.reward_key))!r}, which the env's step did not write; set "
                            f"reward_key to the env's per-drone reward key")
-        intervention = next_tensordict.get(self._diag_keys[_DIAGNOSTICS.index("intervention")])
+        intervention = next_tensordict.get(self._intervention_key)
         term = (self.intervention_penalty / self.layer.row_kwargs["u_max"] ** 2) * intervention.square()
         if reward.shape != term.shape:
             if reward.shape != term.shape[:-1]:

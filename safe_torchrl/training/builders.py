@@ -40,8 +40,9 @@ def make_env(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int,
 def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: int, training: bool = False):
     """A picklable zero-argument callable building :func:`make_env`'s env (for workers, Ray actors)."""
     shield = shield_kwargs(cfg) if cfg.safety == "filter" else None  # the losses never see this shield
-    if shield is not None and training and intervention_penalty(cfg) > 0:
-        shield["intervention_penalty"] = intervention_penalty(cfg)  # the transform's, not the layer's
+    penalty = intervention_penalty(cfg)
+    if shield is not None and training and penalty > 0:
+        shield["intervention_penalty"] = penalty  # the transform's, not the layer's
     return partial(build_env, scenario, num_envs, seed, cfg.device, shield)
 
 

@@ -25,7 +25,7 @@ from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
            "route_assist", "target_hold", "intervention_penalty", "upgrade_config", "require", "require_positive_ints",
-           "require_intervention_penalty", "validate_config",
+           "require_intervention_penalty", "validate_shared", "validate_config",
            "unknown_keys", "refuse_unknown_keys", "refuse_renamed_overrides", "trained_with_ppo"]
 
 ALGORITHMS = ("maddpg", "iddpg")
@@ -230,6 +230,15 @@ def require_intervention_penalty(cfg: DictConfig) -> None:
             f"0 with safety={cfg.safety}: {why.get(cfg.safety, 'the penalty is the shield of safety=filter')}")
 
 
+def validate_shared(cfg: DictConfig) -> None:
+    """The checks of the keys both recipes have (after their own ``safety`` check): the logger and QP backends
+    and the intervention penalty."""
+    need = partial(require, cfg)
+    need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
+    need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
+    require_intervention_penalty(cfg)
+
+
 def _increasing_pair(value, high: float = float("inf")) -> bool:
     """Whether ``value`` is a list [a, b] of numbers (not bools, which are ints) with 0 <= a < b <= high."""
     numbers = OmegaConf.is_list(value) and all(type(v) in (int, float) for v in value)
@@ -242,9 +251,7 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.resume in (True, False, "auto"), "resume", "true, false or auto")
     need(cfg.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}")
     need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
-    need(cfg.logger.backend in ("wandb", "csv"), "logger.backend", "wandb or csv")
-    need(cfg.shield.backend in ("exact", "qpth"), "shield.backend", "exact or qpth")
-    require_intervention_penalty(cfg)
+    validate_shared(cfg)
     need(cfg.model.get("encoder", None) in ENCODERS, "model.encoder", "null or swarm")
     need(cfg.model.get("action", "acceleration") in ACTIONS, "model.action", f"one of {ACTIONS}")
     blend = cfg.model.get("route_assist", None)
