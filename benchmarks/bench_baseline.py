@@ -20,6 +20,9 @@ observation's direction; with and without the escape),
 and the trained MADDPG-CBF policy (by default the shipped one, results/default/policy.pt) as
 trained and with the escape added at test time; a policy trained with the route assist also runs
 with the assist removed (the learned actor alone), one trained without it with the assist added.
+A ``recipes/ippo_shielded.py`` checkpoint (``--checkpoint results/shielded_ppo/ippo/policy.pt``) runs
+in its own shielded env (the run's ``safety=filter`` transform, the same rows as the layer), as
+trained and with the route assist removed.
 For each: success with its Wilson 95 % interval, collisions, slack share, and where the drones
 that did not arrive ended (failure_modes); and how fast and smoothly they got home
 (evaluation.efficiency_metrics: share of drones that arrive, mean arrival and completion step,
@@ -41,7 +44,7 @@ from tensordict.nn import TensorDictSequential
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "out"  # git-ignored; the committed references are in benchmarks/results/
 
-from safe_torchrl.training import load_policy, shield_kwargs
+from safe_torchrl.training import load_policy, make_env, shield_kwargs, trained_with_ppo
 from safe_torchrl.assist import RouteAssist
 from safe_torchrl.baselines import GoToTargetController
 from safe_torchrl.evaluation import EFFICIENCY_METRICS, completion_ratio, evaluate, failure_modes
@@ -114,6 +117,15 @@ def load_hocbf_policy(path):
     return actor, scenario, cfg
 
 
+def load_ppo_policy(path):
+    """(actor, scenario, training config) of a ``recipes/ippo_shielded.py`` checkpoint trained behind the env's
+    shield (``safety=filter``), whose actor has no layer: it is evaluated in the run's own shielded env."""
+    actor, scenario, cfg, _ = load_policy(path)
+    if cfg.safety != "filter":
+        raise SystemExit(f"{path} was trained with safety={cfg.safety}: the comparison is behind the same shield")
+    return actor, scenario, cfg
+
+
 def checkpoint_label(path) -> str:
     """The checkpoint's path relative to the repository when it is inside it (as JSON metadata)."""
     resolved = Path(path).resolve()
@@ -140,7 +152,8 @@ def main() -> None:
                     help="default benchmarks/out/bench_baseline.json; the references: benchmarks/results/bench_baseline*.json")
     args = ap.parse_args()
 
-    actor, scenario, cfg = load_hocbf_policy(args.checkpoint)
+    ppo = trained_with_ppo(load_policy(args.checkpoint)[2])
+    actor, scenario, cfg = load_ppo_policy(args.checkpoint) if ppo else load_hocbf_policy(args.checkpoint)
 
     def shielded(nominal, escape):  # the run's own shield, the escape as given
         kwargs = {**shield_kwargs(cfg), "escape_distance": escape}
@@ -152,19 +165,29 @@ def main() -> None:
         "greedy + shield + escape": shielded(greedy, args.escape),
         "route-following + shield": shielded(route, None),
         "route-following + shield + escape": shielded(route, args.escape),
-        "MADDPG-CBF (shipped)": actor,
-        "MADDPG-CBF (shipped) + escape at test": shielded(actor[:-1], args.escape),
     }
-    learned = [m for m in actor if not isinstance(m, RouteAssist)]
-    if len(learned) < len(actor):  # what the learned actor does alone, and what the assist adds
-        policies["MADDPG-CBF (shipped), route assist removed at test"] = TensorDictSequential(*learned)
-    elif scenario.observation == "route":
-        policies["MADDPG-CBF (shipped) + route assist at test"] = TensorDictSequential(
-            *learned[:-1], RouteAssist.from_scenario(scenario, blend=tuple(args.assist)), learned[-1])
-    rows = compare(policies, scenario, args.episodes, args.seed)
-    learned = {"policy": LEARNED, "reference": ROUTE, "ratio": rows[LEARNED]["completion_ratio_to_route"],
-               "episodes": rows[LEARNED]["completion_ratio_episodes"]}
-    print(f"\n{LEARNED} completion time / {ROUTE}'s on the {learned['episodes']} episodes both solve: "
+    envs = {}
+    if ppo:  # its shield is the env's, as trained (safety=filter): the same layer's rows, in a transform
+        learned_name = f"{cfg.algorithm.upper()} behind the shield (shipped)"
+        alone = load_policy(args.checkpoint, assist=None)[0]
+        policies[learned_name] = actor
+        if len(alone) < len(actor):
+            policies[f"{learned_name}, route assist removed at test"] = alone
+        envs = {name: make_env(cfg, scenario, args.episodes, args.seed) for name in list(policies)[4:]}
+    else:
+        learned_name = LEARNED
+        policies[LEARNED] = actor
+        policies[f"{LEARNED} + escape at test"] = shielded(actor[:-1], args.escape)
+        learned = [m for m in actor if not isinstance(m, RouteAssist)]
+        if len(learned) < len(actor):  # what the learned actor does alone, and what the assist adds
+            policies[f"{LEARNED}, route assist removed at test"] = TensorDictSequential(*learned)
+        elif scenario.observation == "route":
+            policies[f"{LEARNED} + route assist at test"] = TensorDictSequential(
+                *learned[:-1], RouteAssist.from_scenario(scenario, blend=tuple(args.assist)), learned[-1])
+    rows = compare(policies, scenario, args.episodes, args.seed, envs=envs)
+    learned = {"policy": learned_name, "reference": ROUTE, "ratio": rows[learned_name]["completion_ratio_to_route"],
+               "episodes": rows[learned_name]["completion_ratio_episodes"]}
+    print(f"\n{learned_name} completion time / {ROUTE}'s on the {learned['episodes']} episodes both solve: "
           f"{_cell(learned['ratio'], '.3f')}")
     write(rows, args.out, checkpoint=checkpoint_label(args.checkpoint), episodes=args.episodes, seed=args.seed,
           escape_distance=args.escape, learned_completion_ratio_to_route=learned)

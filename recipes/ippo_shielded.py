@@ -46,9 +46,10 @@ from tqdm import tqdm
 
 from safe_torchrl.checkpoint import atomic_save
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
+from safe_torchrl.models import network_action_key
 from safe_torchrl.training import (PPO_LOG_PROB, RunLogger, build_ppo_actor, make_env, make_scenario,
                                    refuse_renamed_overrides, register_schema, require, require_positive_ints,
-                                   validate_shared)
+                                   validate_action_chain, validate_shared)
 
 # env.* and shield.* default to the library's own values (ippo_shielded.yaml); model.* is this recipe's own
 register_schema(groups={"env": "env", "shield": "shield"})
@@ -84,7 +85,13 @@ def validate(cfg: DictConfig) -> None:
          "to the env")
     need(cfg.safety in SAFETY, "safety", "filter (the shield appended to the env) or none")
     validate_shared(cfg)  # the backends, and the intervention penalty: a finite number >= 0, 0 with safety=none
+    validate_action_chain(cfg)  # model.action, model.route_assist, model.target_hold
     need(isinstance(cfg.centralised_critic, bool), "centralised_critic", "true (MAPPO) or false (IPPO)")
+    need(isinstance(cfg.ppo.normalize_advantage, bool), "ppo.normalize_advantage", "true or false")
+    bounds = cfg.model.scale_bounds
+    need(bounds is None or (OmegaConf.is_list(bounds) and len(bounds) == 2
+                            and all(type(b) in (int, float) for b in bounds) and 0 < bounds[0] < bounds[1]),
+         "model.scale_bounds", "null or [low, high] with 0 < low < high")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "ppo.epochs",
                                 "ppo.minibatch_size", "eval.episodes", "eval.interval", "threads"))
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",
@@ -106,10 +113,12 @@ def main(cfg: DictConfig) -> None:
 
     # with safety=filter the shield is part of it, and subtracts the intervention penalty from the reward
     env = make_env(cfg, scenario, cfg.env.num_envs, cfg.seed, training=True)
+    # the policy samples the network's action, then its weightless chain (velocity setpoint, route assist) makes
+    # the env's action of it: the loss's ratio is the sample's, policy[0]
     policy, critic = build_ppo_actor(cfg, scenario), make_critic(scenario, cfg)
-    loss = ClipPPOLoss(policy, critic, clip_epsilon=cfg.ppo.clip_epsilon, entropy_coeff=cfg.ppo.entropy_coef,
-                       normalize_advantage=False)
-    loss.set_keys(reward=("agents", "reward"), action=("agents", "action"), sample_log_prob=PPO_LOG_PROB,
+    loss = ClipPPOLoss(policy[0], critic, clip_epsilon=cfg.ppo.clip_epsilon, entropy_coeff=cfg.ppo.entropy_coef,
+                       normalize_advantage=cfg.ppo.normalize_advantage)
+    loss.set_keys(reward=("agents", "reward"), action=network_action_key(scenario), sample_log_prob=PPO_LOG_PROB,
                   value=("agents", "state_value"), done=("agents", "done"), terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.ppo.gamma, lmbda=cfg.ppo.lmbda)
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr)

@@ -20,21 +20,26 @@ env:                     # any DroneScenario field (safe_torchrl/envs/scenario.p
   num_envs: 64           # parallel scenes in the batched env
 # shield.*: any HOCBFSafetyLayer keyword (safe_torchrl/safety/layer.py), e.g. shield.poles=[0.2,0.2]
 
-model:
+model:                   # the network samples its action in the route frame; then, as in the DDPG recipe's actor:
   hidden: [128, 128]
   share_params: true
+  action: velocity       # velocity (the sample is a velocity setpoint) | acceleration
+  route_assist: [15, 60] # [θ0, θ1] degrees: the route follower takes over as the route turns (null: the network alone)
+  target_hold: null      # null | [r_in, r_out] target tolerances: a smooth PD hold at the target
+  scale_bounds: [0.05, 1.0]  # the TanhNormal's scale (before the tanh) in [low, high]; null: unbounded softplus
 
 collector:
   frames_per_batch: 6400 # one episode per env per batch
   total_frames: 1280000
 
 ppo:
-  epochs: 4
-  minibatch_size: 1600
+  epochs: 10             # passes over each batch
+  minibatch_size: 800
   lr: 3.0e-4
   max_grad_norm: 1.0
   clip_epsilon: 0.2
   entropy_coef: 1.0e-3
+  normalize_advantage: true  # each minibatch's advantages to zero mean, unit variance (false: raw GAE)
   gamma: 0.99
   lmbda: 0.95
 

@@ -43,8 +43,9 @@ from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.barriers import _check_positive
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
-__all__ = ["SAFETY_MODES", "ENCODERS", "ACTIONS", "VelocitySetpoint", "DEFAULT_HIDDEN", "DEFAULT_ROUTE_ASSIST", "make_actor", "make_exploration_policy",
-           "make_critic", "KEYS", "FrameToWorld", "WorldToFrame"]
+__all__ = ["SAFETY_MODES", "ENCODERS", "ACTIONS", "VelocitySetpoint", "DEFAULT_HIDDEN", "DEFAULT_ROUTE_ASSIST",
+           "make_actor", "make_nominal_chain", "BoundedNormalParams", "network_action_key", "make_exploration_policy", "make_critic", "KEYS",
+           "FrameToWorld", "WorldToFrame"]
 
 SAFETY_MODES = ("hocbf", "filter", "none")
 #: ``encoder=``: None, the observation vector (sized to N and M) into per-drone MLPs; "swarm", a
@@ -165,6 +166,32 @@ class WorldToFrame(TensorDictModuleBase):
         return tensordict
 
 
+class BoundedNormalParams(nn.Module):
+    """A network's output → (loc, scale) of a normal, the scale inside [low, high]: the last dimension's first
+    half is the location, the second half x gives scale = low + (high − low)·sigmoid(x).
+
+    An unbounded scale lets a policy-gradient method widen a TanhNormal until its samples sit at the box's
+    corners (bang-bang exploration that a shield must then rewrite at almost every step); the bound keeps the
+    exploration a perturbation of the mean action. At x = 0 the scale is (low + high)/2.
+
+    Examples:
+        >>> import torch
+        >>> loc, scale = BoundedNormalParams(0.1, 1.0)(torch.tensor([[0.5, -2.0, 0.0, 100.0]]))
+        >>> loc, scale
+        (tensor([[ 0.5000, -2.0000]]), tensor([[0.5500, 1.0000]]))
+    """
+
+    def __init__(self, low: float, high: float) -> None:
+        super().__init__()
+        if not 0 < low < high < float("inf"):
+            raise ValueError(f"the scale's bounds must satisfy 0 < low < high < inf, got low={low!r}, high={high!r}")
+        self.low, self.high = float(low), float(high)
+
+    def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        loc, raw = x.chunk(2, dim=-1)
+        return loc, self.low + (self.high - self.low) * torch.sigmoid(raw)
+
+
 def _into_box(u: torch.Tensor, u_max: float) -> torch.Tensor:
     """u scaled by 1 / max(1, ‖u‖_∞ / u_max): into the box ±u_max with its direction kept."""
     return u / (u.abs().amax(-1, keepdim=True) / u_max).clamp_min(1.0)
@@ -176,6 +203,48 @@ def _identity(x: torch.Tensor) -> torch.Tensor:
 
 def _concat(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     return torch.cat([observation, action], dim=-1)
+
+
+def network_action_key(scenario: DroneScenario, encoder: Optional[str] = None) -> NestedKey:
+    """Where an actor's network writes its action in ±u_max: ``("agents", "frame_action")`` when it acts in the
+    route (heading) frame — the route observation, or the swarm encoder — else ``("agents", "nominal_action")``."""
+    heading = scenario.heading_observation or encoder == "swarm"
+    return ("agents", "frame_action") if heading else KEYS["nominal_action"]
+
+
+def make_nominal_chain(
+    scenario: DroneScenario,
+    action: str = DEFAULT_ACTION,
+    route_assist: Optional[Tuple[float, float]] = DEFAULT_ROUTE_ASSIST,
+    target_hold: Optional[Tuple[float, float]] = None,
+    encoder: Optional[str] = None,
+) -> list:
+    """The weightless modules from the network's action (at :func:`network_action_key`) to
+    ``("agents", "nominal_action")``: :class:`FrameToWorld` when the network acts in the route frame, then a
+    :class:`VelocitySetpoint` (``action="velocity"``), a :class:`~safe_torchrl.assist.RouteAssist`
+    (``route_assist``) and a :class:`~safe_torchrl.hold.TargetHold` (``target_hold``), each optional.
+
+    Every module is a deterministic function of the network's action and the state, so a stochastic policy
+    (PPO's, ``safe_torchrl.training.build_ppo_actor``) may sample the network's action and pass the sample
+    through this chain: its log-probability is the sample's, and the chain is part of what the env does
+    with it, as far as the policy gradient is concerned. Arguments as in :func:`make_actor`.
+    """
+    sc = scenario
+    if action not in ACTIONS:
+        raise ValueError(f"action must be one of {ACTIONS}, got {action!r}")
+    if route_assist is not None and sc.observation != "route":
+        raise ValueError(f"route_assist needs the route observation (observation='route'), got observation="
+                         f"{sc.observation!r}: pass route_assist=None")
+    chain = []
+    if network_action_key(sc, encoder) != KEYS["nominal_action"]:
+        chain.append(FrameToWorld(sc.u_max, route_key=KEYS["observation"] if sc.observation == "route" else None))
+    if action == "velocity":
+        chain.append(VelocitySetpoint(sc.u_max, sc.v_max))
+    if route_assist is not None:
+        chain.append(RouteAssist.from_scenario(sc, blend=tuple(route_assist)))
+    if target_hold is not None:
+        chain.append(TargetHold.from_scenario(sc, radii=tuple(target_hold)))
+    return chain
 
 
 def make_actor(
@@ -220,12 +289,7 @@ def make_actor(
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
     sc = scenario
     _check_encoder(encoder)
-    if action not in ACTIONS:
-        raise ValueError(f"action must be one of {ACTIONS}, got {action!r}")
-    if route_assist is not None and sc.observation != "route":
-        raise ValueError(f"route_assist needs the route observation (observation='route'), got observation="
-                         f"{sc.observation!r}: pass route_assist=None")
-    heading = sc.heading_observation or encoder == "swarm"
+    chain = make_nominal_chain(sc, action, route_assist, target_hold, encoder)  # checks its arguments first
     if encoder == "swarm":
         enc = SwarmEncoder.from_scenario(sc).to(device)
         head = MLP(in_features=enc.embedding_size, out_features=sc.dim, num_cells=list(hidden),
@@ -243,17 +307,10 @@ def make_actor(
             out_keys=[("agents", "action_param")],
         )
     squash = TanhModule(
-        in_keys=[("agents", "action_param")], out_keys=[("agents", "frame_action") if heading else KEYS["nominal_action"]],
+        in_keys=[("agents", "action_param")], out_keys=[network_action_key(sc, encoder)],
         low=-sc.u_max, high=sc.u_max,
     )
-    to_world = FrameToWorld(sc.u_max, route_key=KEYS["observation"] if sc.observation == "route" else None)
-    nominal = [net, squash, to_world] if heading else [net, squash]
-    if action == "velocity":
-        nominal.append(VelocitySetpoint(sc.u_max, sc.v_max))
-    if route_assist is not None:
-        nominal.append(RouteAssist.from_scenario(sc, blend=tuple(route_assist)))
-    if target_hold is not None:
-        nominal.append(TargetHold.from_scenario(sc, radii=tuple(target_hold)))
+    nominal = [net, squash, *chain]
     if safety == "hocbf":
         last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
     else:

@@ -12,7 +12,7 @@ from safe_torchrl.training.config import (ALGORITHMS, RETIRED, SAFETY, SCHEMA, i
                                           refuse_renamed_overrides, refuse_unknown_keys, register_schema, require,
                                           require_intervention_penalty, require_positive_ints, route_assist,
                                           shield_kwargs, target_hold, trained_with_ppo, upgrade_config,
-                                          validate_config, validate_shared)
+                                          validate_action_chain, validate_config, validate_shared)
 from safe_torchrl.training.recipe_check import RecipeCheck
 from safe_torchrl.training.run_logger import RunLogger
 
@@ -21,4 +21,4 @@ __all__ = ["ALGORITHMS", "PPO_LOG_PROB", "RETIRED", "SAFETY", "SCHEMA", "RecipeC
            "load_policy", "make_collector", "make_env", "make_scenario", "refuse_renamed_overrides",
            "refuse_unknown_keys", "register_schema", "require", "require_intervention_penalty", "require_positive_ints",
            "route_assist", "shield_kwargs", "target_hold", "trained_with_ppo", "upgrade_config", "validate_config",
-           "validate_shared"]
+           "validate_shared", "validate_action_chain"]

@@ -5,14 +5,14 @@ from __future__ import annotations
 from functools import partial
 
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 
 from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
-from safe_torchrl.models import make_actor
+from safe_torchrl.models import KEYS, BoundedNormalParams, _identity, make_actor, make_nominal_chain, network_action_key
 from safe_torchrl.training.config import (intervention_penalty, make_scenario, route_assist, shield_kwargs,
                                           target_hold, trained_with_ppo, upgrade_config)
 
@@ -46,6 +46,11 @@ def env_factory(cfg: DictConfig, scenario: DroneScenario, num_envs: int, seed: i
     return partial(build_env, scenario, num_envs, seed, cfg.device, shield)
 
 
+def _pick(given, trained):
+    """A route assist's or target hold's option: the run's (``given="as_trained"``), none, or the one given."""
+    return trained if given == "as_trained" else None if given is None else tuple(float(b) for b in given)
+
+
 def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained", hold="as_trained"):
     """The run's deterministic actor and its last module (``make_actor`` with every option the config sets).
 
@@ -53,34 +58,48 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained", h
     with instead (None: the learned actor alone; [θ0, θ1]); ``hold`` likewise for the target hold
     (``model.target_hold``; None or [r_in, r_out]). Neither has weights, so a checkpoint's actor
     loads into any of them."""
-    pick = lambda given, trained: trained if given == "as_trained" else None if given is None else tuple(  # noqa: E731
-        float(b) for b in given)
     return make_actor(scenario, cfg.safety, cfg.model.hidden, cfg.model.share_params, cfg.device,
-                      layer_kwargs=shield_kwargs(cfg), route_assist=pick(assist, route_assist(cfg)),
+                      layer_kwargs=shield_kwargs(cfg), route_assist=_pick(assist, route_assist(cfg)),
                       encoder=cfg.model.get("encoder", None), action=cfg.model.get("action", "acceleration"),
-                      target_hold=pick(hold, target_hold(cfg)))
+                      target_hold=_pick(hold, target_hold(cfg)))
 
 
-def build_ppo_actor(cfg: DictConfig, scenario: DroneScenario) -> ProbabilisticActor:
-    """The actor of ``recipes/ippo_shielded.py``: per-drone tanh MLPs (``model.hidden``, ``model.share_params``)
-    → the location and scale of a TanhNormal in the box ±u_max, sampled into ``("agents", "action")`` with its
-    log-probability at :data:`PPO_LOG_PROB`. Under TorchRL's ``ExplorationType.DETERMINISTIC`` (what
-    :func:`~safe_torchrl.evaluation.evaluate` sets) it acts with the distribution's deterministic sample, the
-    squashed location u_max·tanh(loc). No shield is part of it: PPO's shield is the env's (``safety=filter``)."""
+def build_ppo_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained",
+                    hold="as_trained") -> TensorDictSequential:
+    """The policy of ``recipes/ippo_shielded.py``: a stochastic network, then the DDPG actor's weightless chain.
+
+    ``policy[0]`` is a ``ProbabilisticActor`` (ClipPPOLoss's ``actor_network``): per-drone tanh MLPs
+    (``model.hidden``, ``model.share_params``) → the location and scale of a TanhNormal in the box ±u_max (the
+    scale in ``model.scale_bounds`` [low, high] by :class:`~safe_torchrl.models.BoundedNormalParams`, or
+    TorchRL's softplus when null),
+    sampled into :func:`~safe_torchrl.models.network_action_key` (the route frame's ``("agents",
+    "frame_action")`` with the route observation) with its log-probability at :data:`PPO_LOG_PROB`. The rest
+    is :func:`~safe_torchrl.models.make_nominal_chain` with the config's ``model.action`` (velocity setpoints,
+    or accelerations), ``model.route_assist`` and ``model.target_hold`` (``assist``/``hold`` override them as
+    in :func:`build_actor`), and the copy to ``("agents", "action")``. The chain is a deterministic function
+    of the sample and the state, so PPO's ratio is that of the sample's probabilities and the chain is part of
+    the environment for the policy gradient. Under TorchRL's ``ExplorationType.DETERMINISTIC`` (what
+    :func:`~safe_torchrl.evaluation.evaluate` sets) the network acts with its deterministic sample, the squashed
+    location u_max·tanh(loc). No shield is part of it: PPO's shield is the env's (``safety=filter``)."""
     sc = scenario
     net = nn.Sequential(
         MultiAgentMLP(n_agent_inputs=sc.observation_size, n_agent_outputs=2 * sc.dim, n_agents=sc.n_drones,
                       centralized=False, share_params=cfg.model.share_params, device=cfg.device,
                       depth=len(cfg.model.hidden), num_cells=list(cfg.model.hidden), activation_class=nn.Tanh),
-        NormalParamExtractor(),
+        NormalParamExtractor() if cfg.model.get("scale_bounds", None) is None
+        else BoundedNormalParams(*(float(b) for b in cfg.model.scale_bounds)),
     )
     module = TensorDictModule(net, in_keys=[("agents", "observation")],
                               out_keys=[("agents", "loc"), ("agents", "scale")])
-    return ProbabilisticActor(
-        module, in_keys=[("agents", "loc"), ("agents", "scale")], out_keys=[("agents", "action")],
+    sampler = ProbabilisticActor(
+        module, in_keys=[("agents", "loc"), ("agents", "scale")], out_keys=[network_action_key(sc)],
         distribution_class=TanhNormal, distribution_kwargs={"low": -sc.u_max, "high": sc.u_max},
         return_log_prob=True, log_prob_key=PPO_LOG_PROB,
     )
+    chain = make_nominal_chain(sc, cfg.model.get("action", "acceleration"), _pick(assist, route_assist(cfg)),
+                               _pick(hold, target_hold(cfg)))
+    execute = TensorDictModule(_identity, in_keys=[KEYS["nominal_action"]], out_keys=[KEYS["action"]])
+    return TensorDictSequential(sampler, *chain, execute)
 
 
 def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env=None, hold="as_trained"):
@@ -91,14 +110,14 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
 
     A checkpoint of either recipe loads: ``recipes/maddpg_cbf.py``'s (its actor from :func:`build_actor`)
     and ``recipes/ippo_shielded.py``'s (:func:`build_ppo_actor`, acting deterministically under
-    :func:`~safe_torchrl.evaluation.evaluate`; it has no route assist or target hold, so ``assist`` and
-    ``hold`` must be "as_trained" or None). Either way the shield of a ``safety=filter`` run is the env's,
-    built from the returned config by :func:`make_env`.
+    :func:`~safe_torchrl.evaluation.evaluate`, ``assist`` and ``hold`` changing its chain as they change the
+    DDPG actor's). Either way the shield of a ``safety=filter`` run is the env's, built from the returned
+    config by :func:`make_env`.
 
     Raises:
         ValueError: an unknown ``shield``/``env`` key, a bad value, a scene the saved actor cannot
             fly (its networks are sized to the drones, obstacles and dimension it was trained on), or a
-            route assist or target hold asked of a PPO policy.
+            PPO run from before its actor had the action chain.
     """
     ckpt = load(path)
     cfg = upgrade_config(OmegaConf.create(ckpt["config"]))
@@ -122,11 +141,7 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
                              f"so it cannot fly another {what}; change only the other env.* fields "
                              "(world_size, dt, max_steps, init, ...)")
     if trained_with_ppo(cfg):
-        for key, given in (("route_assist", assist), ("target_hold", hold)):
-            if given not in ("as_trained", None):
-                raise ValueError(f"{key}={given!r}: a PPO policy (recipes/ippo_shielded.py) has no {key}, its actor "
-                                 "is the TanhNormal MLP alone; leave it as_trained (or null)")
-        actor = build_ppo_actor(cfg, scenario)
+        actor = build_ppo_actor(cfg, scenario, assist, hold)
     else:
         actor, _ = build_actor(cfg, scenario, assist, hold)
     actor.load_state_dict(ckpt["actor"])

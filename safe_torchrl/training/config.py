@@ -25,7 +25,7 @@ from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make_scenario", "shield_kwargs",
            "route_assist", "target_hold", "intervention_penalty", "upgrade_config", "require", "require_positive_ints",
-           "require_intervention_penalty", "validate_shared", "validate_config",
+           "require_intervention_penalty", "validate_shared", "validate_action_chain", "validate_config",
            "unknown_keys", "refuse_unknown_keys", "refuse_renamed_overrides", "trained_with_ppo"]
 
 ALGORITHMS = ("maddpg", "iddpg")
@@ -149,8 +149,13 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
     observation = cfg.env.get("observation", "paper")
     if observation not in ("paper", "route"):
         refuse(f"env.observation={observation!r}")
-    # the PPO recipe's runs have their own model group, an actor acting in world coordinates: none
-    # of the DDPG actor's frame, assist, encoder or hold applies to them
+    # the PPO recipe's runs have their own model group; before it had model.action its actor sampled
+    # accelerations in world coordinates, a network the actor of today cannot load
+    if trained_with_ppo(cfg) and "action" not in cfg.model:
+        raise ValueError("this PPO run's actor sampled accelerations in world coordinates, which "
+                         "recipes/ippo_shielded.py's actor no longer does (it samples in the route frame and "
+                         "passes the sample through model.action, model.route_assist and model.target_hold): "
+                         "train it again")
     if not trained_with_ppo(cfg):
         # the frame now follows the observation; runs from before model.action_frame (and the assist)
         # existed acted in the heading frame
@@ -245,14 +250,10 @@ def _increasing_pair(value, high: float = float("inf")) -> bool:
     return numbers and len(value) == 2 and 0 <= value[0] < value[1] <= high
 
 
-def validate_config(cfg: DictConfig) -> None:
-    """Fail at start, with the config key, on values that would fail (or mislead) later."""
+def validate_action_chain(cfg: DictConfig) -> None:
+    """The checks of what both recipes' actors put after their network (``make_nominal_chain``): ``model.action``,
+    ``model.route_assist`` and ``model.target_hold``."""
     need = partial(require, cfg)
-    need(cfg.resume in (True, False, "auto"), "resume", "true, false or auto")
-    need(cfg.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}")
-    need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
-    validate_shared(cfg)
-    need(cfg.model.get("encoder", None) in ENCODERS, "model.encoder", "null or swarm")
     need(cfg.model.get("action", "acceleration") in ACTIONS, "model.action", f"one of {ACTIONS}")
     blend = cfg.model.get("route_assist", None)
     if blend is not None:
@@ -265,6 +266,17 @@ def validate_config(cfg: DictConfig) -> None:
     if radii is not None:
         need(_increasing_pair(radii), "model.target_hold",
              "null or [r_in, r_out] target tolerances with 0 <= r_in < r_out")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Fail at start, with the config key, on values that would fail (or mislead) later."""
+    need = partial(require, cfg)
+    need(cfg.resume in (True, False, "auto"), "resume", "true, false or auto")
+    need(cfg.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}")
+    need(cfg.safety in SAFETY, "safety", f"one of {SAFETY}")
+    validate_shared(cfg)
+    need(cfg.model.get("encoder", None) in ENCODERS, "model.encoder", "null or swarm")
+    validate_action_chain(cfg)
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "buffer.size",
                                 "buffer.batch_size", "optim.updates_per_batch", "eval.episodes", "eval.interval",
                                 "checkpoint.interval", "threads"))

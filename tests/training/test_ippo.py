@@ -117,6 +117,34 @@ def test_the_config_takes_the_ddpg_recipes_vocabulary(recipe):
         recipe.validate(recipe.compose("safety=shielded"))
 
 
+def test_the_actors_scale_is_bounded_and_bad_bounds_fail_at_start(recipe):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from safe_torchrl.envs import MultiDroneEnv
+    from safe_torchrl.models import BoundedNormalParams
+    from safe_torchrl.training import build_ppo_actor, make_scenario
+
+    cfg = recipe.compose("model.scale_bounds=[0.1,0.3]")
+    recipe.validate(cfg)
+    sc = make_scenario(cfg)
+    policy = build_ppo_actor(cfg, sc)
+    with torch.no_grad():  # however far the network is pushed, the scale stays inside the bounds
+        for p in policy.parameters():
+            p.mul_(100.0)
+        with set_exploration_type(ExplorationType.RANDOM):
+            out = policy(MultiDroneEnv(sc, num_envs=8, seed=0).reset())
+    scale = out["agents", "scale"]
+    assert bool((scale >= 0.1).all()) and bool((scale <= 0.3).all()) and bool(torch.isfinite(out["agents", "action"]).all())
+    # null: TorchRL's unbounded softplus head
+    assert not any(isinstance(m, BoundedNormalParams) for m in build_ppo_actor(recipe.compose(
+        "model.scale_bounds=null"), sc).modules())
+    for bad in ("[0,1]", "[1,0.5]", "[0.1]", "[a,b]"):
+        with pytest.raises(ValueError, match=re.escape("model.scale_bounds")):
+            recipe.validate(recipe.compose(f"model.scale_bounds={bad}"))
+    with pytest.raises(ValueError, match="0 < low < high"):
+        BoundedNormalParams(0.5, 0.5)
+
+
 def test_the_intervention_penalty_is_the_training_envs_and_needs_the_shield(recipe):
     from safe_torchrl.training import make_env, make_scenario
 
@@ -172,11 +200,63 @@ def test_a_ppo_checkpoint_evaluates_as_trained_into_the_ddpg_keys(tmp_path, run_
         assert evaluated["shield"] is (safety == "filter")
         assert all((evaluated[k] is not None) is (safety == "filter") for k in SHIELD_METRICS), safety
 
-    # the loader alone: the deterministic action is the TanhNormal's squashed location, not a sample
+    # the loader alone: the network's deterministic action is the TanhNormal's squashed location, not a
+    # sample, and the env's action is the DDPG actor's weightless chain of it (route frame, velocity setpoint,
+    # route assist), the same modules as make_nominal_chain builds
+    from safe_torchrl.models import make_nominal_chain
+
     actor, scenario, cfg, _ = load_policy(ckpts[0])
+    assert [type(m).__name__ for m in actor[1:]] == ["FrameToWorld", "VelocitySetpoint", "RouteAssist",
+                                                      "TensorDictModule"]
     td = MultiDroneEnv(scenario, num_envs=2, seed=0).reset()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         acted = actor(td)
-    assert torch.equal(acted["agents", "action"], scenario.u_max * torch.tanh(acted["agents", "loc"]))
-    with pytest.raises(ValueError, match="a PPO policy .* has no route_assist"):
-        load_policy(ckpts[0], assist=[15, 60])
+        assert torch.equal(acted["agents", "frame_action"], scenario.u_max * torch.tanh(acted["agents", "loc"]))
+        expected = acted.clone()
+        for module in make_nominal_chain(scenario, "velocity", (15.0, 60.0)):
+            expected = module(expected)
+        assert torch.equal(acted["agents", "action"], expected["agents", "nominal_action"])
+        # the learned network alone: the same sample through the chain without the assist
+        alone, *_ = load_policy(ckpts[0], assist=None)
+        assert "RouteAssist" not in [type(m).__name__ for m in alone]
+        assert torch.equal(alone(td.clone())["agents", "frame_action"], acted["agents", "frame_action"])
+
+
+def test_the_ppo_ratio_is_the_samples_and_the_chain_makes_the_envs_action(recipe):
+    """ClipPPOLoss's actor is policy[0]: the log-probability the collector stores is the sampled network
+    action's under the distribution the loss rebuilds, and the executed action is a deterministic function
+    of that sample and the state (so the chain is part of the env for the policy gradient)."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from safe_torchrl.envs import MultiDroneEnv
+    from safe_torchrl.models import network_action_key
+    from safe_torchrl.training import PPO_LOG_PROB, build_ppo_actor, make_scenario
+
+    cfg = recipe.compose()
+    sc = make_scenario(cfg)
+    policy = build_ppo_actor(cfg, sc)
+    key = network_action_key(sc)
+    assert key == ("agents", "frame_action")
+    torch.manual_seed(0)
+    td = MultiDroneEnv(sc, num_envs=4, seed=0).reset()
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        out = policy(td)
+        log_prob = policy[0].get_dist(out).log_prob(out[key])
+        assert torch.allclose(log_prob, out[PPO_LOG_PROB], atol=1e-5)
+        # the same sample, the same state: the same executed action, whatever else the network would sample
+        again = out.clone()
+        for module in policy[1:]:
+            again = module(again)
+        assert torch.equal(again["agents", "action"], out["agents", "action"])
+    assert bool((out["agents", "action"].abs() <= sc.u_max + 1e-7).all())
+
+
+def test_a_ppo_checkpoint_from_before_the_action_chain_is_refused_with_what_to_do():
+    from omegaconf import OmegaConf
+
+    from safe_torchrl.training import upgrade_config
+
+    old = OmegaConf.create({"ppo": {"epochs": 4}, "model": {"hidden": [8], "share_params": True},
+                            "env": {"observation": "route"}, "shield": {"rows": "discrete"}})
+    with pytest.raises(ValueError, match="sampled accelerations in world coordinates.*train it again"):
+        upgrade_config(old)
