@@ -50,25 +50,55 @@ SCENE = dict(n_agents=4, n_obstacles=4, world_semidim=1.3, pos_shaping=10.0)
 
 class Tally(Transform):
     """Counts, after every step of the env it ends, contacts and clamped agents (from the VMAS world)
-    and, behind a shield, its slack and uncertified QPs. Changes nothing."""
+    and, behind a shield, its slack and uncertified QPs. Changes nothing.
 
-    def __init__(self, semidim: float):
+    ``semidim`` None (an unbounded world) counts no clamp: ``counts`` then has no ``clamp_steps``.
+    The counts live in one dict that ``clone()`` shares (TorchRL clones the transforms when a
+    script wraps the env in another ``TransformedEnv``), so they are read from the original."""
+
+    def __init__(self, semidim: "float | None"):
         super().__init__()
         self.semidim = semidim
-        self.counts = dict(agent_steps=0, contact_steps=0, clamp_steps=0, slack_steps=0, uncertified_steps=0)
+        clamp = {} if semidim is None else dict(clamp_steps=0)
+        self.counts = dict(agent_steps=0, contact_steps=0, **clamp, slack_steps=0, uncertified_steps=0)
+
+    def _counted(self, next_tensordict) -> "torch.Tensor | None":
+        """[B] bool: the envs whose step is counted; None: all of them (here; a subclass may count fewer)."""
+        return None
 
     def _step(self, tensordict, next_tensordict):
         world = self.parent.base_env._env.world
         state = world_state(world)
+        keep = self._counted(next_tensordict)
+        pick = (lambda x: x) if keep is None else (lambda x: x[keep])  # every count is [B, ...]
         c = self.counts
-        c["agent_steps"] += state["position"].shape[:-1].numel()
-        c["contact_steps"] += int(contacts(world, state).sum())
-        c["clamp_steps"] += int((state["position"].abs() >= self.semidim - 1e-6).any(-1).sum())
+        c["agent_steps"] += pick(state["position"]).shape[:-1].numel()
+        c["contact_steps"] += int(pick(contacts(world, state)).sum())
+        if self.semidim is not None:
+            c["clamp_steps"] += int(pick((state["position"].abs() >= self.semidim - 1e-6).any(-1)).sum())
         shield = next_tensordict.get(("agents", "shield"), None)
         if shield is not None:
-            c["slack_steps"] += int((shield["slack"] > 0).sum())
-            c["uncertified_steps"] += int((~shield["qp_ok"]).sum())
+            c["slack_steps"] += int(pick(shield["slack"] > 0).sum())
+            c["uncertified_steps"] += int(pick(~shield["qp_ok"]).sum())
         return next_tensordict
+
+
+def run_script(script: Path, overrides: list, make_env) -> float:
+    """Runs a pytorch/rl sota script (``script``, a path) as ``__main__`` with the hydra ``overrides``,
+    every ``VmasEnv(...)`` it builds answered by ``make_env(...)``; returns the wall time in seconds.
+
+    The script imports ``VmasEnv`` from torchrl at its top, so it gets ``make_env``; its folder goes
+    on ``sys.path`` for its own ``utils`` package, and hydra finds its yaml beside it. ``sys.argv``,
+    ``sys.path`` and torchrl's ``VmasEnv`` are restored afterwards, also when the script raises."""
+    argv, path = sys.argv, list(sys.path)
+    sys.argv, sys.path = [str(script), *overrides], [str(script.parent), *sys.path]
+    vmas_lib.VmasEnv = make_env
+    start = time.perf_counter()
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    finally:
+        sys.argv, sys.path, vmas_lib.VmasEnv = argv, path, VmasEnv
+    return time.perf_counter() - start
 
 
 def run(script: Path, centralised: bool, shield: "str | None", args) -> dict:
@@ -89,21 +119,12 @@ def run(script: Path, centralised: bool, shield: "str | None", args) -> dict:
         f"hydra.run.dir={OUT / 'probe_vmas_sota_hydra'}",
         "env.scenario_name=obstacle_navigation", f"model.centralised_critic={centralised}",
     ]
-    # the script imports VmasEnv from torchrl at its top: it gets make_env; its folder goes on sys.path
-    # for its own `utils` package, and it runs as __main__ (hydra finds its yaml beside it)
-    argv, path = sys.argv, list(sys.path)
-    sys.argv, sys.path = [str(script), *overrides], [str(script.parent), *sys.path]
-    vmas_lib.VmasEnv = make_env
-    start = time.perf_counter()
-    try:
-        runpy.run_path(str(script), run_name="__main__")
-    finally:
-        sys.argv, sys.path, vmas_lib.VmasEnv = argv, path, VmasEnv
+    wall_s = run_script(script, overrides, make_env)
     counts = tallies[0].counts  # the training env (the first the script builds)
     steps = max(counts["agent_steps"], 1)
     return {"algorithm": "maddpg" if centralised else "iddpg", "shield": shield, **counts,
             "contact_share": counts["contact_steps"] / steps, "slack_share": counts["slack_steps"] / steps if shield else None,
-            "wall_s": time.perf_counter() - start}
+            "wall_s": wall_s}
 
 
 def main() -> None:
