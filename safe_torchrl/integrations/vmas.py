@@ -59,8 +59,10 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import torch
@@ -70,9 +72,11 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_torchrl.safety.barriers import _TEAM_MODES, _check_choice, _check_poles, _check_positive, _require
-from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.discrete import StepModel
-from safe_torchrl.safety.layer import HOCBFSafetyLayer, _check_key
+from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
+from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys
+from safe_torchrl.safety.layer import HOCBFSafetyLayer
+from safe_torchrl.safety.transform import _refuse_in_env
 from safe_torchrl.safety.transform import diagnostics_specs, quiet_diagnostics
 
 try:  # vmas is an optional extra: the module imports without it, its classes then say so
@@ -89,6 +93,7 @@ except ImportError as err:  # pragma: no cover - exercised only where vmas is ab
 
 __all__ = [
     "ObstacleNavigationScenario",
+    "VmasKeys",
     "VmasState",
     "VmasShield",
     "world_state",
@@ -267,22 +272,43 @@ def contacts(world, state: Optional[dict] = None) -> torch.Tensor:
     return clearance(world, state) < 0
 
 
-def _as_tuple(key: NestedKey) -> tuple:
-    return (key,) if isinstance(key, str) else tuple(key)
+@dataclass(frozen=True)
+class VmasKeys(ShieldKeys):
+    """:class:`~safe_torchrl.safety.ShieldKeys` with the keys :class:`VmasState` adds.
+
+    Attributes:
+        contact: whether each agent touches another body (``contact_key``), [B, N, 1] bool.
+            Defaults to ``("agents", "contact")``.
+        clearance: each agent's distance to the nearest surface (``clearance_key``), [B, N, 1].
+            Defaults to ``("agents", "clearance")``.
+    """
+
+    contact: NestedKey = ("agents", "contact")
+    clearance: NestedKey = ("agents", "clearance")
+
+    _SAFE_ACTION_CLASHES = (*ShieldKeys._SAFE_ACTION_CLASHES, "contact", "clearance")
+
+
+#: VmasState's and VmasShield's ``*_key`` arguments, each the shorthand of a :class:`VmasKeys` field.
+_VMAS_KEY_ARGS = {field: f"{field}_key" for field in ("action", "safe_action", *STATE, "diagnostics", "contact",
+                                                       "clearance")}
 
 
 class VmasState(Transform):
     """Writes the VMAS world's state (and contacts) into the tensordict; changes no action.
 
-    Append it to a ``VmasEnv``/``VmasWrapper`` (continuous actions, one agent group). Keys, each
-    configurable: ``position_key``/``velocity_key`` [B, N, 2], ``obstacle_position_key``
-    [B, M, 2], ``obstacle_radius_key`` [B, M], ``contact_key`` [B, N, 1] (bool: centre distance
-    < sum of radii) and ``clearance_key`` [B, N, 1] (distance to the nearest surface, m; see
-    :func:`clearance`).
+    Append it to a ``VmasEnv``/``VmasWrapper`` (continuous actions, one agent group). Keys: a
+    :class:`VmasKeys`, ``transform.tensor_keys`` (give ``keys=``, the ``*_key`` shorthand, or call
+    :meth:`set_keys` before appending it), of which it writes ``position``/``velocity``
+    [B, N, 2], ``obstacle_position`` [B, M, 2], ``obstacle_radius`` [B, M], ``contact`` [B, N, 1]
+    (bool: centre distance < sum of radii) and ``clearance`` [B, N, 1] (distance to the nearest
+    surface, m; see :func:`clearance`); the argument ``position_key`` is ``keys.position``, and so on.
 
     Raises:
         ValueError: at construction, a ``group`` that is not a non-empty str, or a key that is not a
             str or a tuple of str (naming the argument and its value).
+        TypeError: ``keys`` is not a ``ShieldKeys`` (a plain one gets the default ``contact`` and
+            ``clearance``).
 
     Examples:
         >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
@@ -298,26 +324,84 @@ class VmasState(Transform):
     def __init__(
         self,
         group: str = "agents",
-        position_key: NestedKey = ("agents", "position"),
-        velocity_key: NestedKey = ("agents", "velocity"),
-        obstacle_position_key: NestedKey = ("obstacles", "position"),
-        obstacle_radius_key: NestedKey = ("obstacles", "radius"),
-        contact_key: NestedKey = ("agents", "contact"),
-        clearance_key: NestedKey = ("agents", "clearance"),
+        position_key: NestedKey = UNSET,
+        velocity_key: NestedKey = UNSET,
+        obstacle_position_key: NestedKey = UNSET,
+        obstacle_radius_key: NestedKey = UNSET,
+        contact_key: NestedKey = UNSET,
+        clearance_key: NestedKey = UNSET,
         in_keys_inv: Sequence[NestedKey] = (),
         out_keys_inv: Sequence[NestedKey] = (),
+        *,
+        keys: Optional[ShieldKeys] = None,
     ) -> None:
         _require_vmas()
         owner = type(self).__name__
         _require(isinstance(group, str) and bool(group), owner, "group", "a non-empty str (the agents' group)", group)
-        for name, key in dict(position_key=position_key, velocity_key=velocity_key,
-                              obstacle_position_key=obstacle_position_key, obstacle_radius_key=obstacle_radius_key,
-                              contact_key=contact_key, clearance_key=clearance_key).items():
-            _check_key(owner, name, key)
+        given = dict(position=position_key, velocity=velocity_key, obstacle_position=obstacle_position_key,
+                     obstacle_radius=obstacle_radius_key, contact=contact_key, clearance=clearance_key)
+        keys = _resolve_keys(owner, keys, given, _VMAS_KEY_ARGS, cls=VmasKeys)
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=list(in_keys_inv), out_keys_inv=list(out_keys_inv))
         self.group = group
-        self.state_keys = [_as_tuple(k) for k in (position_key, velocity_key, obstacle_position_key, obstacle_radius_key)]
-        self.contact_key, self.clearance_key = _as_tuple(contact_key), _as_tuple(clearance_key)
+        self._keys = keys
+        self._derive_keys()
+
+    # ------------------------------------------------------------------ keys
+    #: the :class:`VmasKeys` fields it writes (what :meth:`set_keys` accepts)
+    _ACCEPTED_KEYS = (*STATE, "contact", "clearance")
+
+    @property
+    def tensor_keys(self) -> VmasKeys:
+        """The transform's keys (frozen; change them with :meth:`set_keys`)."""
+        return self._keys
+
+    def set_keys(self, **kwargs) -> "VmasState":
+        """Renames some of the keys (before the transform joins an env); returns the transform.
+
+        Args:
+            **kwargs: :class:`VmasKeys` fields among ``_ACCEPTED_KEYS`` (for :class:`VmasState` the
+                state keys, ``contact`` and ``clearance``; :class:`VmasShield` adds ``action``,
+                ``safe_action`` and ``diagnostics``), each a key, or None to restore its default.
+
+        Raises:
+            ValueError: a name it does not use (listing the accepted ones), a value that is not a key
+                or (VmasShield) a ``safe_action`` that would overwrite another key; nothing changes.
+            RuntimeError: the transform is already part of an env (its specs are built from the keys).
+
+        Examples:
+            >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
+            >>> from safe_torchrl.integrations.vmas import VmasShield
+            >>> shield = VmasShield().set_keys(position=("agents", "pos"), safe_action=("agents", "executed"))
+            >>> shield.tensor_keys.position, shield.safe_action_key
+            (('agents', 'pos'), ('agents', 'executed'))
+        """
+        owner = type(self).__name__
+        _refuse_in_env(self, owner)
+        keys = self._keys._set(owner, self._ACCEPTED_KEYS, kwargs)
+        self._check_keys(keys)
+        self._keys = keys
+        self._derive_keys()
+        return self
+
+    def _check_keys(self, keys: VmasKeys) -> None:
+        """The rules between keys (none here: VmasState writes no action)."""
+
+    def _derive_keys(self) -> None:
+        """Rebuilds what derives from the keys (nothing here but the views below)."""
+
+    # Read-only views of :attr:`tensor_keys` under the constructor's names, as tuples (one source of truth).
+    @property
+    def state_keys(self) -> list:
+        """Position, velocity, obstacle position and radius keys, as tuples."""
+        return [_as_tuple(k) for k in self._keys.state]
+
+    @property
+    def contact_key(self) -> tuple:
+        return _as_tuple(self._keys.contact)
+
+    @property
+    def clearance_key(self) -> tuple:
+        return _as_tuple(self._keys.clearance)
 
     # ------------------------------------------------------------------ the VMAS side
     @property
@@ -504,14 +588,19 @@ class VmasShield(VmasState):
         rows: ``"discrete"`` (default; exact for VMAS's step, world bounds as walls) or
             ``"continuous"`` (see the module docstring).
         action_key, safe_action_key, diagnostics_key: where the action, the executed action and
-            the diagnostics live.
+            the diagnostics live (``keys.action``, ``keys.safe_action``, ``keys.diagnostics``; the
+            state, contact and clearance keys as in :class:`VmasState`).
+        keys: a :class:`VmasKeys` (or a :class:`~safe_torchrl.safety.ShieldKeys`) for all of them;
+            the ``*_key`` arguments given replace their fields. The layer is built with these keys
+            (its ``nominal_action`` and ``action`` both this ``action``). See :meth:`set_keys`.
         **layer_kwargs: anything else for :class:`HOCBFSafetyLayer` (``max_obstacles``, ...).
 
     Raises:
         ValueError: at construction, naming the argument, its rule and its value: ``margin``
             finite ≥ 0; ``poles`` two finite poles > 0; ``u_max``, ``v_max``, ``drone_radius``
             None (read from the world) or finite > 0; ``team_mode`` one of its names; a key that
-            is not a str or a tuple of str; ``out_action_key`` among ``layer_kwargs`` (the
+            is not a str or a tuple of str; a ``safe_action_key`` equal to another key (it would
+            overwrite it); ``out_action_key`` among ``layer_kwargs`` (the
             executed action goes back under ``action_key``); ``dt``, ``step_model`` or ``bounds``
             among ``layer_kwargs`` (read from the world); and anything
             :class:`HOCBFSafetyLayer` refuses in ``layer_kwargs`` (checked now, not at the first
@@ -543,15 +632,16 @@ class VmasShield(VmasState):
         team_mode: str = "velocity",
         rows: str = "discrete",
         group: str = "agents",
-        action_key: NestedKey = ("agents", "action"),
-        safe_action_key: NestedKey = ("agents", "safe_action"),
-        diagnostics_key: NestedKey = ("agents", "shield"),
-        position_key: NestedKey = ("agents", "position"),
-        velocity_key: NestedKey = ("agents", "velocity"),
-        obstacle_position_key: NestedKey = ("obstacles", "position"),
-        obstacle_radius_key: NestedKey = ("obstacles", "radius"),
-        contact_key: NestedKey = ("agents", "contact"),
-        clearance_key: NestedKey = ("agents", "clearance"),
+        action_key: NestedKey = UNSET,
+        safe_action_key: NestedKey = UNSET,
+        diagnostics_key: NestedKey = UNSET,
+        position_key: NestedKey = UNSET,
+        velocity_key: NestedKey = UNSET,
+        obstacle_position_key: NestedKey = UNSET,
+        obstacle_radius_key: NestedKey = UNSET,
+        contact_key: NestedKey = UNSET,
+        clearance_key: NestedKey = UNSET,
+        keys: Optional[ShieldKeys] = None,
         **layer_kwargs,
     ) -> None:
         _require_vmas()
@@ -565,29 +655,53 @@ class VmasShield(VmasState):
         for name in ("step_model", "dt", "bounds"):
             if name in layer_kwargs:
                 raise ValueError(f"{owner}: {name} is read from the VMAS world, got {layer_kwargs[name]!r}")
-        for name, key in dict(action_key=action_key, safe_action_key=safe_action_key,
-                              diagnostics_key=diagnostics_key).items():
-            _check_key(owner, name, key)
+        given = dict(action=action_key, safe_action=safe_action_key, diagnostics=diagnostics_key,
+                     position=position_key, velocity=velocity_key, obstacle_position=obstacle_position_key,
+                     obstacle_radius=obstacle_radius_key, contact=contact_key, clearance=clearance_key)
+        keys = _resolve_keys(owner, keys, given, _VMAS_KEY_ARGS, cls=VmasKeys)
         if "out_action_key" in layer_kwargs:
             raise ValueError(f"{owner}: out_action_key cannot be set (the executed action goes back under action_key), "
                              f"got {layer_kwargs['out_action_key']!r}")
-        super().__init__(group, position_key, velocity_key, obstacle_position_key, obstacle_radius_key, contact_key,
-                         clearance_key, in_keys_inv=[action_key], out_keys_inv=[action_key])
+        keys._check_safe_action(owner, names=_VMAS_KEY_ARGS)
+        super().__init__(group, keys=keys)
         # The layer's own rules for layer_kwargs, now: a layer with the overrides or stand-ins for
         # what the world will give (only these four are read from it, each checked again then).
         HOCBFSafetyLayer(drone_radius=1.0 if drone_radius is None else drone_radius, margin=margin,
                          u_max=1.0 if u_max is None else u_max, v_max=1.0 if v_max is None else v_max, poles=poles,
                          team_mode=team_mode, rows=rows, step_model=StepModel.zoh(1.0) if rows == "discrete" else None,
                          **{**self._LAYER_DEFAULTS, **layer_kwargs})
-        self.action_key, self.safe_action_key = _as_tuple(action_key), _as_tuple(safe_action_key)
-        self.diagnostics_key = (diagnostics_key,) if isinstance(diagnostics_key, str) else tuple(diagnostics_key)
-        self._diag_keys = [(*self.diagnostics_key, name) for name in _DIAGNOSTICS]
         self._options = dict(margin=float(margin), poles=tuple(poles), u_max=u_max, v_max=v_max,
                              drone_radius=drone_radius, team_mode=team_mode, rows=rows, layer_kwargs=layer_kwargs)
         self._layer: Optional[HOCBFSafetyLayer] = None
         self._scale: Optional[torch.Tensor] = None  # [N, 2]: a = x · scale
         self._x_max: Optional[torch.Tensor] = None  # [N, 2]: |x| ≤ x_max
         self._colliding: Optional[torch.Tensor] = None  # indices of the agents that collide (None: all)
+
+    # ------------------------------------------------------------------ keys
+    _ACCEPTED_KEYS = ("action", "safe_action", *STATE, "diagnostics", "contact", "clearance")
+
+    def _check_keys(self, keys: VmasKeys) -> None:
+        keys._check_safe_action(type(self).__name__)
+
+    def _derive_keys(self) -> None:
+        keys = self._keys
+        self.in_keys_inv = [keys.action]
+        self.out_keys_inv = [keys.action]
+        self._diag_keys = keys.diagnostic_keys()
+        # the layer reads its keys when it is built: a rename builds it again, on first use
+        self._layer = None
+
+    @property
+    def action_key(self) -> tuple:
+        return _as_tuple(self._keys.action)
+
+    @property
+    def safe_action_key(self) -> tuple:
+        return _as_tuple(self._keys.safe_action)
+
+    @property
+    def diagnostics_key(self) -> tuple:
+        return _as_tuple(self._keys.diagnostics)
 
     # ------------------------------------------------------------------ the scene, read once
     @property
@@ -633,10 +747,8 @@ class VmasShield(VmasState):
         self._colliding = None if len(collide) == len(agents) else torch.tensor(collide, dtype=torch.long, device=dev)
         self._layer = HOCBFSafetyLayer(
             drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],
-            team_mode=o["team_mode"], rows=o["rows"], action_key=self.action_key, out_action_key=self.action_key,
-            position_key=self.state_keys[0], velocity_key=self.state_keys[1],
-            obstacle_position_key=self.state_keys[2], obstacle_radius_key=self.state_keys[3],
-            diagnostics_key=self.diagnostics_key, **kwargs,
+            team_mode=o["team_mode"], rows=o["rows"],
+            keys=dataclasses.replace(self._keys, nominal_action=self._keys.action), **kwargs,
         )
 
     @staticmethod

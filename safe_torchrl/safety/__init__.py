@@ -3,6 +3,7 @@
 from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
 from safe_torchrl.safety.barriers import continuous_margin_needed, gains_from_poles, hocbf_rows, row_count
 from safe_torchrl.safety.discrete import StepModel, discrete_rows, stopping_barriers
+from safe_torchrl.safety.keys import ShieldKeys
 from safe_torchrl.safety.layer import DEFAULT_ESCAPE_DISTANCE, DEFAULT_POLES, DEFAULT_SLACK_WEIGHT, HOCBFSafetyLayer
 from safe_torchrl.safety.transform import HOCBFSafetyTransform
 
@@ -21,6 +22,7 @@ __all__ = [
     "DEFAULT_POLES",
     "DEFAULT_ESCAPE_DISTANCE",
     "DEFAULT_SLACK_WEIGHT",
+    "ShieldKeys",
     "HOCBFSafetyLayer",
     "HOCBFSafetyTransform",
 ]

@@ -25,14 +25,15 @@ from safe_torchrl.safety.barriers import (
     gains_from_poles,
 )
 from safe_torchrl.safety.discrete import StepModel, decay_from_pole, discrete_rows
+# (_check_key stays importable from here, where it used to live)
+from safe_torchrl.safety.keys import (DIAGNOSTICS, STATE, UNSET, ShieldKeys, _as_tuple, _check_key,  # noqa: F401
+                                     _resolve_keys)
 from safe_torchrl.safety.qp import solve_qp_full
 
 __all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT_ESCAPE_DISTANCE", "DEFAULT_ROW_FLOOR",
            "DIAGNOSTICS",
            "escape"]
 
-#: Names of the shield's diagnostics, written under the layer's ``diagnostics_key``.
-DIAGNOSTICS = ("slack", "intervention", "active_rows", "qp_ok")
 _BACKENDS = ("exact", "qpth")
 _SLACK_MODES = ("exact", "soft")
 _ROWS = ("discrete", "continuous")
@@ -51,6 +52,10 @@ DEFAULT_ROW_FLOOR = 8
 #: K_ε of the slack penalty ½K_ε ε² (used only where no safe action exists): large against the
 #: action scale (|u| ≤ 0.02), so the soft QP first minimises the violation, then the deviation.
 DEFAULT_SLACK_WEIGHT = 1e6
+#: The layer's ``*_key`` arguments, each the shorthand of a :class:`ShieldKeys` field.
+_LAYER_KEY_ARGS = dict(nominal_action="action_key", action="out_action_key", position="position_key",
+                       velocity="velocity_key", obstacle_position="obstacle_position_key",
+                       obstacle_radius="obstacle_radius_key", diagnostics="diagnostics_key")
 
 
 class HOCBFSafetyLayer(TensorDictModuleBase):
@@ -75,12 +80,15 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
     trains the actor that produced the nominal one (paper eq. 36–38). With
     ``differentiable=False`` the safe action is returned without gradient (a plain filter).
 
-    Keys (all configurable):
-        in: ``action_key`` [*B, N, d], ``position_key``, ``velocity_key`` [*B, N, d],
-        ``obstacle_position_key`` [*B, M, d], ``obstacle_radius_key`` [*B, M].
-        out: ``out_action_key`` [*B, N, d] and, under ``diagnostics_key``, ``slack`` (ε),
-        ``intervention`` (‖u_safe − u_nom‖), ``active_rows`` (barrier rows with a positive
-        multiplier), all [*B, N, 1], and ``qp_ok`` (KKT certified) [*B, N, 1].
+    Keys: a :class:`~safe_torchrl.safety.ShieldKeys`, ``layer.tensor_keys``; change them with
+    :meth:`set_keys` or give ``keys=``. The layer uses these fields (each with its shorthand argument):
+        in: ``nominal_action`` (``action_key``) [*B, N, d], ``position`` (``position_key``),
+        ``velocity`` (``velocity_key``) [*B, N, d], ``obstacle_position``
+        (``obstacle_position_key``) [*B, M, d], ``obstacle_radius`` (``obstacle_radius_key``) [*B, M].
+        out: ``action`` (``out_action_key``) [*B, N, d] and, under ``diagnostics``
+        (``diagnostics_key``), ``slack`` (ε), ``intervention`` (‖u_safe − u_nom‖), ``active_rows``
+        (barrier rows with a positive multiplier), all [*B, N, 1], and ``qp_ok`` (KKT certified)
+        [*B, N, 1]. The other fields of ``keys`` are carried unused.
 
     Args:
         drone_radius, margin, u_max, v_max: the scene (see :class:`DroneScenario`).
@@ -124,6 +132,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             step (instead of ``dt``), e.g. ``StepModel.semi_implicit`` (VMAS).
         bounds: per axis, None or (low, high) (either may be None): walls the drone's centre must
             stay within, as barrier rows on its stopping segment (rows="discrete" only).
+        keys: a :class:`~safe_torchrl.safety.ShieldKeys` (default: ``ShieldKeys()``, the keys above).
+        action_key, out_action_key, position_key, velocity_key, obstacle_position_key,
+            obstacle_radius_key, diagnostics_key: shorthand for the fields of ``keys`` above; each
+            one given replaces its field of ``keys``.
 
     Raises:
         ValueError: at construction, an argument out of its range, naming it, its rule and its
@@ -136,7 +148,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             > 0; ``differentiable`` a bool; ``solver_dtype`` float32 or float64; ``rows`` one of
             its names, ``dt`` None or finite > 0, and rows="discrete" with neither ``dt`` nor
             ``step_model``; every key a str
-            or a tuple of str. At call time (:meth:`project`), inputs of mismatched shapes, an
+            or a tuple of str (naming its argument). At call time (:meth:`project`), inputs of mismatched shapes, an
             action dimension d other than 2 or 3, NaN/inf anywhere, or a negative obstacle radius.
 
     Examples:
@@ -180,13 +192,14 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         dt: Optional[float] = None,
         step_model: Optional[StepModel] = None,
         bounds: Optional[tuple] = None,
-        action_key: NestedKey = ("agents", "nominal_action"),
-        out_action_key: NestedKey = ("agents", "action"),
-        position_key: NestedKey = ("agents", "position"),
-        velocity_key: NestedKey = ("agents", "velocity"),
-        obstacle_position_key: NestedKey = ("obstacles", "position"),
-        obstacle_radius_key: NestedKey = ("obstacles", "radius"),
-        diagnostics_key: NestedKey = ("agents", "shield"),
+        keys: Optional[ShieldKeys] = None,
+        action_key: NestedKey = UNSET,
+        out_action_key: NestedKey = UNSET,
+        position_key: NestedKey = UNSET,
+        velocity_key: NestedKey = UNSET,
+        obstacle_position_key: NestedKey = UNSET,
+        obstacle_radius_key: NestedKey = UNSET,
+        diagnostics_key: NestedKey = UNSET,
     ) -> None:
         super().__init__()
         owner = type(self).__name__
@@ -233,10 +246,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
                     f"{owner}: margin must be >= {need:.6g} for rows='continuous' at dt={dt} with k1={k1:.6g}, "
                     f"k2={k2:.6g}, v_max={v_max}, u_max={u_max} (below it a head-on approach at full speed touches), "
                     f"got {margin!r}; raise the margin, take slower poles or use rows='discrete'")
-        for name, key in dict(action_key=action_key, out_action_key=out_action_key, position_key=position_key,
-                              velocity_key=velocity_key, obstacle_position_key=obstacle_position_key,
-                              obstacle_radius_key=obstacle_radius_key, diagnostics_key=diagnostics_key).items():
-            _check_key(owner, name, key)
+        given = dict(nominal_action=action_key, action=out_action_key, position=position_key, velocity=velocity_key,
+                     obstacle_position=obstacle_position_key, obstacle_radius=obstacle_radius_key,
+                     diagnostics=diagnostics_key)
+        self._keys = _resolve_keys(owner, keys, given, _LAYER_KEY_ARGS)
         self.slack_mode = slack_mode
         self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
@@ -260,13 +273,69 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         #: wall time spent in :meth:`project` so far (the recipe reports the shield's time share)
         self.solve_seconds = 0.0
         self.backend, self.differentiable, self.solver_dtype = backend, bool(differentiable), solver_dtype
-        self.action_key, self.out_action_key = action_key, out_action_key
-        self.state_keys = [position_key, velocity_key, obstacle_position_key, obstacle_radius_key]
-        self.diagnostics_key = (diagnostics_key,) if isinstance(diagnostics_key, str) else tuple(diagnostics_key)
-        self.in_keys = [action_key, *self.state_keys]
-        self.out_keys = [out_action_key] + [
-            (*self.diagnostics_key, name) for name in DIAGNOSTICS
-        ]
+        self._derive_keys()
+
+    # ------------------------------------------------------------------ keys
+    #: the :class:`ShieldKeys` fields the layer reads or writes (what :meth:`set_keys` accepts)
+    _ACCEPTED_KEYS = ("nominal_action", "action", *STATE, "diagnostics")
+
+    @property
+    def tensor_keys(self) -> ShieldKeys:
+        """The layer's keys (frozen; change them with :meth:`set_keys`)."""
+        return self._keys
+
+    def set_keys(self, **kwargs) -> "HOCBFSafetyLayer":
+        """Renames some of the layer's keys and rebuilds ``in_keys``/``out_keys``; returns the layer.
+
+        Args:
+            **kwargs: :class:`ShieldKeys` fields the layer uses (``nominal_action``, ``action``,
+                ``position``, ``velocity``, ``obstacle_position``, ``obstacle_radius``,
+                ``diagnostics``), each a key, or None to restore its default.
+
+        Raises:
+            ValueError: a name the layer does not use (listing the accepted ones), or a value that
+                is not a key; the layer is left unchanged.
+
+        Inside an :class:`HOCBFSafetyTransform`, change the keys with the transform's ``set_keys``
+        (it forwards the state and diagnostics keys here): the transform reads its own keys.
+
+        Examples:
+            >>> from safe_torchrl.envs import DroneScenario
+            >>> from safe_torchrl.safety import HOCBFSafetyLayer
+            >>> layer = HOCBFSafetyLayer.from_scenario(DroneScenario())
+            >>> layer = layer.set_keys(nominal_action="u", position=("robots", "pos"))
+            >>> layer.in_keys[:2], layer.tensor_keys.velocity
+            (['u', ('robots', 'pos')], ('agents', 'velocity'))
+        """
+        self._keys = self._keys._set(type(self).__name__, self._ACCEPTED_KEYS, kwargs)
+        self._derive_keys()
+        return self
+
+    def _derive_keys(self) -> None:
+        keys = self._keys
+        self.in_keys = [keys.nominal_action, *keys.state]
+        self.out_keys = [keys.action, *keys.diagnostic_keys()]
+
+    # Read-only views of :attr:`tensor_keys` under the constructor's names (one source of truth).
+    @property
+    def action_key(self) -> NestedKey:
+        """The nominal action read (``tensor_keys.nominal_action``)."""
+        return self._keys.nominal_action
+
+    @property
+    def out_action_key(self) -> NestedKey:
+        """The safe action written (``tensor_keys.action``)."""
+        return self._keys.action
+
+    @property
+    def state_keys(self) -> list:
+        """Position, velocity, obstacle position and radius keys (``tensor_keys.state``)."""
+        return self._keys.state
+
+    @property
+    def diagnostics_key(self) -> tuple:
+        """The diagnostics' group, as a tuple (``tensor_keys.diagnostics``)."""
+        return _as_tuple(self._keys.diagnostics)
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "HOCBFSafetyLayer":
@@ -359,9 +428,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         if missing:
             raise KeyError(f"HOCBFSafetyLayer needs the keys {missing}, missing from the tensordict")
         out = self.project(*(tensordict.get(k) for k in self.in_keys))
-        tensordict.set(self.out_action_key, out.pop("action"))
-        for name, value in out.items():
-            tensordict.set((*self.diagnostics_key, name), value)
+        tensordict.set(self._keys.action, out.pop("action"))
+        for key, name in zip(self._keys.diagnostic_keys(), DIAGNOSTICS):
+            tensordict.set(key, out[name])
         return tensordict
 
 
@@ -426,13 +495,6 @@ def _check_bounds(owner: str, bounds):
         return lo is None or hi is None or lo < hi
     _require(len(axes) in (2, 3) and all(fine(b) for b in axes), owner, "bounds", rule, bounds)
     return tuple(None if b is None else tuple(None if v is None else float(v) for v in b) for b in axes)
-
-
-def _check_key(owner: str, name: str, key) -> None:
-    """A tensordict key: a non-empty str, or a non-empty tuple of them (a nested key)."""
-    flat = (key,) if isinstance(key, str) else key
-    ok = isinstance(flat, tuple) and len(flat) > 0 and all(isinstance(k, str) and k for k in flat)
-    _require(ok, owner, name, "a key (a non-empty str or a tuple of them)", key)
 
 
 def _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius) -> None:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Optional
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -9,14 +12,26 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_torchrl.safety.barriers import _check_positive
-from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
-from safe_torchrl.safety.layer import HOCBFSafetyLayer, _check_key
+from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
+from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys
+from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["HOCBFSafetyTransform", "diagnostics_specs", "quiet_diagnostics"]
 
+#: The transform's ``*_key`` arguments, each the shorthand of a :class:`ShieldKeys` field.
+_TRANSFORM_KEY_ARGS = dict(action="action_key", safe_action="safe_action_key", reward="reward_key")
+#: The fields the transform shares with its layer (the layer's spelling, for refusals).
+_LAYER_SHARED = (*STATE, "diagnostics")
+_LAYER_NAMES = {field: f"the layer's {field}_key" for field in STATE}
 
-def _as_tuple(key: NestedKey) -> tuple:
-    return (key,) if isinstance(key, str) else tuple(key)
+
+def _refuse_in_env(transform, owner: str) -> None:
+    """set_keys after the transform joined an env: its specs (and its parent's caches) are built on the old keys."""
+    if getattr(transform, "container", None) is not None:
+        raise RuntimeError(
+            f"{owner}.set_keys: the transform is already part of an env, whose specs were built with its keys "
+            f"(and may be cached by envs wrapping it); set the keys before appending it, or build a new transform "
+            f"with keys=... and append that one")
 
 
 def diagnostics_specs(keys, shape, dtype, device) -> dict:
@@ -73,16 +88,27 @@ class HOCBFSafetyTransform(Transform):
     offline use, nor at a reset, which has no reward). λ = 0, the default, changes nothing,
     bit for bit. An evaluation meant to report the env's task reward wants λ = 0.
 
+    Keys: a :class:`~safe_torchrl.safety.ShieldKeys`, ``transform.tensor_keys``, of which the
+    transform uses ``action``, ``safe_action``, ``reward`` (its own) and the state keys and
+    ``diagnostics``, which it shares with its layer: they are taken from the layer, or, given in
+    ``keys`` or to :meth:`set_keys`, set on the layer too, so that ``transform.layer.tensor_keys``
+    always agrees with the transform on them. (The layer's ``nominal_action``/``action`` are not
+    used: the transform reads the policy's action under its own ``action``.)
+
     Args:
         layer: the projection (build one with :meth:`HOCBFSafetyLayer.from_scenario` or by hand);
             its ``action_key`` is replaced by this transform's ``action_key``.
-        action_key: the action the policy writes and the env reads.
-        safe_action_key: where the executed (safe) action is reported.
+        action_key: the action the policy writes and the env reads (``keys.action``).
+        safe_action_key: where the executed (safe) action is reported (``keys.safe_action``).
         intervention_penalty: λ ≥ 0 of the intervention penalty above (0: none, the default).
-        reward_key: the per-drone reward the penalty is subtracted from (read only when λ > 0).
+        reward_key: the per-drone reward the penalty is subtracted from, read only when λ > 0
+            (``keys.reward``).
+        keys: a :class:`~safe_torchrl.safety.ShieldKeys` (default: ``ShieldKeys()`` for the
+            transform's own keys, the layer's for the shared ones); its state and diagnostics keys
+            are set on ``layer`` too. The ``*_key`` arguments given replace their fields of it.
 
     Raises:
-        TypeError: ``layer`` is not an :class:`HOCBFSafetyLayer`.
+        TypeError: ``layer`` is not an :class:`HOCBFSafetyLayer`, ``keys`` not a ``ShieldKeys``.
         ValueError: a key that is not a str or a tuple of str, or a ``safe_action_key`` equal to
             ``action_key`` or to one of the layer's state or diagnostics keys (it would overwrite
             them), or (λ > 0) to ``reward_key``; an ``intervention_penalty`` that is not a finite
@@ -122,55 +148,127 @@ class HOCBFSafetyTransform(Transform):
     def __init__(
         self,
         layer: HOCBFSafetyLayer,
-        action_key: NestedKey = ("agents", "action"),
-        safe_action_key: NestedKey = ("agents", "safe_action"),
+        action_key: NestedKey = UNSET,
+        safe_action_key: NestedKey = UNSET,
         intervention_penalty: float = 0.0,
-        reward_key: NestedKey = ("agents", "reward"),
+        reward_key: NestedKey = UNSET,
+        *,
+        keys: Optional[ShieldKeys] = None,
     ) -> None:
         owner = type(self).__name__
         if not isinstance(layer, HOCBFSafetyLayer):
             raise TypeError(f"{owner}: layer must be an HOCBFSafetyLayer (e.g. HOCBFSafetyLayer.from_scenario(sc)), "
                             f"got {type(layer).__name__}")
-        _check_key(owner, "action_key", action_key)
-        _check_key(owner, "safe_action_key", safe_action_key)
-        _check_key(owner, "reward_key", reward_key)
+        if keys is None:  # the transform's own keys take their defaults, the shared ones are the layer's
+            keys = ShieldKeys(**{field: getattr(layer.tensor_keys, field) for field in _LAYER_SHARED})
+        keys = _resolve_keys(owner, keys, dict(action=action_key, safe_action=safe_action_key, reward=reward_key),
+                             _TRANSFORM_KEY_ARGS)
         _check_positive(owner, "intervention_penalty", intervention_penalty, strict=False)
-        state_names = ("position_key", "velocity_key", "obstacle_position_key", "obstacle_radius_key")
-        taken = {"action_key": action_key, **{f"the layer's {n}": k for n, k in zip(state_names, layer.state_keys)}}
-        taken.update({f"the layer's diagnostics key {name!r}": (*layer.diagnostics_key, name) for name in _DIAGNOSTICS})
-        if intervention_penalty > 0:
-            taken["reward_key"] = reward_key
-        for name, key in taken.items():
-            if _as_tuple(safe_action_key) == _as_tuple(key):
-                raise ValueError(f"{owner}: safe_action_key must differ from {name}, got {safe_action_key!r} for both")
-        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key, *layer.state_keys], out_keys_inv=[action_key])
+        keys._check_safe_action(owner, penalty=intervention_penalty > 0, names={**_TRANSFORM_KEY_ARGS, **_LAYER_NAMES})
+        super().__init__(in_keys=[], out_keys=[])
         self.layer = layer
-        self.action_key = action_key
-        self.safe_action_key = safe_action_key
-        self.diagnostics_key = layer.diagnostics_key
-        self._diag_keys = [(*self.diagnostics_key, name) for name in _DIAGNOSTICS]
         #: λ of the intervention penalty (0: the reward passes untouched)
         self.intervention_penalty = float(intervention_penalty)
-        self.reward_key = reward_key
-        self._intervention_key = (*self.diagnostics_key, "intervention")
+        self._adopt(keys)
 
     @classmethod
-    def from_scenario(cls, scenario, action_key: NestedKey = ("agents", "action"),
-                      safe_action_key: NestedKey = ("agents", "safe_action"), intervention_penalty: float = 0.0,
-                      reward_key: NestedKey = ("agents", "reward"), **layer_kwargs) -> "HOCBFSafetyTransform":
+    def from_scenario(cls, scenario, action_key: NestedKey = UNSET, safe_action_key: NestedKey = UNSET,
+                      intervention_penalty: float = 0.0, reward_key: NestedKey = UNSET, *,
+                      keys: Optional[ShieldKeys] = None, **layer_kwargs) -> "HOCBFSafetyTransform":
         """Shield for a :class:`DroneScenario`; ``layer_kwargs`` go to :class:`HOCBFSafetyLayer`, the
-        intervention penalty and its ``reward_key`` to the transform."""
+        intervention penalty and its ``reward_key`` to the transform.
+
+        ``keys`` go to both (the layer's ``*_key`` arguments among ``layer_kwargs`` replace its
+        fields for the state and diagnostics); the layer projects the transform's ``action_key``.
+        """
         layer_kwargs.setdefault("differentiable", False)  # in the env, nothing backpropagates
-        return cls(HOCBFSafetyLayer.from_scenario(scenario, action_key=action_key, **layer_kwargs),
-                   action_key=action_key, safe_action_key=safe_action_key,
-                   intervention_penalty=intervention_penalty, reward_key=reward_key)
+        owner = cls.__name__
+        own = _resolve_keys(owner, keys, dict(action=action_key, safe_action=safe_action_key, reward=reward_key),
+                            _TRANSFORM_KEY_ARGS)
+        layer_kwargs["action_key"] = own.action  # (a named argument here: never among layer_kwargs)
+        layer = HOCBFSafetyLayer.from_scenario(scenario, keys=keys, **layer_kwargs)
+        shared = {field: getattr(layer.tensor_keys, field) for field in _LAYER_SHARED}
+        return cls(layer, intervention_penalty=intervention_penalty, keys=dataclasses.replace(own, **shared))
+
+    # ------------------------------------------------------------------ keys
+    #: the :class:`ShieldKeys` fields the transform reads or writes (what :meth:`set_keys` accepts)
+    _ACCEPTED_KEYS = ("action", "safe_action", *STATE, "diagnostics", "reward")
+
+    @property
+    def tensor_keys(self) -> ShieldKeys:
+        """The transform's keys (frozen; change them with :meth:`set_keys`)."""
+        return self._keys
+
+    def set_keys(self, **kwargs) -> "HOCBFSafetyTransform":
+        """Renames some of the transform's keys, forwards the shared ones to its layer; returns the transform.
+
+        Call it before the transform joins an env: the env's specs are built from the keys.
+
+        Args:
+            **kwargs: :class:`ShieldKeys` fields the transform uses (``action``, ``safe_action``,
+                ``position``, ``velocity``, ``obstacle_position``, ``obstacle_radius``,
+                ``diagnostics``, ``reward``), each a key, or None to restore its default. The state
+                keys and ``diagnostics`` are set on the layer too.
+
+        Raises:
+            ValueError: a name the transform does not use (listing the accepted ones), a value that
+                is not a key, or a ``safe_action`` that would overwrite another key (see the class);
+                the transform and its layer are left unchanged.
+            RuntimeError: the transform is already part of an env (append it after set_keys).
+
+        Examples:
+            >>> from safe_torchrl.envs import DroneScenario
+            >>> from safe_torchrl.safety import HOCBFSafetyTransform
+            >>> t = HOCBFSafetyTransform.from_scenario(DroneScenario())
+            >>> t = t.set_keys(safe_action=("agents", "executed"), position=("agents", "pos"))
+            >>> t.tensor_keys.safe_action, t.layer.tensor_keys.position, t.in_keys_inv[1]
+            (('agents', 'executed'), ('agents', 'pos'), ('agents', 'pos'))
+        """
+        owner = type(self).__name__
+        _refuse_in_env(self, owner)
+        keys = self._keys._set(owner, self._ACCEPTED_KEYS, kwargs)
+        keys._check_safe_action(owner, penalty=self.intervention_penalty > 0)
+        self._adopt(keys)
+        return self
+
+    def _adopt(self, keys: ShieldKeys) -> None:
+        """Takes ``keys`` (checked), sets the shared ones on the layer and rebuilds what derives from them."""
+        shared = {field: getattr(keys, field) for field in _LAYER_SHARED}
+        if any(getattr(self.layer.tensor_keys, f) != k for f, k in shared.items()):
+            self.layer.set_keys(**shared)
+        self._keys = keys
+        self.in_keys_inv = [keys.action, *keys.state]
+        self.out_keys_inv = [keys.action]
+        self._diag_keys = keys.diagnostic_keys()
+        self._intervention_key = self._diag_keys[_DIAGNOSTICS.index("intervention")]
+
+    # Read-only views of :attr:`tensor_keys` under the constructor's names (one source of truth).
+    @property
+    def action_key(self) -> NestedKey:
+        """``tensor_keys.action``."""
+        return self._keys.action
+
+    @property
+    def safe_action_key(self) -> NestedKey:
+        """``tensor_keys.safe_action``."""
+        return self._keys.safe_action
+
+    @property
+    def reward_key(self) -> NestedKey:
+        """``tensor_keys.reward``."""
+        return self._keys.reward
+
+    @property
+    def diagnostics_key(self) -> tuple:
+        """``tensor_keys.diagnostics``, as a tuple."""
+        return _as_tuple(self._keys.diagnostics)
 
     # ------------------------------------------------------------------ data path
     def _shield(self, tensordict: TensorDictBase) -> dict:
-        missing = [k for k in [self.action_key, *self.layer.state_keys] if tensordict.get(k, None) is None]
+        missing = [k for k in [self.action_key, *self._keys.state] if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"HOCBFSafetyTransform needs the keys {missing}, missing from the tensordict")
-        return self.layer.project(tensordict.get(self.action_key), *(tensordict.get(k) for k in self.layer.state_keys))
+        return self.layer.project(tensordict.get(self.action_key), *(tensordict.get(k) for k in self._keys.state))
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = self._shield(tensordict)
@@ -208,7 +306,7 @@ class HOCBFSafetyTransform(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         # Nothing was executed yet: report a zero action and a quiet shield.
-        position = tensordict_reset.get(self.layer.state_keys[0])
+        position = tensordict_reset.get(self._keys.position)
         tensordict_reset.set(self.safe_action_key, torch.zeros_like(position))
         quiet = quiet_diagnostics(self._diag_keys, (*position.shape[:-1], 1), position.dtype, position.device)
         for key, value in quiet.items():
@@ -225,7 +323,7 @@ class HOCBFSafetyTransform(Transform):
 
     # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        position = observation_spec[self.layer.state_keys[0]]
+        position = observation_spec[self._keys.position]
         shape, device = position.shape, position.device
         observation_spec[self.safe_action_key] = Unbounded(shape, device=device, dtype=position.dtype)
         for key, spec in diagnostics_specs(self._diag_keys, (*shape[:-1], 1), position.dtype, device).items():

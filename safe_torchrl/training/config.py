@@ -31,9 +31,10 @@ __all__ = ["ALGORITHMS", "SAFETY", "RETIRED", "SCHEMA", "register_schema", "make
 ALGORITHMS = ("maddpg", "iddpg")
 SAFETY = ("hocbf", "filter", "none")
 
-#: Layer arguments a config does not set: the scene's (from ``env``: radii, margin, bounds, period), the keys, the dtype.
+#: Layer arguments a config does not set: the scene's (from ``env``: radii, margin, bounds, period), the keys (``keys``
+#: and every ``*_key``: a recipe's env has the default layout), the dtype.
 _NOT_SHIELD_CONFIG = {"drone_radius", "margin", "u_max", "v_max", "dt", "step_model", "k1", "k2", "differentiable",
-                      "solver_dtype"}
+                      "solver_dtype", "keys"}
 
 
 def _shield_fields():
