@@ -109,21 +109,22 @@ def route_follower(scenario) -> GoToTargetController:
                                               route_team_radius=routed.route_team_radius)
 
 
-def load_hocbf_policy(path):
-    """(actor, scenario, training config) of a checkpoint whose actor ends in the safety layer."""
+def load_shielded_policy(path, ppo_allowed: bool = False):
+    """(actor, scenario, training config) of a checkpoint whose actor ends in the safety layer or, with
+    ``ppo_allowed``, of a ``recipes/ippo_shielded.py`` one trained behind the env's shield (``safety=filter``),
+    whose actor has no layer: it is evaluated in the run's own shielded env."""
     actor, scenario, cfg, _ = load_policy(path)
-    if not isinstance(actor[-1], HOCBFSafetyLayer):
+    if ppo_allowed and trained_with_ppo(cfg):
+        if cfg.safety != "filter":
+            raise SystemExit(f"{path} was trained with safety={cfg.safety}: the comparison is behind the same shield")
+    elif not isinstance(actor[-1], HOCBFSafetyLayer):
         raise SystemExit(f"{path} was not trained with safety=hocbf (its actor ends in {type(actor[-1]).__name__})")
     return actor, scenario, cfg
 
 
-def load_ppo_policy(path):
-    """(actor, scenario, training config) of a ``recipes/ippo_shielded.py`` checkpoint trained behind the env's
-    shield (``safety=filter``), whose actor has no layer: it is evaluated in the run's own shielded env."""
-    actor, scenario, cfg, _ = load_policy(path)
-    if cfg.safety != "filter":
-        raise SystemExit(f"{path} was trained with safety={cfg.safety}: the comparison is behind the same shield")
-    return actor, scenario, cfg
+def load_hocbf_policy(path):
+    """(actor, scenario, training config) of a checkpoint whose actor ends in the safety layer."""
+    return load_shielded_policy(path)
 
 
 def checkpoint_label(path) -> str:
@@ -152,8 +153,8 @@ def main() -> None:
                     help="default benchmarks/out/bench_baseline.json; the references: benchmarks/results/bench_baseline*.json")
     args = ap.parse_args()
 
-    ppo = trained_with_ppo(load_policy(args.checkpoint)[2])
-    actor, scenario, cfg = load_ppo_policy(args.checkpoint) if ppo else load_hocbf_policy(args.checkpoint)
+    actor, scenario, cfg = load_shielded_policy(args.checkpoint, ppo_allowed=True)
+    ppo = trained_with_ppo(cfg)
 
     def shielded(nominal, escape):  # the run's own shield, the escape as given
         kwargs = {**shield_kwargs(cfg), "escape_distance": escape}
@@ -166,24 +167,18 @@ def main() -> None:
         "route-following + shield": shielded(route, None),
         "route-following + shield + escape": shielded(route, args.escape),
     }
-    envs = {}
-    if ppo:  # its shield is the env's, as trained (safety=filter): the same layer's rows, in a transform
-        learned_name = f"{cfg.algorithm.upper()} behind the shield (shipped)"
-        alone = load_policy(args.checkpoint, assist=None)[0]
-        policies[learned_name] = actor
-        if len(alone) < len(actor):
-            policies[f"{learned_name}, route assist removed at test"] = alone
-        envs = {name: make_env(cfg, scenario, args.episodes, args.seed) for name in list(policies)[4:]}
-    else:
-        learned_name = LEARNED
-        policies[LEARNED] = actor
+    learned_name = f"{cfg.algorithm.upper()} behind the shield (shipped)" if ppo else LEARNED
+    policies[learned_name] = actor
+    if not ppo:
         policies[f"{LEARNED} + escape at test"] = shielded(actor[:-1], args.escape)
-        learned = [m for m in actor if not isinstance(m, RouteAssist)]
-        if len(learned) < len(actor):  # what the learned actor does alone, and what the assist adds
-            policies[f"{LEARNED}, route assist removed at test"] = TensorDictSequential(*learned)
-        elif scenario.observation == "route":
-            policies[f"{LEARNED} + route assist at test"] = TensorDictSequential(
-                *learned[:-1], RouteAssist.from_scenario(scenario, blend=tuple(args.assist)), learned[-1])
+    learned = [m for m in actor if not isinstance(m, RouteAssist)]
+    if len(learned) < len(actor):  # what the learned actor does alone, and what the assist adds
+        policies[f"{learned_name}, route assist removed at test"] = TensorDictSequential(*learned)
+    elif scenario.observation == "route" and not ppo:
+        policies[f"{LEARNED} + route assist at test"] = TensorDictSequential(
+            *learned[:-1], RouteAssist.from_scenario(scenario, blend=tuple(args.assist)), learned[-1])
+    # a PPO policy's shield is the env's, as trained (safety=filter): the same layer's rows, in a transform
+    envs = {name: make_env(cfg, scenario, args.episodes, args.seed) for name in list(policies)[4:]} if ppo else {}
     rows = compare(policies, scenario, args.episodes, args.seed, envs=envs)
     learned = {"policy": learned_name, "reference": ROUTE, "ratio": rows[learned_name]["completion_ratio_to_route"],
                "episodes": rows[learned_name]["completion_ratio_episodes"]}

@@ -181,9 +181,7 @@ def run(script: Path, centralised: bool, shield: "str | None", budget: dict, arg
     hydra_dir = Path(args.out).resolve().parent / "probe_vmas_sota_ppo_hydra"
     overrides = [
         f"seed={args.seed}", "env.scenario_name=navigation", f"model.centralised_critic={centralised}",
-        f"collector.frames_per_batch={budget['frames_per_batch']}", f"collector.n_iters={budget['iters']}",
-        f"train.num_epochs={budget['epochs']}", f"train.minibatch_size={budget['minibatch']}",
-        f"eval.evaluation_interval={budget['eval_interval']}", f"eval.evaluation_episodes={budget['eval_episodes']}",
+        *(f"{key}={budget[name]}" for name, key in BUDGET.items()),
         f"logger.backend={'null' if args.no_eval else 'csv'}", f"hydra.run.dir={hydra_dir}",
     ]
     # the csv logger writes the evaluation's video as mp4, which needs torchcodec; the frames are blank anyway

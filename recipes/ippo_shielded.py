@@ -85,13 +85,9 @@ def validate(cfg: DictConfig) -> None:
          "to the env")
     need(cfg.safety in SAFETY, "safety", "filter (the shield appended to the env) or none")
     validate_shared(cfg)  # the backends, and the intervention penalty: a finite number >= 0, 0 with safety=none
-    validate_action_chain(cfg)  # model.action, model.route_assist, model.target_hold
+    validate_action_chain(cfg)  # model.action, model.route_assist, model.target_hold, model.scale_bounds
     need(isinstance(cfg.centralised_critic, bool), "centralised_critic", "true (MAPPO) or false (IPPO)")
     need(isinstance(cfg.ppo.normalize_advantage, bool), "ppo.normalize_advantage", "true or false")
-    bounds = cfg.model.scale_bounds
-    need(bounds is None or (OmegaConf.is_list(bounds) and len(bounds) == 2
-                            and all(type(b) in (int, float) for b in bounds) and 0 < bounds[0] < bounds[1]),
-         "model.scale_bounds", "null or [low, high] with 0 < low < high")
     require_positive_ints(cfg, ("env.num_envs", "collector.frames_per_batch", "collector.total_frames", "ppo.epochs",
                                 "ppo.minibatch_size", "eval.episodes", "eval.interval", "threads"))
     need(cfg.collector.frames_per_batch % cfg.env.num_envs == 0, "collector.frames_per_batch",

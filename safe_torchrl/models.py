@@ -201,6 +201,12 @@ def _identity(x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+def executes_nominal() -> TensorDictModule:
+    """``("agents", "nominal_action")`` copied to ``("agents", "action")``: the end of an actor with no layer
+    (``safety="filter"``/``"none"``, and PPO's), whose shield, if any, is the env's."""
+    return TensorDictModule(_identity, in_keys=[KEYS["nominal_action"]], out_keys=[KEYS["action"]])
+
+
 def _concat(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     return torch.cat([observation, action], dim=-1)
 
@@ -314,7 +320,7 @@ def make_actor(
     if safety == "hocbf":
         last = HOCBFSafetyLayer.from_scenario(sc, **(layer_kwargs or {}))
     else:
-        last = TensorDictModule(_identity, in_keys=[KEYS["nominal_action"]], out_keys=[KEYS["action"]])
+        last = executes_nominal()
     return TensorDictSequential(*nominal, last), last
 
 

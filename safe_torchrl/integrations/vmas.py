@@ -74,7 +74,7 @@ from torchrl.envs.transforms import Transform
 from safe_torchrl.safety.barriers import _TEAM_MODES, _check_choice, _check_poles, _check_positive, _require
 from safe_torchrl.safety.discrete import StepModel
 from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
-from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys
+from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 from safe_torchrl.safety.transform import _refuse_in_env
 from safe_torchrl.safety.transform import diagnostics_specs, quiet_diagnostics
@@ -395,13 +395,7 @@ class VmasState(Transform):
         """Position, velocity, obstacle position and radius keys, as tuples."""
         return [_as_tuple(k) for k in self._keys.state]
 
-    @property
-    def contact_key(self) -> tuple:
-        return _as_tuple(self._keys.contact)
-
-    @property
-    def clearance_key(self) -> tuple:
-        return _as_tuple(self._keys.clearance)
+    contact_key, clearance_key = key_view("contact", as_tuple=True), key_view("clearance", as_tuple=True)
 
     # ------------------------------------------------------------------ the VMAS side
     @property
@@ -691,17 +685,8 @@ class VmasShield(VmasState):
         # the layer reads its keys when it is built: a rename builds it again, on first use
         self._layer = None
 
-    @property
-    def action_key(self) -> tuple:
-        return _as_tuple(self._keys.action)
-
-    @property
-    def safe_action_key(self) -> tuple:
-        return _as_tuple(self._keys.safe_action)
-
-    @property
-    def diagnostics_key(self) -> tuple:
-        return _as_tuple(self._keys.diagnostics)
+    action_key, safe_action_key = key_view("action", as_tuple=True), key_view("safe_action", as_tuple=True)
+    diagnostics_key = key_view("diagnostics", as_tuple=True)
 
     # ------------------------------------------------------------------ the scene, read once
     @property

@@ -114,10 +114,6 @@ class ShieldKeys:
         return [(*_as_tuple(self.diagnostics), name) for name in DIAGNOSTICS]
 
     # ------------------------------------------------------------------ building and checking
-    @classmethod
-    def _field_names(cls) -> tuple:
-        return tuple(f.name for f in dataclasses.fields(cls))
-
     def _with(self, owner: str, given: Mapping[str, object], names: Mapping[str, str] = {}) -> "ShieldKeys":
         """A copy with the fields in ``given`` replaced, each checked first under ``owner``.
 
@@ -152,6 +148,19 @@ class ShieldKeys:
         for name, key in taken.items():
             if _as_tuple(self.safe_action) == _as_tuple(key):
                 raise ValueError(f"{owner}: {spelled} must differ from {name}, got {self.safe_action!r} for both")
+
+
+def key_view(field: str, as_tuple: bool = False, doc: str = "") -> property:
+    """A read-only property of a component holding its keys in ``self._keys``: ``tensor_keys.<field>`` (a
+    :class:`ShieldKeys` field or ``state``), as a tuple with ``as_tuple``. It keeps a constructor's ``*_key``
+    names readable as attributes with one source of truth, the dataclass."""
+    if as_tuple:
+        def get(self):
+            return _as_tuple(getattr(self._keys, field))
+    else:
+        def get(self):
+            return getattr(self._keys, field)
+    return property(get, doc=doc or f"``tensor_keys.{field}``{', as a tuple' if as_tuple else ''} (read-only).")
 
 
 def _resolve_keys(owner: str, keys: Optional[ShieldKeys], shorthand: Mapping[str, object], names: Mapping[str, str],

@@ -26,8 +26,8 @@ from safe_torchrl.safety.barriers import (
 )
 from safe_torchrl.safety.discrete import StepModel, decay_from_pole, discrete_rows
 # (_check_key stays importable from here, where it used to live)
-from safe_torchrl.safety.keys import (DIAGNOSTICS, STATE, UNSET, ShieldKeys, _as_tuple, _check_key,  # noqa: F401
-                                     _resolve_keys)
+from safe_torchrl.safety.keys import (DIAGNOSTICS, STATE, UNSET, ShieldKeys, _check_key,  # noqa: F401
+                                     _resolve_keys, key_view)
 from safe_torchrl.safety.qp import solve_qp_full
 
 __all__ = ["HOCBFSafetyLayer", "DEFAULT_POLES", "DEFAULT_SLACK_WEIGHT", "DEFAULT_ESCAPE_DISTANCE", "DEFAULT_ROW_FLOOR",
@@ -317,25 +317,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         self.out_keys = [keys.action, *keys.diagnostic_keys()]
 
     # Read-only views of :attr:`tensor_keys` under the constructor's names (one source of truth).
-    @property
-    def action_key(self) -> NestedKey:
-        """The nominal action read (``tensor_keys.nominal_action``)."""
-        return self._keys.nominal_action
-
-    @property
-    def out_action_key(self) -> NestedKey:
-        """The safe action written (``tensor_keys.action``)."""
-        return self._keys.action
-
-    @property
-    def state_keys(self) -> list:
-        """Position, velocity, obstacle position and radius keys (``tensor_keys.state``)."""
-        return self._keys.state
-
-    @property
-    def diagnostics_key(self) -> tuple:
-        """The diagnostics' group, as a tuple (``tensor_keys.diagnostics``)."""
-        return _as_tuple(self._keys.diagnostics)
+    action_key = key_view("nominal_action", doc="The nominal action read (``tensor_keys.nominal_action``).")
+    out_action_key = key_view("action", doc="The safe action written (``tensor_keys.action``).")
+    state_keys = key_view("state", doc="Position, velocity, obstacle position and radius keys (``tensor_keys.state``).")
+    diagnostics_key = key_view("diagnostics", as_tuple=True)
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "HOCBFSafetyLayer":

@@ -13,7 +13,7 @@ from torchrl.envs.transforms import Transform
 
 from safe_torchrl.safety.barriers import _check_positive
 from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
-from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys
+from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["HOCBFSafetyTransform", "diagnostics_specs", "quiet_diagnostics"]
@@ -243,25 +243,8 @@ class HOCBFSafetyTransform(Transform):
         self._intervention_key = self._diag_keys[_DIAGNOSTICS.index("intervention")]
 
     # Read-only views of :attr:`tensor_keys` under the constructor's names (one source of truth).
-    @property
-    def action_key(self) -> NestedKey:
-        """``tensor_keys.action``."""
-        return self._keys.action
-
-    @property
-    def safe_action_key(self) -> NestedKey:
-        """``tensor_keys.safe_action``."""
-        return self._keys.safe_action
-
-    @property
-    def reward_key(self) -> NestedKey:
-        """``tensor_keys.reward``."""
-        return self._keys.reward
-
-    @property
-    def diagnostics_key(self) -> tuple:
-        """``tensor_keys.diagnostics``, as a tuple."""
-        return _as_tuple(self._keys.diagnostics)
+    action_key, safe_action_key, reward_key = key_view("action"), key_view("safe_action"), key_view("reward")
+    diagnostics_key = key_view("diagnostics", as_tuple=True)
 
     # ------------------------------------------------------------------ data path
     def _shield(self, tensordict: TensorDictBase) -> dict:

@@ -12,7 +12,7 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
-from safe_torchrl.models import KEYS, BoundedNormalParams, _identity, make_actor, make_nominal_chain, network_action_key
+from safe_torchrl.models import BoundedNormalParams, executes_nominal, make_actor, make_nominal_chain, network_action_key
 from safe_torchrl.training.config import (intervention_penalty, make_scenario, route_assist, shield_kwargs,
                                           target_hold, trained_with_ppo, upgrade_config)
 
@@ -98,8 +98,7 @@ def build_ppo_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained
     )
     chain = make_nominal_chain(sc, cfg.model.get("action", "acceleration"), _pick(assist, route_assist(cfg)),
                                _pick(hold, target_hold(cfg)))
-    execute = TensorDictModule(_identity, in_keys=[KEYS["nominal_action"]], out_keys=[KEYS["action"]])
-    return TensorDictSequential(sampler, *chain, execute)
+    return TensorDictSequential(sampler, *chain, executes_nominal())
 
 
 def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env=None, hold="as_trained"):

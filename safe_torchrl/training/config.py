@@ -253,7 +253,7 @@ def _increasing_pair(value, high: float = float("inf")) -> bool:
 
 def validate_action_chain(cfg: DictConfig) -> None:
     """The checks of what both recipes' actors put after their network (``make_nominal_chain``): ``model.action``,
-    ``model.route_assist`` and ``model.target_hold``."""
+    ``model.route_assist`` and ``model.target_hold``; and the PPO actor's ``model.scale_bounds`` where set."""
     need = partial(require, cfg)
     need(cfg.model.get("action", "acceleration") in ACTIONS, "model.action", f"one of {ACTIONS}")
     blend = cfg.model.get("route_assist", None)
@@ -267,6 +267,9 @@ def validate_action_chain(cfg: DictConfig) -> None:
     if radii is not None:
         need(_increasing_pair(radii), "model.target_hold",
              "null or [r_in, r_out] target tolerances with 0 <= r_in < r_out")
+    bounds = cfg.model.get("scale_bounds", None)
+    if bounds is not None:
+        need(_increasing_pair(bounds) and bounds[0] > 0, "model.scale_bounds", "null or [low, high] with 0 < low < high")
 
 
 def validate_config(cfg: DictConfig) -> None:

@@ -9,9 +9,9 @@ holding ``sota-implementations/``) to run it at a tiny budget; without it that t
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
-import sys
 from pathlib import Path
 
 import pytest
@@ -25,18 +25,23 @@ from torchrl.envs.libs.vmas import VmasEnv
 from safe_torchrl.integrations.vmas import VmasState
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "benchmarks"))  # the probe imports its sibling probe_vmas_sota by name
-
-from probe_vmas_sota_ppo import EpisodeTally, summary  # noqa: E402
-
 CHECKOUT = os.environ.get("SAFE_TORCHRL_RL_CHECKOUT")
 SCRIPT = Path(CHECKOUT or ".") / "sota-implementations" / "multiagent" / "mappo_ippo.py"
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def navigation(max_steps: int, num_envs: int = 4):
-    tally = EpisodeTally()
+@pytest.fixture(scope="module")
+def probe():
+    """benchmarks/probe_vmas_sota_ppo.py as a module: it imports its sibling probe_vmas_sota by name, as a
+    script run from benchmarks/ does, so benchmarks/ is on sys.path while this module's tests run, and only then."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.syspath_prepend(str(ROOT / "benchmarks"))
+        yield importlib.import_module("probe_vmas_sota_ppo")
+
+
+def navigation(probe, max_steps: int, num_envs: int = 4):
+    tally = probe.EpisodeTally()
     env = TransformedEnv(VmasEnv("navigation", num_envs=num_envs, max_steps=max_steps, seed=0, n_agents=3), VmasState())
     env.append_transform(tally)
     return env, tally
@@ -55,19 +60,19 @@ def goal_seeking(env, gain: float = 0.0):
     return act
 
 
-def test_episode_ends_count_agents_home():
-    env, tally = navigation(max_steps=400)
+def test_episode_ends_count_agents_home(probe):
+    env, tally = navigation(probe, max_steps=400)
     env.rollout(400, policy=goal_seeking(env, gain=1.0), break_when_any_done=False)
-    s = summary(tally.counts, shield=None)
+    s = probe.summary(tally.counts, shield=None)
     # every env's first episode ended by termination (all agents within their radius of their goal)
     assert s["episodes"] >= 4 and s["agent_episodes"] == 3 * s["episodes"]
     assert s["home_share"] == 1.0 and s["all_home_share"] == 1.0 and s["final_distance_mean"] < 0.1
 
 
-def test_still_agents_are_not_home_and_truncated_episodes_count():
-    env, tally = navigation(max_steps=20)
+def test_still_agents_are_not_home_and_truncated_episodes_count(probe):
+    env, tally = navigation(probe, max_steps=20)
     env.rollout(40, policy=goal_seeking(env, gain=0.0), break_when_any_done=False)
-    s = summary(tally.counts, shield=None)
+    s = probe.summary(tally.counts, shield=None)
     assert s["agent_steps"] == 40 * 4 * 3 and s["episodes"] == 2 * 4  # truncated at 20 and 40 steps, every env
     # navigation spawns agents and goals at least 0.25 m apart
     assert s["home"] == s["on_goal"] == s["all_home_episodes"] == 0 and s["final_distance_mean"] > 0.2
