@@ -212,3 +212,21 @@ def test_strided_views_are_read_correctly_forward_and_backward():
 
     (za, ga), (zb, gb) = run(True), run(False)
     assert torch.equal(za, zb) and torch.equal(ga, gb)
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("nan")])
+def test_a_non_finite_incoming_gradient_stays_on_its_own_problems(bad):
+    """An upstream inf or NaN reaches the gradients of its own problem only, as any torch op's would, and
+    the backward pass completes (its torch fallback must not be handed a non-finite right-hand side)."""
+    Q, p, G, h = generic_problems(64, 3, 6, seed=3, tight=False)
+    p = p.clone().requires_grad_()
+    z = solve_qp_full(Q, p, G, h).z
+    upstream = torch.ones_like(z)
+    upstream[5, 1] = bad
+    z.backward(upstream)
+    finite = p.grad.isfinite().all(-1)
+    assert not finite[5] and finite[torch.arange(64) != 5].all()
+    p_ok = p.detach().clone().requires_grad_()
+    solve_qp_full(Q, p_ok, G, h).z.backward(torch.ones_like(z))
+    keep = torch.arange(64) != 5
+    torch.testing.assert_close(p.grad[keep], p_ok.grad[keep])

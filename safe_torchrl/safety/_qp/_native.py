@@ -210,8 +210,9 @@ _round = 0  # sampled backward calls so far: which block is next
 def _native_backward(ctx, gz, glam):
     """The kernel's gradients, checked in torch (:func:`_grads_wrong`) on every element of a batch
     of up to :data:`GRAD_SAMPLE`, else on a block of that many, and then on every element if the
-    block has a failure. The elements that fail get the gradients of a torch solve
-    (:func:`_torch_grads`), with one warning per process.
+    block has a failure. The elements that fail get the gradients of a torch solve (:func:`_torch_grads`), with
+    one warning per process, except those whose incoming gradient is not finite: they keep the kernel's,
+    non-finite as any linear map of it.
     """
     global _warned_grads, _round
     Qc, Gc, rows, z, lam_s, lam, act = ctx.saved_tensors
@@ -236,6 +237,12 @@ def _native_backward(ctx, gz, glam):
             bad = wrong(slice(None)).nonzero().squeeze(-1)
     else:
         bad = wrong(slice(None)).nonzero().squeeze(-1)
+    if bad.numel():
+        # an incoming gradient that is not finite fails the check by its NaN, not by the kernel: its gradients
+        # are the kernel's linear map of it, non-finite as torch's own ops would make them (a torch solve of
+        # a non-finite right-hand side fails inside LAPACK)
+        incoming = v[bad].isfinite().all(1) if glam is None else v[bad].isfinite().all(1) & glam[bad].isfinite().all(1)
+        bad = bad[incoming]
     if bad.numel():
         if not _warned_grads:
             _warned_grads = True
