@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from safe_torchrl.checkpoint import RESUME_KEYS, atomic_save, export_policy, load, rng_state, set_rng_state
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
+from safe_torchrl.imitation import RouteImitationLoss
 from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
 from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env,
                                   make_scenario, register_schema, validate_config)
@@ -67,6 +68,11 @@ def main(cfg: DictConfig) -> None:
                   done=("agents", "done"), terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
     target_updater = SoftUpdate(loss, tau=cfg.optim.tau)
+    # optim.imitation > 0: the network also learns the route follower's action where the route turns
+    # (safe_torchrl/imitation.py), so that the actor alone does what the route assist would
+    imitation_weight = float(cfg.optim.get("imitation", 0.0))
+    imitation = None if imitation_weight == 0 else RouteImitationLoss.from_scenario(
+        actor[:2], scenario, action=cfg.model.action, blend=tuple(cfg.optim.imitation_blend))
     opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.lr_actor)
     opt_critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=cfg.optim.lr_critic)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer.size, device=cfg.device),
@@ -137,14 +143,19 @@ def main(cfg: DictConfig) -> None:
         buffer.extend(data.reshape(-1))
 
         # update
-        actor_losses, critic_losses = [], []
+        actor_losses, critic_losses, imitation_losses = [], [], []
         for _ in range(cfg.optim.updates_per_batch * frames // fpb):  # the same updates per frame either way
             batch = buffer.sample()
             out = loss(batch)
+            actor_loss = out["loss_actor"]
+            if imitation is not None:  # TD3+BC's scale λ·|Q|: λ does not depend on the reward's units
+                imitated = imitation(batch)["loss_imitation"]
+                actor_loss = actor_loss + imitation_weight * actor_loss.detach().abs() * imitated
+                imitation_losses.append(float(imitated.detach()))
             opt_critic.zero_grad()
             opt_actor.zero_grad()
             # one backward: the actor loss sees detached critic weights, the critic loss the targets
-            (out["loss_value"] + out["loss_actor"]).backward()
+            (out["loss_value"] + actor_loss).backward()
             torch.nn.utils.clip_grad_norm_(loss.value_network_params.flatten_keys().values(), cfg.optim.max_grad_norm)
             torch.nn.utils.clip_grad_norm_(loss.actor_network_params.flatten_keys().values(), cfg.optim.max_grad_norm)
             opt_critic.step()
@@ -175,6 +186,7 @@ def main(cfg: DictConfig) -> None:
             "train/episodes": state["train_episodes"],
             "loss/actor": sum(actor_losses) / len(actor_losses),
             "loss/critic": sum(critic_losses) / len(critic_losses),
+            **({"loss/imitation": sum(imitation_losses) / len(imitation_losses)} if imitation_losses else {}),
             "perf/frames_per_s": state["frames"] / max(wall, 1e-9),
             "perf/qp_time_share": qp_share,
             "exploration/sigma": float(noise.sigma),

@@ -40,6 +40,8 @@ optim:
   max_grad_norm: 1.0
   gamma: 0.95            # paper
   tau: 0.01              # paper
+  imitation: 0.0         # λ > 0: + λ·|Q|·(the route follower's action where the route turns, safe_torchrl/imitation.py)
+  imitation_blend: [15.0, 60.0]  # (θ0, θ1) degrees: imitation's weight rises from 0 at θ0 to 1 at θ1
 
 exploration:
   sigma_init: 1.0        # noise std in units of u_max, on the nominal action

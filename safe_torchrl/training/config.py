@@ -305,6 +305,14 @@ def validate_config(cfg: DictConfig) -> None:
     need(0 < float(cfg.optim.gamma) < 1, "optim.gamma", "in (0, 1)")
     need(0 < float(cfg.optim.tau) <= 1, "optim.tau", "in (0, 1]")
     need(0 < float(cfg.exploration.anneal_fraction) <= 1, "exploration.anneal_fraction", "in (0, 1]")
+    imitation = cfg.optim.get("imitation", 0.0)
+    need(type(imitation) in (int, float) and 0 <= imitation < float("inf"), "optim.imitation", "a number >= 0 (0: off)")
+    if imitation:
+        need(_increasing_pair(cfg.optim.get("imitation_blend", None), 180.0), "optim.imitation_blend",
+             "[θ0, θ1] degrees with 0 <= θ0 < θ1 <= 180")
+        need(cfg.env.observation == "route", "optim.imitation",
+             f"0 unless env.observation=route (imitation reads the route from the observation), "
+             f"got env.observation={cfg.env.observation}")
     make_scenario(cfg)
 
 

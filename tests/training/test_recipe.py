@@ -104,6 +104,9 @@ BAD_CONFIGS = [
     ("safety=none intervention_penalty=0.1", "must be 0 with safety=none: there is no shield to intervene"),
     ("safety=filter intervention_penalty=-0.1", "intervention_penalty=-0.1 is invalid: must be a finite number"),
     ("safety=filter intervention_penalty=nan", "intervention_penalty=nan is invalid"),
+    ("optim.imitation=-1", "optim.imitation"), ("optim.imitation=nan", "optim.imitation"),
+    ("optim.imitation=0.4 optim.imitation_blend=[60,15]", "optim.imitation_blend"),
+    ("optim.imitation=0.4 env.observation=paper model.route_assist=null", "imitation reads the route"),
 ]
 
 

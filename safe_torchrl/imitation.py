@@ -1,0 +1,117 @@
+"""Route imitation: teach the actor's network the route follower's action where the route turns.
+
+The route assist (:class:`~safe_torchrl.assist.RouteAssist`) hands the nominal action to the
+route follower where the route turns from the target by more than θ₀, wholly beyond θ₁. Trained
+behind it, the actor's gradient there is scaled by 1 − s, so the network never learns those
+states, and the actor alone (the assist removed) fails where the assist acted. Trained without
+it, the network has to find the detour from a reward that pays only after it, and seldom does.
+
+This loss distils the assist into the network. With s the assist's share at θ (the angle
+between the route and the target's direction, read from the route observation) and a* the route
+follower's action in the network's own action space,
+
+    L = mean over the batch and the drones of  s · ‖(a − a*) / u_max‖²,
+
+a being the network's action (the route frame's ``("agents", "frame_action")``). For a velocity
+setpoint a* = (speed / v_max)·u_max·e₁ (e₁ the route's axis, speed = min(v_max, √(2·b·u_max·d))
+the follower's, d the distance to the target): exactly the follower's desired velocity after
+:class:`~safe_torchrl.models.FrameToWorld` and :class:`~safe_torchrl.models.VelocitySetpoint`. For
+an acceleration it is the follower's acceleration in the route frame. Where nothing blocks the
+way (θ ≤ θ₀) the loss is 0 and the actor learns from the critic alone; the recipe adds
+λ·|L_actor|·L to DDPG's actor loss (the |Q| scale of TD3+BC, Fujimoto & Gu 2021, so that λ does
+not depend on the reward's units).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence, Tuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from safe_torchrl.assist import RouteAssist
+from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
+
+__all__ = ["RouteImitationLoss"]
+
+
+class RouteImitationLoss(nn.Module):
+    """The route follower's action, taught to an actor's network where the route turns (module docstring).
+
+    Args:
+        network: the actor's weighted part, writing its action in ±u_max to ``action_key`` (for
+            :func:`~safe_torchrl.models.make_actor`'s actor, its first two modules).
+        u_max, v_max: the scene's bounds.
+        action: "velocity" (the network's action is a setpoint) or "acceleration".
+        blend: (θ₀, θ₁) degrees: the share s rises from 0 at θ₀ to 1 at θ₁ (the route assist's).
+        braking, tau: the follower's (:class:`~safe_torchrl.baselines.GoToTargetController`).
+        action_key: where ``network`` writes its action (the route frame's).
+        observation_key, position_key, velocity_key, target_key: the state; the observation ends with
+            the route in the heading frame (``observation="route"``).
+
+    Examples:
+        >>> import torch
+        >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+        >>> from safe_torchrl.models import make_actor
+        >>> sc = DroneScenario()
+        >>> actor, _ = make_actor(sc)
+        >>> imitation = RouteImitationLoss.from_scenario(actor[:2], sc)
+        >>> td = MultiDroneEnv(sc, num_envs=4, seed=0).reset()
+        >>> out = imitation(td)
+        >>> sorted(out.keys()), out["loss_imitation"].requires_grad
+        (['imitation_share', 'loss_imitation'], True)
+    """
+
+    def __init__(self, network: TensorDictModuleBase, u_max: float, v_max: float, action: str = "velocity",
+                 blend: Tuple[float, float] = (15.0, 60.0), braking: float = 0.5, tau: float = 1.0,
+                 action_key: NestedKey = ("agents", "frame_action"),
+                 observation_key: NestedKey = ("agents", "observation"),
+                 position_key: NestedKey = ("agents", "position"), velocity_key: NestedKey = ("agents", "velocity"),
+                 target_key: NestedKey = ("agents", "target")) -> None:
+        super().__init__()
+        if action not in ("velocity", "acceleration"):
+            raise ValueError(f"action must be 'velocity' or 'acceleration', got {action!r}")
+        self.network, self.action = network, action
+        # the assist's share and follower, so that the loss teaches exactly what the assist would do
+        self.assist = RouteAssist(u_max, v_max, blend=blend, braking=braking, tau=tau)
+        self.u_max, self.v_max = float(u_max), float(v_max)
+        self.action_key = action_key
+        self.state_keys: Sequence[NestedKey] = (observation_key, position_key, velocity_key, target_key)
+
+    @classmethod
+    def from_scenario(cls, network: TensorDictModuleBase, scenario, **kwargs) -> "RouteImitationLoss":
+        if scenario.observation != "route":
+            raise ValueError(f"route imitation reads the route from the observation: needs observation='route', "
+                             f"got {scenario.observation!r}")
+        return cls(network, scenario.u_max, scenario.v_max, **kwargs)
+
+    def target(self, observation: torch.Tensor, position: torch.Tensor, velocity: torch.Tensor,
+               target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(a* [..., N, d] in the route frame, s [..., N, 1]) for the state's tensors."""
+        d = position.shape[-1]
+        route = observation[..., -d:].to(position.dtype)
+        share = self.assist.share(route)
+        follower = self.assist.follower
+        distance = (target - position).norm(dim=-1, keepdim=True)
+        if self.action == "velocity":
+            speed = torch.minimum((2 * follower.braking * self.u_max * distance).sqrt(),
+                                  distance.new_tensor(self.v_max))
+            expert = torch.zeros_like(position)
+            expert[..., :1] = speed * (self.u_max / self.v_max)
+        else:
+            way = from_frame(heading_frame(position, target), route)
+            frame = heading_frame(position, position + way)
+            expert = to_frame(frame, follower.action(position, velocity, target, way=way))
+        return expert, share
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.select(*self.state_keys)
+        with torch.no_grad():
+            expert, share = self.target(*(state.get(k) for k in self.state_keys))
+        action = self.network(state).get(self.action_key)
+        error = ((action - expert.to(action.dtype)) / self.u_max).square().sum(-1, keepdim=True)
+        return TensorDict({"loss_imitation": (share.to(action.dtype) * error).mean(),
+                           "imitation_share": share.mean()}, [])
