@@ -4,9 +4,10 @@ Two TorchRL transforms and one scenario:
 
 * :class:`VmasState` — on every reset and step, reads the VMAS world and writes the shield's state
   keys: ``("agents", "position")``, ``("agents", "velocity")`` [B, N, 2], ``("obstacles",
-  "position")`` [B, M, 2], ``("obstacles", "radius")`` [B, M], and ``("agents", "contact")``
-  [B, N, 1] (centre distance < sum of radii to another agent or to an obstacle). It changes no
-  action, so it is the unshielded baseline with the same measurements.
+  "position")`` [B, M, 2], ``("obstacles", "radius")`` [B, M], and the exact count,
+  ``("agents", "contact")`` [B, N, 1] and ``("agents", "clearance")`` (see *Counting contacts*
+  below). It changes no action, so it is the unshielded baseline with the same measurements; it
+  also runs on scenarios with scripted agents (an ``action_script``), which it counts as bodies.
 * :class:`VmasShield` — the same, plus the shield on the inverse path: VMAS's action is turned
   into an acceleration, projected by :meth:`HOCBFSafetyLayer.project`, and turned back; the
   executed action goes to ``("next", "agents", "safe_action")`` and the diagnostics (``slack``,
@@ -37,10 +38,34 @@ substeps, ``v ← (1 − c)·v`` once (c = ``drag``), then S times ``v ← v + (
   bounded world gets a ``RuntimeWarning`` when the shield is built.
 
 Agents with ``collide=False`` get no rows and are left out of the contact count; agents moved by an
-``action_script`` are refused (no row bounds a script). Not covered: action noise (``u_noise``),
-movable landmarks (ignored), non-holonomic agents (rejected). Agents of different radii share the
-largest radius; non-spherical static landmarks are enclosed by their circumscribed circle; the box
-is the smallest over agents.
+``action_script`` are refused by :class:`VmasShield` (no row bounds a script). Not covered: action
+noise (``u_noise``), movable landmarks (ignored), non-holonomic agents (rejected). Agents of
+different radii share the largest radius; in the shield's rows a Box or Line landmark is enclosed
+by its circumscribed circle (``("obstacles", "radius")``); the box is the smallest over agents.
+
+Counting contacts
+-----------------
+The count (:func:`clearance`, :func:`contacts`, the ``contact`` and ``clearance`` keys) is exact
+for VMAS's shapes and never uses a circumscribed circle. A contact is an overlap on which VMAS's
+collision step (``World._apply_vectorized_enviornment_force``) pushes the two bodies apart. With
+d the distance from an agent's centre (agent radius r) to the other body:
+
+* another agent (a Sphere, radius r'): d = ‖p − p'‖ − r', contact when d < r;
+* a Sphere landmark (radius R): d = ‖p − c‖ − R, contact when d < r;
+* a Box landmark (``length`` along its rotation ``state.rot``, ``width`` across, centred at
+  ``state.pos``): d = ‖max(|q| − (length/2, width/2), 0)‖ with q = R(−rot)·(p − c), 0 when the
+  centre is inside; a ``Box(hollow=True)`` is only its outline (inside, d is the distance to the
+  nearest side); contact when d < r + ``LINE_MIN_DIST``;
+* a Line landmark (a segment of ``length`` along ``state.rot`` through ``state.pos``): the same
+  with width 0; contact when d < r + ``LINE_MIN_DIST``.
+
+``LINE_MIN_DIST`` (VMAS's ``vmas.simulator.utils.LINE_MIN_DIST``, 4/600 m) is the skin VMAS gives
+Boxes and Lines: its collision force and its own ``World.is_overlapping`` start there. The clearance
+is d − r (− ``LINE_MIN_DIST`` for a Box or Line), the smallest over the bodies. Pairs that VMAS
+does not collide are not counted, as in ``World.collides``: a body with ``collide=False`` or whose
+``collision_filter`` refuses the other, a shape pair outside the world's collidable pairs, two
+bodies that can neither move nor rotate, or a joint of length 0. Scripted agents are bodies like
+any other agent. Counted agents must be Spheres (a Box or Line agent is refused by name).
 
 Examples:
     >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
@@ -80,7 +105,8 @@ from safe_torchrl.safety.transform import _refuse_in_env
 from safe_torchrl.safety.transform import diagnostics_specs, quiet_diagnostics
 
 try:  # vmas is an optional extra: the module imports without it, its classes then say so
-    from vmas.simulator.core import Agent, Landmark, Sphere, World
+    from vmas.simulator import core as _vmas_core
+    from vmas.simulator.core import Agent, Box, Landmark, Line, Sphere, World
     from vmas.simulator.dynamics.holonomic import Holonomic
     from vmas.simulator.dynamics.holonomic_with_rot import HolonomicWithRotation
     from vmas.simulator.scenario import BaseScenario
@@ -221,54 +247,187 @@ def _obstacles(world) -> list:
     return [lm for lm in world.landmarks if lm.collide and not lm.movable]
 
 
+def _policy_agents(world) -> list:
+    """The agents without an ``action_script``: VMAS's ``env.agents``, TorchRL's groups."""
+    return [a for a in world.agents if getattr(a, "action_script", None) is None]
+
+
 def _radius(entity) -> float:
+    """A Sphere's radius, or the circumscribed one of another shape: the shield's enclosing circle,
+    never the count's (see :func:`_geometry`)."""
     shape = entity.shape
     return float(shape.radius) if isinstance(shape, Sphere) else float(shape.circumscribed_radius())
 
 
-def world_state(world) -> dict:
-    """The shield's view of a VMAS world: plain tensors, agents in ``world.agents`` order.
+def _geometry(landmark) -> tuple:
+    """(half length, half width, sphere radius, skin, hollow) of a static landmark, in VMAS's frame.
 
-    Returns a dict with ``position``, ``velocity`` [B, N, 2], ``agent_radius`` [N], ``collide``
-    [N] (bool: the agent collides; VMAS lets the others pass through everything),
-    ``obstacle_position`` [B, M, 2] and ``obstacle_radius`` [B, M].
+    VMAS's Box and Line lie along their ``state.rot`` (``physics._get_all_lines_box`` and
+    ``_get_closest_point_line`` put ``length`` on (cos rot, sin rot)); its collision force on a
+    Sphere starts at ``radius + LINE_MIN_DIST`` from a Box or Line, and at ``radius + R`` from a
+    Sphere of radius R (``World._sphere_line_vectorized_collision``,
+    ``_box_sphere_vectorized_collision``, ``_sphere_sphere_vectorized_collision``).
+    """
+    shape = landmark.shape
+    skin = float(_vmas_core.LINE_MIN_DIST)  # the constant VMAS's core collides with
+    if isinstance(shape, Sphere):
+        return 0.0, 0.0, float(shape.radius), 0.0, False
+    if isinstance(shape, Box):
+        return float(shape.length) / 2, float(shape.width) / 2, 0.0, skin, bool(shape.hollow)
+    if isinstance(shape, Line):
+        return float(shape.length) / 2, 0.0, 0.0, skin, False
+    raise ValueError(f"landmark {landmark.name} has a {type(shape).__name__} shape; the contact count knows "
+                     "VMAS's Sphere, Box and Line (VMAS itself collides no other shape)")
+
+
+def _pair_collides(world, agents: list, bodies: list) -> list:
+    """[N][N + M] bools: whether VMAS's collision step can push agent i and body j apart
+    (``World.collides`` and the joint test of ``_apply_vectorized_enviornment_force``, without the
+    broad phase: that one only skips pairs whose circumscribed circles are apart, which then do not
+    overlap either)."""
+    pairs = getattr(world, "_collidable_pairs", None)
+    joints = getattr(world, "_joints", None) or {}
+
+    def collides(a, b) -> bool:
+        if a is b or not (bool(a.collides(b)) and bool(b.collides(a))):
+            return False
+        if not (a.movable or a.rotatable or b.movable or b.rotatable):
+            return False
+        if pairs is not None and {type(a.shape), type(b.shape)} not in pairs:
+            return False
+        joint = joints.get(frozenset({a.name, b.name})) if joints else None
+        return joint is None or joint.dist != 0
+
+    return [[collides(a, b) for b in bodies] for a in agents]
+
+
+def world_state(world) -> dict:
+    """The shield's view of a VMAS world, and what the exact count needs: plain tensors, agents in
+    ``world.agents`` order (scripted agents included), obstacles the static collidable landmarks.
+
+    Returns a dict with
+
+    * ``position``, ``velocity`` [B, N, 2]; ``agent_radius`` [N] (a Sphere's radius; the
+      circumscribed one for another shape, which :func:`clearance` refuses to count);
+      ``agent_shape`` (N shape class names); ``collide`` [N] (bool: the agent collides; VMAS lets
+      the others pass through everything); ``scripted`` [N] (bool: it moves by an ``action_script``);
+    * ``obstacle_position`` [B, M, 2] and ``obstacle_radius`` [B, M]: the centre and the
+      *enclosing* circle (a Sphere's radius, a Box's or Line's circumscribed circle), what the
+      shield's rows use; not used for counting;
+    * the obstacles' exact shapes: ``obstacle_shape`` (M class names), ``obstacle_rotation``
+      [B, M] (``state.rot``), ``obstacle_half_size`` [M, 2] (half ``length`` along the rotation, half
+      ``width`` across; a Line's width and a Sphere's both are 0), ``obstacle_sphere_radius`` [M] (0
+      for a Box or Line), ``obstacle_skin`` [M] (VMAS's ``LINE_MIN_DIST`` for a Box or Line, 0 for a
+      Sphere) and ``obstacle_hollow`` [M] (bool: a ``Box(hollow=True)``);
+    * ``pair_collides`` [N, N + M] (bool): agent i and body j (agents, then obstacles) are a pair
+      VMAS collides (``collide``, ``collision_filter``, collidable shape pairs, joints), never i with
+      itself.
+
+    Raises:
+        ValueError: a static collidable landmark whose shape is not a Sphere, Box or Line.
     """
     agents, obstacles = world.agents, _obstacles(world)
     b, dev = world.batch_dim, world.device
     position = torch.stack([a.state.pos for a in agents], dim=-2)
     velocity = torch.stack([a.state.vel for a in agents], dim=-2)
+    dtype = position.dtype
     if obstacles:
         obstacle_position = torch.stack([o.state.pos for o in obstacles], dim=-2)
+        obstacle_rotation = torch.cat([o.state.rot for o in obstacles], dim=-1).to(dtype)  # state.rot is [B, 1]
     else:
         obstacle_position = position.new_zeros(b, 0, 2)
-    obstacle_radius = torch.tensor([_radius(o) for o in obstacles], dtype=position.dtype, device=dev).expand(b, -1)
-    agent_radius = torch.tensor([_radius(a) for a in agents], dtype=position.dtype, device=dev)
+        obstacle_rotation = position.new_zeros(b, 0)
+    geometry = [_geometry(o) for o in obstacles]
+    sizes = torch.tensor([g[:4] for g in geometry], dtype=dtype, device=dev).view(-1, 4)  # one tensor, sliced below
+    obstacle_radius = torch.tensor([_radius(o) for o in obstacles], dtype=dtype, device=dev).expand(b, -1)
+    agent_radius = torch.tensor([_radius(a) for a in agents], dtype=dtype, device=dev)
     collide = torch.tensor([bool(a.collide) for a in agents], device=dev)
+    scripted = torch.tensor([getattr(a, "action_script", None) is not None for a in agents], device=dev)
+    bodies = [*agents, *obstacles]
+    pair = torch.tensor(_pair_collides(world, agents, bodies), dtype=torch.bool, device=dev)
+    pair = pair.view(len(agents), len(bodies))
     return dict(position=position, velocity=velocity, agent_radius=agent_radius, collide=collide,
-                obstacle_position=obstacle_position, obstacle_radius=obstacle_radius)
+                obstacle_position=obstacle_position, obstacle_radius=obstacle_radius,
+                agent_shape=tuple(type(a.shape).__name__ for a in agents), scripted=scripted,
+                obstacle_shape=tuple(type(o.shape).__name__ for o in obstacles),
+                obstacle_rotation=obstacle_rotation,
+                obstacle_half_size=sizes[:, :2], obstacle_sphere_radius=sizes[:, 2], obstacle_skin=sizes[:, 3],
+                obstacle_hollow=torch.tensor([g[4] for g in geometry], dtype=torch.bool, device=dev),
+                pair_collides=pair)
+
+
+def _surface_distance(p: torch.Tensor, s: dict) -> torch.Tensor:
+    """[B, N, M]: each agent centre's distance to each obstacle, less its skin (see :func:`clearance`).
+
+    In the obstacle's frame q = R(−θ)(p − c), e = |q| − h (h the half size): outside, the distance
+    to the rectangle [−h, h] is ‖max(e, 0)‖ (a Line has h_y = 0, a Sphere h = 0 and then subtracts
+    its radius); inside it is 0, or −max(e) (the nearest side) for a hollow Box.
+    """
+    d = p.unsqueeze(-2) - s["obstacle_position"].unsqueeze(-3)  # [B, N, M, 2]
+    rot = s["obstacle_rotation"].unsqueeze(-2)  # [B, 1, M]
+    cos, sin = rot.cos(), rot.sin()
+    q = torch.stack([d[..., 0] * cos + d[..., 1] * sin, -d[..., 0] * sin + d[..., 1] * cos], dim=-1)
+    e = q.abs() - s["obstacle_half_size"]
+    outside = torch.linalg.vector_norm(e.clamp_min(0), dim=-1)
+    inner = -e.amax(-1)  # > 0 strictly inside: the distance to the nearest side
+    distance = torch.where(s["obstacle_hollow"] & (inner > 0), inner, outside)
+    return distance - s["obstacle_sphere_radius"] - s["obstacle_skin"]
 
 
 def clearance(world, state: Optional[dict] = None) -> torch.Tensor:
-    """[B, N]: each agent's distance to the nearest other body's surface, minus its own radius.
+    """[B, N]: each agent's gap to the nearest body it can collide with, in VMAS's exact geometry.
 
-    Negative means contact (centre distance < sum of radii); ``inf`` where there is no other body,
-    and for an agent that does not collide (nor does any body count it).
+    For agent i (radius r) and body j the gap is d_ij − r, where d_ij is the centre's distance to
+    j's surface (less VMAS's ``LINE_MIN_DIST`` skin for a Box or Line; the module docstring's
+    *Counting contacts* gives it per shape): another agent's centre distance minus its radius; a
+    Sphere landmark's the same; the distance to a Box landmark's rotated rectangle (0 inside; to
+    its outline when hollow) or to a Line landmark's segment. Negative means contact, exactly where
+    VMAS's collision force acts. ``inf`` where there is no such body, and for an agent that does not
+    collide (nor does any body count it). Pairs VMAS does not collide are left out (see
+    :func:`world_state`'s ``pair_collides``). Circumscribed circles are never used.
+
+    Args:
+        world: the VMAS world.
+        state: a :func:`world_state` dict (read from ``world`` when None). A hand-made dict may leave
+            out everything but ``position``, ``agent_radius``, ``obstacle_position`` and
+            ``obstacle_radius``: without ``obstacle_half_size`` its obstacles are discs of
+            ``obstacle_radius``, without ``pair_collides`` the pairs follow ``collide`` (all when
+            absent).
+
+    Raises:
+        ValueError: a counted agent that is not a Sphere (a Box or Line agent), naming it.
     """
     s = world_state(world) if state is None else state
     p, r = s["position"], s["agent_radius"]
-    n = p.shape[-2]
-    collide = s.get("collide", torch.ones(n, dtype=torch.bool, device=p.device))
+    n, m = p.shape[-2], s["obstacle_position"].shape[-2]
+    pair = s.get("pair_collides")
+    if pair is None:
+        collide = s.get("collide", torch.ones(n, dtype=torch.bool, device=p.device))
+        pair = collide.unsqueeze(-1) & torch.cat([collide.unsqueeze(0).expand(n, n),
+                                                  collide.unsqueeze(-1).expand(n, m)], dim=-1)
+        pair = pair & ~torch.eye(n, n + m, dtype=torch.bool, device=p.device)
+    shapes = s.get("agent_shape")
+    if shapes is not None:
+        counted = pair.any(-1) | pair[:, :n].any(0)
+        odd = [f"{world.agents[i].name} ({shape})" if world is not None else f"agent {i} ({shape})"
+               for i, shape in enumerate(shapes) if shape != "Sphere" and bool(counted[i])]
+        if odd:
+            raise ValueError(f"the contact count is exact for Sphere agents only; {', '.join(odd)} would need "
+                             "a Box or Line agent's geometry (its circumscribed circle is never counted)")
     gap = torch.cdist(p, p) - (r.unsqueeze(-1) + r.unsqueeze(-2))
-    apart = torch.eye(n, dtype=torch.bool, device=p.device) | ~(collide.unsqueeze(-1) & collide.unsqueeze(-2))
-    gap = gap.masked_fill(apart, float("inf"))
-    if s["obstacle_position"].shape[-2] > 0:
-        gap_o = torch.cdist(p, s["obstacle_position"]) - (r.view(1, n, 1) + s["obstacle_radius"].unsqueeze(-2))
-        gap = torch.cat([gap, gap_o.masked_fill(~collide.view(1, n, 1), float("inf"))], dim=-1)
-    return gap.amin(-1)
+    if m > 0:
+        if "obstacle_half_size" not in s:  # a hand-made state: its obstacles are the discs it declares
+            distance = torch.cdist(p, s["obstacle_position"]) - s["obstacle_radius"].unsqueeze(-2)
+        elif all(shape == "Sphere" for shape in s.get("obstacle_shape", ("?",))):  # the same numbers, fewer ops
+            distance = torch.cdist(p, s["obstacle_position"]) - s["obstacle_sphere_radius"]
+        else:
+            distance = _surface_distance(p, s)
+        gap = torch.cat([gap, distance - r.view(1, n, 1)], dim=-1)
+    return gap.masked_fill(~pair, float("inf")).amin(-1)
 
 
 def contacts(world, state: Optional[dict] = None) -> torch.Tensor:
-    """[B, N] bool: the agent's centre is closer than the sum of radii to another agent or an obstacle."""
+    """[B, N] bool: the agent overlaps a body VMAS collides it with (``clearance(world, state) < 0``)."""
     return clearance(world, state) < 0
 
 
@@ -277,10 +436,10 @@ class VmasKeys(ShieldKeys):
     """:class:`~safe_torchrl.safety.ShieldKeys` with the keys :class:`VmasState` adds.
 
     Attributes:
-        contact: whether each agent touches another body (``contact_key``), [B, N, 1] bool.
-            Defaults to ``("agents", "contact")``.
-        clearance: each agent's distance to the nearest surface (``clearance_key``), [B, N, 1].
-            Defaults to ``("agents", "clearance")``.
+        contact: whether each agent overlaps another body (``contact_key``), [B, N, 1] bool, in the
+            bodies' exact geometry (:func:`contacts`). Defaults to ``("agents", "contact")``.
+        clearance: each agent's gap to the nearest body (``clearance_key``), [B, N, 1], in metres
+            (:func:`clearance`). Defaults to ``("agents", "clearance")``.
     """
 
     contact: NestedKey = ("agents", "contact")
@@ -297,16 +456,24 @@ _VMAS_KEY_ARGS = {field: f"{field}_key" for field in ("action", "safe_action", *
 class VmasState(Transform):
     """Writes the VMAS world's state (and contacts) into the tensordict; changes no action.
 
-    Append it to a ``VmasEnv``/``VmasWrapper`` (continuous actions, one agent group). Keys: a
-    :class:`VmasKeys`, ``transform.tensor_keys`` (give ``keys=``, the ``*_key`` shorthand, or call
-    :meth:`set_keys` before appending it), of which it writes ``position``/``velocity``
-    [B, N, 2], ``obstacle_position`` [B, M, 2], ``obstacle_radius`` [B, M], ``contact`` [B, N, 1]
-    (bool: centre distance < sum of radii) and ``clearance`` [B, N, 1] (distance to the nearest
-    surface, m; see :func:`clearance`); the argument ``position_key`` is ``keys.position``, and so on.
+    Append it to a ``VmasEnv``/``VmasWrapper`` (one group holding the agents that have no
+    ``action_script``, in world order). Keys: a :class:`VmasKeys`, ``transform.tensor_keys`` (give
+    ``keys=``, the ``*_key`` shorthand, or call :meth:`set_keys` before appending it), of which it
+    writes, for the group's N agents, ``position``/``velocity`` [B, N, 2], ``obstacle_position``
+    [B, M, 2], ``obstacle_radius`` [B, M] (the enclosing circle the shield's rows use),
+    ``contact`` [B, N, 1] (bool: an overlap VMAS's collision force acts on, in each shape's exact
+    geometry) and ``clearance`` [B, N, 1] (the gap to the nearest body, m; see :func:`clearance`);
+    the argument ``position_key`` is ``keys.position``, and so on.
+
+    Scripted agents (an ``action_script``, e.g. ``flocking``'s target) are not in the group and get
+    no rows of their own, but they are bodies: an agent that touches one is in contact.
 
     Raises:
         ValueError: at construction, a ``group`` that is not a non-empty str, or a key that is not a
-            str or a tuple of str (naming the argument and its value).
+            str or a tuple of str (naming the argument and its value). On first use (specs, reset):
+            a group that is not the world's unscripted agents in order, and what :func:`clearance`
+            and :func:`world_state` refuse (a Box or Line agent, a landmark shape VMAS does not
+            collide).
         TypeError: ``keys`` is not a ``ShieldKeys`` (a plain one gets the default ``contact`` and
             ``clearance``).
 
@@ -408,30 +575,34 @@ class VmasState(Transform):
         env = getattr(base, "_env", None)
         if env is None or not hasattr(env, "world"):
             raise TypeError(f"{type(self).__name__} needs a torchrl VmasEnv/VmasWrapper underneath, got {type(base).__name__}")
-        scripted = [a.name for a in env.world.agents if getattr(a, "action_script", None) is not None]
-        if scripted:
-            raise ValueError(
-                f"{type(self).__name__}: agents {scripted} move by an action_script, which no row can bound (a pair's "
-                "guarantee needs both bodies to brake on the shield's rows); give them no script so that the policy "
-                "(and the shield) drives them, or make them static landmarks (collide=True, movable=False), which "
-                "the shield treats as obstacles")
+        self._check_world(env.world)
         group_map = getattr(base, "group_map", {})
-        names = [a.name for a in env.world.agents]
+        names = [a.name for a in _policy_agents(env.world)]
         if self.group not in group_map or list(group_map[self.group]) != names:
-            raise ValueError(f"{type(self).__name__} needs every agent in group {self.group!r}, in world order; "
-                             f"got group_map={group_map} (pass group_map=MarlGroupMapType.ALL_IN_ONE_GROUP)")
+            raise ValueError(f"{type(self).__name__} needs every agent without an action_script in group "
+                             f"{self.group!r}, in world order ({names}); got group_map={group_map} "
+                             "(pass group_map=MarlGroupMapType.ALL_IN_ONE_GROUP)")
         return env
+
+    def _check_world(self, world) -> None:
+        """What the world must have, beyond a VmasEnv underneath (nothing here: VmasState only counts,
+        and counts scripted agents as bodies like any agent; :class:`VmasShield` refuses them)."""
 
     @property
     def world(self):
         return self.vmas_env.world
 
     def _write_state(self, out: TensorDictBase) -> TensorDictBase:
-        s = world_state(self.world)
-        values = [s["position"], s["velocity"], s["obstacle_position"], s["obstacle_radius"]]
+        world = self.world
+        s = world_state(world)
+        gap = clearance(world, s).unsqueeze(-1)  # every agent's, scripted ones among the bodies
+        position, velocity = s["position"], s["velocity"]
+        if bool(s["scripted"].any()):  # the group holds the policy's agents only (VMAS's env.agents)
+            rows = (~s["scripted"]).nonzero().squeeze(-1)
+            position, velocity, gap = (x.index_select(-2, rows) for x in (position, velocity, gap))
+        values = [position, velocity, s["obstacle_position"], s["obstacle_radius"]]
         for key, value in zip(self.state_keys, values):
             out.set(key, value.to(out.device) if out.device is not None else value)
-        gap = clearance(self.world, s).unsqueeze(-1)
         out.set(self.clearance_key, gap)
         out.set(self.contact_key, gap < 0)
         return out
@@ -445,7 +616,7 @@ class VmasState(Transform):
     # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         world = self.world
-        b, n, m = world.batch_dim, len(world.agents), len(_obstacles(world))
+        b, n, m = world.batch_dim, len(_policy_agents(world)), len(_obstacles(world))
         dev = observation_spec.device
         for key in self.state_keys[2:]:  # the obstacles' group, e.g. "obstacles", batched like the env
             if len(key) > 1 and observation_spec.get(key[:-1], None) is None:
@@ -569,7 +740,9 @@ class VmasShield(VmasState):
     ``active_rows``/``qp_ok`` are under ``("next", *diagnostics_key)``.
 
     The scene's numbers are read from the world: the contact distance uses the largest agent
-    radius and each obstacle's radius; ``u_max`` is the smallest ``u_range·μ/m``; ``v_max``
+    radius and each obstacle's ``("obstacles", "radius")``, the enclosing circle (a Box's or Line's
+    circumscribed one, a conservative model; the contact count itself is exact, see
+    :func:`clearance`); ``u_max`` is the smallest ``u_range·μ/m``; ``v_max``
     defaults to 1.25 × the fastest speed VMAS can reach (``max_speed``, ``v_range``·√2, or the
     drag-limited √2·u_max·dt/c), so the speed row stays out of the way.
 
@@ -599,7 +772,9 @@ class VmasShield(VmasState):
             among ``layer_kwargs`` (read from the world); and anything
             :class:`HOCBFSafetyLayer` refuses in ``layer_kwargs`` (checked now, not at the first
             step; an unknown name is a TypeError). What is read from the world on first use is
-            checked by the layer then.
+            checked by the layer then; on first use (the layer, the specs or a reset) a world with
+            scripted agents (an ``action_script``) is refused, naming them: no row bounds a script
+            (:class:`VmasState` counts such worlds).
 
     Examples:
         >>> import pytest; _ = pytest.importorskip("vmas", reason="vmas is an optional extra")
@@ -676,6 +851,16 @@ class VmasShield(VmasState):
 
     def _check_keys(self, keys: VmasKeys) -> None:
         keys._check_safe_action(type(self).__name__)
+
+    def _check_world(self, world) -> None:
+        """Refuses scripted agents: the shield's rows need every body it keeps apart to brake on them."""
+        scripted = [a.name for a in world.agents if getattr(a, "action_script", None) is not None]
+        if scripted:
+            raise ValueError(
+                f"{type(self).__name__}: agents {scripted} move by an action_script, which no row can bound (a pair's "
+                "guarantee needs both bodies to brake on the shield's rows); give them no script so that the policy "
+                "(and the shield) drives them, or make them static landmarks (collide=True, movable=False), which "
+                "the shield treats as obstacles (VmasState alone counts contacts in such a world)")
 
     def _derive_keys(self) -> None:
         keys = self._keys
