@@ -98,9 +98,24 @@ def test_the_estimate_covers_the_measured_peak(kw, b):
     assert estimate >= peak, f"estimate {estimate / 2**20:.1f} MiB < measured peak {peak / 2**20:.1f} MiB"
 
 
+_SAMPLER_PEAK = """
+import torch, test_scene_limits as t
+from safe_torchrl.envs import DroneScenario, sample_scene
+sc = DroneScenario(n_drones=800, n_obstacles=0, world_size=1e4)
+sample_scene(DroneScenario(n_drones=8, n_obstacles=0, world_size=1e4), 1, torch.Generator().manual_seed(1))  # lazy set-up
+print(t._peak_growth(lambda: sample_scene(sc, 1, torch.Generator().manual_seed(0)))[1])
+"""
+
+
 def test_the_sampler_works_in_blocks():
+    import subprocess
+    from pathlib import Path
+
     sc = DroneScenario(n_drones=800, n_obstacles=0, world_size=1e4)  # whole scenes: 32 proposals of 800 x 800
-    _, peak = _peak_growth(lambda: sample_scene(sc, 1, torch.Generator().manual_seed(0)))
+    # measured in a fresh interpreter: what earlier tests left in this process's heap moves the high-water mark
+    out = subprocess.run([sys.executable, "-c", _SAMPLER_PEAK], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).parent)
+    peak = int(out.stdout.split()[-1])
     # unsplit, the proposals' distances and masks would take 32 * 800² * 9 bytes = 184 MB
     assert peak < 96 * 2**20 and peak <= sampling.sampling_bytes(sc, 1), peak
 
