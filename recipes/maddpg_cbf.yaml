@@ -17,7 +17,8 @@ threads: 2               # torch intra-op threads
 # env.*    any DroneScenario field (safe_torchrl/envs/scenario.py), e.g. env.dim=3 env.init=unsafe;
 #          env.num_envs: parallel scenes in the batched env (32)
 # shield.* any HOCBFSafetyLayer keyword (safe_torchrl/safety/layer.py), e.g. shield.poles=[0.3,0.3]
-# model.*  hidden (256 x 128), share_params, route_assist ([15, 60] degrees; null: the learned actor alone),
+# model.*  hidden (256 x 128), share_params, route_assist (null: the learned actor alone; [15, 60] degrees: the
+#          route follower takes over as the route turns),
 #          action (velocity: a setpoint; acceleration: the paper's), encoder, target_hold
 # docs/defaults.md gives every value and why; +experiment=paper is the paper's own form.
 
@@ -40,7 +41,8 @@ optim:
   max_grad_norm: 1.0
   gamma: 0.95            # paper
   tau: 0.01              # paper
-  imitation: 0.0         # λ > 0: + λ·|Q|·(the route follower's action where the route turns, safe_torchrl/imitation.py)
+  imitation: 0.4         # λ: the actor loss adds λ·|Q|·(its error to the route follower's action where the route
+                         # turns, safe_torchrl/imitation.py); 0: DDPG's loss alone. The actor flies alone (model.route_assist null)
   imitation_blend: [15.0, 60.0]  # (θ0, θ1) degrees: imitation's weight rises from 0 at θ0 to 1 at θ1
 
 exploration:

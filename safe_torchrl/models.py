@@ -17,9 +17,9 @@ its observation. With the paper's observation the network acts in world coordina
 ``encoder="swarm"`` replaces the observation MLP by ``SwarmEncoder ─ MLP`` (one network for
 every drone, of any swarm size, acting in the route frame, or the heading frame with the paper's
 observation) and the critic by a :class:`~safe_torchrl.critics.SwarmCritic`.
-``make_actor(route_assist=(θ₀, θ₁))`` (default :data:`DEFAULT_ROUTE_ASSIST`) adds a
-:class:`~safe_torchrl.assist.RouteAssist` last in the nominal chain, so the noise and the shield
-act on the blended nominal action.
+``make_actor(route_assist=(θ₀, θ₁))`` (e.g. :data:`DEFAULT_ROUTE_ASSIST`; default None, the learned
+actor alone) adds a :class:`~safe_torchrl.assist.RouteAssist` last in the nominal chain, so the noise
+and the shield act on the blended nominal action.
 """
 
 from __future__ import annotations
@@ -60,7 +60,8 @@ ACTIONS = ("acceleration", "velocity")
 DEFAULT_ACTION = "velocity"
 #: Hidden layers of the actor's and the critic's per-drone MLPs (the paper: 128 × 64).
 DEFAULT_HIDDEN = (256, 128)
-#: (θ₀, θ₁) degrees of the route assist: the route follower takes over as the route turns from the target.
+#: (θ₀, θ₁) degrees of the route assist where one is used (the route follower takes over as the route turns
+#: from the target), and of route imitation's weight (``safe_torchrl.imitation``). The default actor has none.
 DEFAULT_ROUTE_ASSIST = (15.0, 60.0)
 
 KEYS = {
@@ -221,7 +222,7 @@ def network_action_key(scenario: DroneScenario, encoder: Optional[str] = None) -
 def make_nominal_chain(
     scenario: DroneScenario,
     action: str = DEFAULT_ACTION,
-    route_assist: Optional[Tuple[float, float]] = DEFAULT_ROUTE_ASSIST,
+    route_assist: Optional[Tuple[float, float]] = None,
     target_hold: Optional[Tuple[float, float]] = None,
     encoder: Optional[str] = None,
 ) -> list:
@@ -260,7 +261,7 @@ def make_actor(
     share_params: bool = False,
     device: torch.device | str = "cpu",
     layer_kwargs: Optional[dict] = None,
-    route_assist: Optional[Tuple[float, float]] = DEFAULT_ROUTE_ASSIST,
+    route_assist: Optional[Tuple[float, float]] = None,
     encoder: Optional[str] = None,
     action: str = DEFAULT_ACTION,
     target_hold: Optional[Tuple[float, float]] = None,
@@ -272,10 +273,11 @@ def make_actor(
     :class:`HOCBFSafetyTransform`, the naive combination the paper argues against: the losses
     see the unsafe nominal action). The network acts in the route frame with the route
     observation, in world coordinates with the paper's (see the module docstring).
-    ``route_assist``: (θ₀, θ₁) degrees, or None: a :class:`~safe_torchrl.assist.RouteAssist` after
-    the network hands the nominal action to the route follower where the route turns from the
-    target by more than θ₀ (wholly beyond θ₁); it reads the route, so it needs
-    ``observation="route"`` (with the paper's observation pass ``route_assist=None``).
+    ``route_assist``: None (the learned actor alone), or (θ₀, θ₁) degrees: a
+    :class:`~safe_torchrl.assist.RouteAssist` after the network hands the nominal action to the route
+    follower where the route turns from the target by more than θ₀ (wholly beyond θ₁); it reads the
+    route, so it needs ``observation="route"``. The recipe trains without it and teaches the network
+    the follower's action there instead (:class:`~safe_torchrl.imitation.RouteImitationLoss`).
     ``encoder``: one of :data:`ENCODERS` (``share_params`` is then moot: the one network is shared).
     ``action``: one of :data:`ACTIONS`; "velocity" adds a :class:`VelocitySetpoint` after the frame
     (τ = 1 s), before the route assist.
@@ -286,7 +288,7 @@ def make_actor(
         >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
         >>> actor, layer = make_actor(DroneScenario())
         >>> [type(m).__name__ for m in actor]
-        ['TensorDictModule', 'TanhModule', 'FrameToWorld', 'VelocitySetpoint', 'RouteAssist', 'HOCBFSafetyLayer']
+        ['TensorDictModule', 'TanhModule', 'FrameToWorld', 'VelocitySetpoint', 'HOCBFSafetyLayer']
         >>> td = actor(MultiDroneEnv(DroneScenario(), num_envs=2, seed=0).reset())
         >>> td["agents", "action"].shape, td["agents", "nominal_action"].shape
         (torch.Size([2, 3, 2]), torch.Size([2, 3, 2]))

@@ -19,6 +19,8 @@ shield:
   team_mode: reciprocal
   slack_mode: soft
   escape_distance: null
+optim:
+  imitation: 0.0         # the paper's losses only
 logger:
   group: paper
 hydra:

@@ -19,6 +19,9 @@ threads: 1                       # one core per run, two runs side by side
 model:
   action: acceleration           # the network outputs the acceleration, as the sweep was measured (the default
                                  # became velocity setpoints after it: docs/paper_reproduction.md, "How it ran")
+  route_assist: [15.0, 60.0]     # and behind the route assist, without imitation (the default after it)
+optim:
+  imitation: 0.0
 collector:
   total_frames: 480000           # per-run budget, the default's: 150 iterations (8–28 min a run two at a time here, with the machine's load)
 eval:

@@ -8,6 +8,9 @@ env:
   dim: 3
 model:
   action: acceleration   # as results/scene_3d was trained (the default became velocity setpoints after it)
+  route_assist: [15.0, 60.0]  # as trained (the default became imitation without the assist after it)
+optim:
+  imitation: 0.0
 collector:
   total_frames: 960000   # at the default 480k this scene did not learn (0.00; docs/experiment_log.md)
 logger:

@@ -57,7 +57,7 @@ class ModelConfig:
 
     hidden: typing.Any = DEFAULT_HIDDEN
     share_params: bool = False
-    route_assist: typing.Any = DEFAULT_ROUTE_ASSIST
+    route_assist: typing.Any = None  # [θ0, θ1]: the route assist (DEFAULT_ROUTE_ASSIST's blend)
     encoder: typing.Any = None  # null: the observation vector (sized to the scene); swarm: any N and M
     action: str = DEFAULT_ACTION  # what the network outputs: velocity (a setpoint) | acceleration (the paper's)
     target_hold: typing.Any = None  # null, or [r_in, r_out] target tolerances: a smooth PD hold at the target
@@ -311,8 +311,8 @@ def validate_config(cfg: DictConfig) -> None:
         need(_increasing_pair(cfg.optim.get("imitation_blend", None), 180.0), "optim.imitation_blend",
              "[θ0, θ1] degrees with 0 <= θ0 < θ1 <= 180")
         need(cfg.env.observation == "route", "optim.imitation",
-             f"0 unless env.observation=route (imitation reads the route from the observation), "
-             f"got env.observation={cfg.env.observation}")
+             f"0 unless env.observation=route (imitation reads the route from the observation): with "
+             f"env.observation={cfg.env.observation} add optim.imitation=0")
     make_scenario(cfg)
 
 

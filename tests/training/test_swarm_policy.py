@@ -7,7 +7,7 @@ from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl.checkpoint import atomic_save
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
-from safe_torchrl.models import KEYS, VelocitySetpoint, make_actor, make_critic
+from safe_torchrl.models import DEFAULT_ROUTE_ASSIST, KEYS, VelocitySetpoint, make_actor, make_critic
 
 SIX = DroneScenario(n_drones=6, n_obstacles=4, world_size=3.0, max_steps=150)
 TWELVE = SIX.replace(n_drones=12, n_obstacles=8, world_size=4.24)
@@ -80,7 +80,8 @@ def test_a_velocity_setpoint_is_tracked_inside_the_box_and_is_differentiable():
 
 
 def test_the_velocity_actor_runs_in_the_chain_before_the_assist_and_the_shield():
-    actor, _ = make_actor(SIX, "hocbf", hidden=(16,), encoder="swarm", action="velocity")
+    actor, _ = make_actor(SIX, "hocbf", hidden=(16,), encoder="swarm", action="velocity",
+                          route_assist=DEFAULT_ROUTE_ASSIST)
     names = [type(m).__name__ for m in actor]
     assert names[names.index("FrameToWorld") + 1] == "VelocitySetpoint" and names[-2:] == ["RouteAssist", "HOCBFSafetyLayer"]
 
