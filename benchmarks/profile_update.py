@@ -1,0 +1,121 @@
+"""Where the main job's time goes: one DDPG update of the default run, taken apart.
+
+    python benchmarks/profile_update.py                 # writes benchmarks/out/profile_update.json
+    python benchmarks/profile_update.py --threads 1
+
+The recipe's own components on its default config (``recipes/maddpg_cbf.yaml`` as the recipe
+composes it): the actor ending in the safety layer, the centralised critic, DDPGLoss with target
+networks, the route imitation term, Adam and SoftUpdate, on a batch of 1024 transitions from a
+rollout of the deterministic actor. Reports the median time of the whole update and of its parts
+(each timed alone, so they need not add up: the backward pass runs through all of them) and the
+top operators by self CPU time from ``torch.profiler``. Collection's share of an iteration is
+``bench_train.py``'s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from torch.profiler import profile
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+from safe_torchrl.imitation import RouteImitationLoss
+from safe_torchrl.models import KEYS, make_critic
+from safe_torchrl.training import build_actor, make_env, make_scenario, register_schema
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def median_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "out" / "profile_update.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    register_schema()
+    with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
+        cfg = compose("maddpg_cbf")
+    sc = make_scenario(cfg)
+    actor, layer = build_actor(cfg, sc)
+    critic = make_critic(sc, centralized=True, hidden=cfg.model.hidden, share_params=cfg.model.share_params)
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"), done=("agents", "done"),
+                  terminated=("agents", "terminated"))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
+    imitation = RouteImitationLoss.from_scenario(actor[:2], sc, action=cfg.model.action,
+                                                 blend=tuple(cfg.optim.imitation_blend))
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    soft = SoftUpdate(loss, tau=cfg.optim.tau)
+    env = make_env(cfg, sc, cfg.env.num_envs, 0)
+    with torch.no_grad():
+        data = env.rollout(sc.max_steps, actor, break_when_any_done=False).reshape(-1)
+    generator = torch.Generator().manual_seed(1)
+
+    def batch():
+        return data[torch.randint(0, data.shape[0], (cfg.buffer.batch_size,), generator=generator)]
+
+    def update():
+        b = batch()
+        out = loss(b)
+        actor_loss = out["loss_actor"]
+        actor_loss = actor_loss + cfg.optim.imitation * actor_loss.detach().abs() * imitation(b)["loss_imitation"]
+        opt.zero_grad()
+        (out["loss_value"] + actor_loss).backward()
+        opt.step()
+        soft.step()
+
+    b = batch()
+    rows = {"the whole update": median_ms(update, args.repeats)}
+    with torch.no_grad():
+        rows["actor forward (network, chain, layer)"] = median_ms(lambda: actor(b.clone()), args.repeats)
+        rows["actor network and chain, no layer"] = median_ms(lambda: actor[:-1](b.clone()), args.repeats)
+        rows["critic forward"] = median_ms(lambda: critic(actor(b.clone())), args.repeats) \
+            - rows["actor forward (network, chain, layer)"]
+        rows["loss forward (DDPGLoss)"] = median_ms(lambda: loss(b), args.repeats)
+        rows["imitation term forward"] = median_ms(lambda: imitation(b), args.repeats)
+    with profile() as prof:
+        for _ in range(5):
+            update()
+    ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)[:12]
+    total = sum(e.self_cpu_time_total for e in prof.key_averages())
+    top = [{"op": e.key, "self_cpu_share": e.self_cpu_time_total / total, "calls_per_update": e.count / 5}
+           for e in ops]
+
+    print(f"one update of the default run (batch {cfg.buffer.batch_size}, {args.threads} threads), median of "
+          f"{args.repeats}")
+    print("| part | ms |\n|---|---:|")
+    for name, ms in rows.items():
+        print(f"| {name} | {ms:.1f} |")
+    print("\n| operator | self CPU share | calls per update |\n|---|---:|---:|")
+    for t in top:
+        print(f"| {t['op']} | {100 * t['self_cpu_share']:.1f} % | {t['calls_per_update']:.0f} |")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"threads": args.threads, "batch": cfg.buffer.batch_size,
+                               "updates_per_iteration": cfg.optim.updates_per_batch, "parts_ms": rows,
+                               "top_operators": top, "machine": platform.processor() or platform.machine(),
+                               "torch": torch.__version__}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
