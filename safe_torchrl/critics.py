@@ -40,7 +40,7 @@ from torch import nn
 
 from safe_torchrl.encoders import SwarmEncoder, _mlp
 from safe_torchrl.envs.frames import to_frame
-from safe_torchrl.safety.barriers import _check_positive
+from safe_torchrl.safety._validation import _check_positive
 
 __all__ = ["SwarmCritic"]
 

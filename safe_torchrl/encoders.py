@@ -44,7 +44,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from safe_torchrl.envs.frames import heading_frame, to_frame
-from safe_torchrl.safety.barriers import _check_positive
+from safe_torchrl.safety._validation import _check_positive
 
 __all__ = ["SwarmEncoder"]
 

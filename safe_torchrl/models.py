@@ -40,7 +40,7 @@ from safe_torchrl.critics import SwarmCritic
 from safe_torchrl.encoders import SwarmEncoder
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 from safe_torchrl.envs.scenario import DroneScenario
-from safe_torchrl.safety.barriers import _check_positive
+from safe_torchrl.safety._validation import _check_positive
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 
 __all__ = ["SAFETY_MODES", "ENCODERS", "ACTIONS", "VelocitySetpoint", "DEFAULT_HIDDEN", "DEFAULT_ROUTE_ASSIST",

@@ -96,7 +96,13 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from safe_torchrl.safety.barriers import _TEAM_MODES, _check_choice, _check_poles, _check_positive, _require
+from safe_torchrl.safety._validation import (
+    _TEAM_MODES,
+    _check_choice,
+    _check_poles,
+    _check_positive,
+    _require,
+)
 from safe_torchrl.safety.discrete import StepModel
 from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view

@@ -49,7 +49,8 @@ from typing import Optional, Tuple
 
 import torch
 
-from safe_torchrl.safety.barriers import _dot, _is_finite, _is_int, _nearest, _pairs, _take, _with_speed_and_box
+from safe_torchrl.safety.barriers import _dot, _nearest, _pairs, _take, _with_speed_and_box
+from safe_torchrl.safety._validation import _is_finite, _is_int
 
 __all__ = ["StepModel", "discrete_rows", "stopping_barriers", "decay_from_pole", "rounding_bound", "ROUNDING_GUARD"]
 

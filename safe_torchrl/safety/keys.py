@@ -16,7 +16,7 @@ from typing import Mapping, Optional, Sequence
 
 from tensordict.utils import NestedKey
 
-from safe_torchrl.safety.barriers import _require
+from safe_torchrl.safety._validation import _require
 
 __all__ = ["ShieldKeys", "DIAGNOSTICS"]
 

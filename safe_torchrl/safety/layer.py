@@ -11,18 +11,15 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from safe_torchrl.safety.barriers import (
+from safe_torchrl.safety.barriers import _dot, _hocbf_rows, continuous_margin_needed, gains_from_poles
+from safe_torchrl.safety._validation import (
     _TEAM_MODES,
     _check_choice,
     _check_poles,
     _check_positive,
     _check_row_options,
-    _dot,
-    _hocbf_rows,
     _is_finite,
     _require,
-    continuous_margin_needed,
-    gains_from_poles,
 )
 from safe_torchrl.safety.discrete import StepModel, decay_from_pole, discrete_rows
 # (_check_key stays importable from here, where it used to live)

@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from safe_torchrl.safety.barriers import _check_positive
+from safe_torchrl.safety._validation import _check_positive
 from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
