@@ -32,12 +32,12 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import SoftUpdate
 
-from safe_torchrl.training import build_actor, make_scenario, register_schema, shield_kwargs
+from safe_torchrl.training import build_actor, make_ddpg_loss, make_scenario, register_schema, shield_kwargs
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
-from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
+from safe_torchrl.models import make_critic, make_exploration_policy
 from safe_torchrl.safety import HOCBFSafetyTransform
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -72,10 +72,7 @@ def variant_iterations(variant: str, iterations: int, updates: int, num_envs: in
         env = env.append_transform(HOCBFSafetyTransform.from_scenario(sc, **shield))
     actor, _ = build_actor(cfg, sc)  # the recipe's actor: its networks, frame, route assist and shield
     policy, noise = make_exploration_policy(actor, sc)
-    loss = DDPGLoss(actor, make_critic(sc, hidden=hidden), delay_actor=True, delay_value=True)
-    loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"), done=("agents", "done"),
-                  terminated=("agents", "terminated"))
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
+    loss = make_ddpg_loss(actor, make_critic(sc, hidden=hidden), gamma=0.95)
     updater = SoftUpdate(loss, tau=0.01)
     opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(200_000), batch_size=batch)

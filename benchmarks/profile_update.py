@@ -24,11 +24,10 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 from torch.profiler import profile
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import SoftUpdate
 
-from safe_torchrl.imitation import RouteImitationLoss
-from safe_torchrl.models import KEYS, make_critic
-from safe_torchrl.training import build_actor, make_env, make_scenario, register_schema
+from safe_torchrl.models import make_critic
+from safe_torchrl.training import build_actor, build_imitation, make_ddpg_loss, make_env, make_scenario, register_schema
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,14 +54,10 @@ def main() -> None:
     with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
         cfg = compose("maddpg_cbf")
     sc = make_scenario(cfg)
-    actor, layer = build_actor(cfg, sc)
+    actor, _ = build_actor(cfg, sc)
     critic = make_critic(sc, centralized=True, hidden=cfg.model.hidden, share_params=cfg.model.share_params)
-    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
-    loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"), done=("agents", "done"),
-                  terminated=("agents", "terminated"))
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
-    imitation = RouteImitationLoss.from_scenario(actor[:2], sc, action=cfg.model.action,
-                                                 blend=tuple(cfg.optim.imitation_blend))
+    loss = make_ddpg_loss(actor, critic, cfg.optim.gamma)
+    imitation = build_imitation(cfg, sc, actor)
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
     soft = SoftUpdate(loss, tau=cfg.optim.tau)
     env = make_env(cfg, sc, cfg.env.num_envs, 0)
@@ -76,8 +71,7 @@ def main() -> None:
     def update():
         b = batch()
         out = loss(b)
-        actor_loss = out["loss_actor"]
-        actor_loss = actor_loss + cfg.optim.imitation * actor_loss.detach().abs() * imitation(b)["loss_imitation"]
+        actor_loss, _ = imitation.regularise(out["loss_actor"], b, float(cfg.optim.imitation))
         opt.zero_grad()
         (out["loss_value"] + actor_loss).backward()
         opt.step()

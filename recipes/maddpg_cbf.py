@@ -24,15 +24,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
 from safe_torchrl.checkpoint import RESUME_KEYS, atomic_save, export_policy, load, rng_state, set_rng_state
 from safe_torchrl.evaluation import SHIELD_METRICS, evaluate, shield_metrics
-from safe_torchrl.imitation import RouteImitationLoss
-from safe_torchrl.models import KEYS, make_critic, make_exploration_policy
-from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, make_collector, make_env,
-                                  make_scenario, register_schema, validate_config)
+from safe_torchrl.models import make_critic, make_exploration_policy
+from safe_torchrl.training import (RunLogger, base_env, batch_frames, build_actor, build_imitation, make_collector,
+                                  make_ddpg_loss, make_env, make_scenario, register_schema, validate_config)
 
 register_schema()  # env.*, shield.*, model.* default to the library's own values (maddpg_cbf.yaml)
 
@@ -63,16 +62,11 @@ def main(cfg: DictConfig) -> None:
                          share_params=cfg.model.share_params, device=cfg.device, encoder=cfg.model.encoder)
     # with safety=hocbf the actor ends in the layer, so the actor loss is Q(o, u_safe(u_nom(o))) and its
     # gradient passes through the QP (paper eq. 36-38); DDPGLoss needs nothing else for that
-    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
-    loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"),
-                  done=("agents", "done"), terminated=("agents", "terminated"))
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
+    loss = make_ddpg_loss(actor, critic, cfg.optim.gamma)
     target_updater = SoftUpdate(loss, tau=cfg.optim.tau)
     # optim.imitation > 0: the network also learns the route follower's action where the route turns
     # (safe_torchrl/imitation.py), so that the actor alone does what the route assist would
-    imitation_weight = float(cfg.optim.get("imitation", 0.0))
-    imitation = None if imitation_weight == 0 else RouteImitationLoss.from_scenario(
-        actor[:2], scenario, action=cfg.model.action, blend=tuple(cfg.optim.imitation_blend))
+    imitation = build_imitation(cfg, scenario, actor)
     opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.lr_actor)
     opt_critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=cfg.optim.lr_critic)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer.size, device=cfg.device),
@@ -148,9 +142,8 @@ def main(cfg: DictConfig) -> None:
             batch = buffer.sample()
             out = loss(batch)
             actor_loss = out["loss_actor"]
-            if imitation is not None:  # TD3+BC's scale λ·|Q|: λ does not depend on the reward's units
-                imitated = imitation(batch)["loss_imitation"]
-                actor_loss = actor_loss + imitation_weight * actor_loss.detach().abs() * imitated
+            if imitation is not None:
+                actor_loss, imitated = imitation.regularise(actor_loss, batch, float(cfg.optim.imitation))
                 imitation_losses.append(float(imitated.detach()))
             opt_critic.zero_grad()
             opt_actor.zero_grad()

@@ -94,13 +94,17 @@ class GoToTargetController(TensorDictModuleBase):
     def from_scenario(cls, scenario, **kwargs) -> "GoToTargetController":
         return cls(scenario.u_max, scenario.v_max, **kwargs)
 
+    def speed(self, distance: torch.Tensor) -> torch.Tensor:
+        """The desired speed at ``distance`` from the target: min(v_max, √(2·braking·u_max·distance))."""
+        return torch.minimum((2 * self.braking * self.u_max * distance).sqrt(), distance.new_tensor(self.v_max))
+
     def action(self, position: torch.Tensor, velocity: torch.Tensor, target: torch.Tensor,
                obstacle_position: Optional[torch.Tensor] = None, way: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The action [..., N, d]; ``way`` (unit [..., N, d]), when given, is the direction to fly instead of
         the target's or the route's (a caller that already has the route)."""
         offset = target - position
         distance = offset.norm(dim=-1, keepdim=True)
-        speed = torch.minimum((2 * self.braking * self.u_max * distance).sqrt(), distance.new_tensor(self.v_max))
+        speed = self.speed(distance)
         if way is None and self.route_radius is None:
             way = offset / distance.clamp_min(1e-12)
         elif way is None:

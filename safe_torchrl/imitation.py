@@ -77,7 +77,6 @@ class RouteImitationLoss(nn.Module):
         self.network, self.action = network, action
         # the assist's share and follower, so that the loss teaches exactly what the assist would do
         self.assist = RouteAssist(u_max, v_max, blend=blend, braking=braking, tau=tau)
-        self.u_max, self.v_max = float(u_max), float(v_max)
         self.action_key = action_key
         self.state_keys: Sequence[NestedKey] = (observation_key, position_key, velocity_key, target_key)
 
@@ -95,12 +94,10 @@ class RouteImitationLoss(nn.Module):
         route = observation[..., -d:].to(position.dtype)
         share = self.assist.share(route)
         follower = self.assist.follower
-        distance = (target - position).norm(dim=-1, keepdim=True)
         if self.action == "velocity":
-            speed = torch.minimum((2 * follower.braking * self.u_max * distance).sqrt(),
-                                  distance.new_tensor(self.v_max))
             expert = torch.zeros_like(position)
-            expert[..., :1] = speed * (self.u_max / self.v_max)
+            speed = follower.speed((target - position).norm(dim=-1, keepdim=True))
+            expert[..., :1] = speed * (follower.u_max / follower.v_max)
         else:
             way = from_frame(heading_frame(position, target), route)
             frame = heading_frame(position, position + way)
@@ -112,6 +109,14 @@ class RouteImitationLoss(nn.Module):
         with torch.no_grad():
             expert, share = self.target(*(state.get(k) for k in self.state_keys))
         action = self.network(state).get(self.action_key)
-        error = ((action - expert.to(action.dtype)) / self.u_max).square().sum(-1, keepdim=True)
+        error = ((action - expert.to(action.dtype)) / self.assist.follower.u_max).square().sum(-1, keepdim=True)
         return TensorDict({"loss_imitation": (share.to(action.dtype) * error).mean(),
                            "imitation_share": share.mean()}, [])
+
+    def regularise(self, loss_actor: torch.Tensor, tensordict: TensorDictBase,
+                   weight: float) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(loss_actor + weight·|loss_actor|·L, L) for a batch: the actor loss with the imitation term at TD3+BC's
+        scale (|loss_actor| is the batch's mean |Q| when the values are negative), so that ``weight`` does not
+        depend on the reward's units."""
+        imitated = self(tensordict)["loss_imitation"]
+        return loss_actor + weight * loss_actor.detach().abs() * imitated, imitated

@@ -253,9 +253,14 @@ def _obstacles(world) -> list:
     return [lm for lm in world.landmarks if lm.collide and not lm.movable]
 
 
+def _scripted(agent) -> bool:
+    """Whether VMAS moves the agent by its ``action_script`` instead of the policy."""
+    return getattr(agent, "action_script", None) is not None
+
+
 def _policy_agents(world) -> list:
     """The agents without an ``action_script``: VMAS's ``env.agents``, TorchRL's groups."""
-    return [a for a in world.agents if getattr(a, "action_script", None) is None]
+    return [a for a in world.agents if not _scripted(a)]
 
 
 def _radius(entity) -> float:
@@ -348,7 +353,7 @@ def world_state(world) -> dict:
     obstacle_radius = torch.tensor([_radius(o) for o in obstacles], dtype=dtype, device=dev).expand(b, -1)
     agent_radius = torch.tensor([_radius(a) for a in agents], dtype=dtype, device=dev)
     collide = torch.tensor([bool(a.collide) for a in agents], device=dev)
-    scripted = torch.tensor([getattr(a, "action_script", None) is not None for a in agents], device=dev)
+    scripted = torch.tensor([_scripted(a) for a in agents], device=dev)
     bodies = [*agents, *obstacles]
     pair = torch.tensor(_pair_collides(world, agents, bodies), dtype=torch.bool, device=dev)
     pair = pair.view(len(agents), len(bodies))
@@ -860,7 +865,7 @@ class VmasShield(VmasState):
 
     def _check_world(self, world) -> None:
         """Refuses scripted agents: the shield's rows need every body it keeps apart to brake on them."""
-        scripted = [a.name for a in world.agents if getattr(a, "action_script", None) is not None]
+        scripted = [a.name for a in world.agents if _scripted(a)]
         if scripted:
             raise ValueError(
                 f"{type(self).__name__}: agents {scripted} move by an action_script, which no row can bound (a pair's "

@@ -8,15 +8,18 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
-from safe_torchrl.models import BoundedNormalParams, executes_nominal, make_actor, make_nominal_chain, network_action_key
+from safe_torchrl.imitation import RouteImitationLoss
+from safe_torchrl.models import KEYS, BoundedNormalParams, executes_nominal, make_actor, make_nominal_chain, network_action_key
 from safe_torchrl.training.config import (intervention_penalty, make_scenario, route_assist, shield_kwargs,
                                           target_hold, trained_with_ppo, upgrade_config)
 
-__all__ = ["base_env", "make_env", "env_factory", "build_actor", "build_ppo_actor", "load_policy", "PPO_LOG_PROB"]
+__all__ = ["base_env", "make_env", "env_factory", "build_actor", "build_ppo_actor", "build_imitation", "make_ddpg_loss",
+           "load_policy", "PPO_LOG_PROB"]
 
 #: Where the PPO actor writes the log-probability of its action (ClipPPOLoss's ``sample_log_prob``).
 PPO_LOG_PROB = ("agents", "action_log_prob")
@@ -62,6 +65,25 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained", h
                       layer_kwargs=shield_kwargs(cfg), route_assist=_pick(assist, route_assist(cfg)),
                       encoder=cfg.model.get("encoder", None), action=cfg.model.get("action", "acceleration"),
                       target_hold=_pick(hold, target_hold(cfg)))
+
+
+def make_ddpg_loss(actor, critic, gamma: float) -> DDPGLoss:
+    """TorchRL's ``DDPGLoss`` on the drones' keys (per-drone values, rewards and done flags under ``"agents"``),
+    with target actor and critic and a TD(0) value estimator at ``gamma``."""
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"),
+                  done=("agents", "done"), terminated=("agents", "terminated"))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    return loss
+
+
+def build_imitation(cfg: DictConfig, scenario: DroneScenario, actor) -> "RouteImitationLoss | None":
+    """The run's route imitation term on ``actor``'s network (its first two modules), or None when
+    ``optim.imitation`` is 0 or absent."""
+    if not float(cfg.optim.get("imitation", 0.0)):
+        return None
+    return RouteImitationLoss.from_scenario(actor[:2], scenario, action=cfg.model.action,
+                                            blend=tuple(cfg.optim.imitation_blend))
 
 
 def build_ppo_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained",

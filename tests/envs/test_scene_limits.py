@@ -4,7 +4,9 @@ import ctypes
 import math
 import re
 import resource
+import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -108,9 +110,6 @@ print(t._peak_growth(lambda: sample_scene(sc, 1, torch.Generator().manual_seed(0
 
 
 def test_the_sampler_works_in_blocks():
-    import subprocess
-    from pathlib import Path
-
     sc = DroneScenario(n_drones=800, n_obstacles=0, world_size=1e4)  # whole scenes: 32 proposals of 800 x 800
     # measured in a fresh interpreter: what earlier tests left in this process's heap moves the high-water mark
     out = subprocess.run([sys.executable, "-c", _SAMPLER_PEAK], capture_output=True, text=True, check=True,

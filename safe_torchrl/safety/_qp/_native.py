@@ -241,8 +241,8 @@ def _native_backward(ctx, gz, glam):
         # an incoming gradient that is not finite fails the check by its NaN, not by the kernel: its gradients
         # are the kernel's linear map of it, non-finite as torch's own ops would make them (a torch solve of
         # a non-finite right-hand side fails inside LAPACK)
-        incoming = v[bad].isfinite().all(1) if glam is None else v[bad].isfinite().all(1) & glam[bad].isfinite().all(1)
-        bad = bad[incoming]
+        incoming = v[bad] if glam is None else torch.cat([v[bad], glam[bad]], 1)
+        bad = bad[incoming.isfinite().all(1)]
     if bad.numel():
         if not _warned_grads:
             _warned_grads = True
