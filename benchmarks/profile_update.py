@@ -6,7 +6,9 @@
 The recipe's own components on its default config (``recipes/maddpg_cbf.yaml`` as the recipe
 composes it): the actor ending in the safety layer, the centralised critic, DDPGLoss with target
 networks, the route imitation term, Adam and SoftUpdate, on a batch of 1024 transitions from a
-rollout of the deterministic actor. Reports the median time of the whole update and of its parts
+rollout of the deterministic actor. The whole update is timed twice, interleaved: as the recipe runs
+it (``RouteImitationDDPGLoss``, the imitation read from the actor loss's own pass) and with the
+imitation as a second pass of the network (``RouteImitationLoss.regularise``). Reports the median time of the whole update and of its parts
 (each timed alone, so they need not add up: the backward pass runs through all of them) and the
 top operators by self CPU time from ``torch.profiler``. Collection's share of an iteration is
 ``bench_train.py``'s.
@@ -56,10 +58,12 @@ def main() -> None:
     sc = make_scenario(cfg)
     actor, _ = build_actor(cfg, sc)
     critic = make_critic(sc, centralized=True, hidden=cfg.model.hidden, share_params=cfg.model.share_params)
-    loss = make_ddpg_loss(actor, critic, cfg.optim.gamma)
     imitation = build_imitation(cfg, sc, actor)
+    loss = make_ddpg_loss(actor, critic, cfg.optim.gamma, imitation, float(cfg.optim.imitation))
+    separate = make_ddpg_loss(actor, critic, cfg.optim.gamma)  # the same weights, its own targets
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
     soft = SoftUpdate(loss, tau=cfg.optim.tau)
+    soft_separate = SoftUpdate(separate, tau=cfg.optim.tau)
     env = make_env(cfg, sc, cfg.env.num_envs, 0)
     with torch.no_grad():
         data = env.rollout(sc.max_steps, actor, break_when_any_done=False).reshape(-1)
@@ -68,17 +72,29 @@ def main() -> None:
     def batch():
         return data[torch.randint(0, data.shape[0], (cfg.buffer.batch_size,), generator=generator)]
 
-    def update():
+    def update():  # the recipe's
+        out = loss(batch())
+        opt.zero_grad()
+        (out["loss_value"] + out["loss_actor"] + out["loss_imitation"]).backward()
+        opt.step()
+        soft.step()
+
+    def update_separate():  # the imitation as its own pass of the network
         b = batch()
-        out = loss(b)
+        out = separate(b)
         actor_loss, _ = imitation.regularise(out["loss_actor"], b, float(cfg.optim.imitation))
         opt.zero_grad()
         (out["loss_value"] + actor_loss).backward()
         opt.step()
-        soft.step()
+        soft_separate.step()
 
     b = batch()
-    rows = {"the whole update": median_ms(update, args.repeats)}
+    whole, whole_separate = [], []
+    for _ in range(args.repeats):  # interleaved, so that the machine's noise falls on both alike
+        whole.append(median_ms(update, 1))
+        whole_separate.append(median_ms(update_separate, 1))
+    rows = {"the whole update": statistics.median(whole),
+            "the whole update, imitation as a second pass": statistics.median(whole_separate)}
     with torch.no_grad():
         rows["actor forward (network, chain, layer)"] = median_ms(lambda: actor(b.clone()), args.repeats)
         rows["actor network and chain, no layer"] = median_ms(lambda: actor[:-1](b.clone()), args.repeats)

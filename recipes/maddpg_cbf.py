@@ -62,11 +62,11 @@ def main(cfg: DictConfig) -> None:
                          share_params=cfg.model.share_params, device=cfg.device, encoder=cfg.model.encoder)
     # with safety=hocbf the actor ends in the layer, so the actor loss is Q(o, u_safe(u_nom(o))) and its
     # gradient passes through the QP (paper eq. 36-38); DDPGLoss needs nothing else for that
-    loss = make_ddpg_loss(actor, critic, cfg.optim.gamma)
-    target_updater = SoftUpdate(loss, tau=cfg.optim.tau)
     # optim.imitation > 0: the network also learns the route follower's action where the route turns
     # (safe_torchrl/imitation.py), so that the actor alone does what the route assist would
     imitation = build_imitation(cfg, scenario, actor)
+    loss = make_ddpg_loss(actor, critic, cfg.optim.gamma, imitation, float(cfg.optim.get("imitation", 0.0)))
+    target_updater = SoftUpdate(loss, tau=cfg.optim.tau)
     opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.lr_actor)
     opt_critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=cfg.optim.lr_critic)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer.size, device=cfg.device),
@@ -141,14 +141,12 @@ def main(cfg: DictConfig) -> None:
         for _ in range(cfg.optim.updates_per_batch * frames // fpb):  # the same updates per frame either way
             batch = buffer.sample()
             out = loss(batch)
-            actor_loss = out["loss_actor"]
             if imitation is not None:
-                actor_loss, imitated = imitation.regularise(actor_loss, batch, float(cfg.optim.imitation))
-                imitation_losses.append(float(imitated.detach()))
+                imitation_losses.append(float(out["imitation_error"]))
             opt_critic.zero_grad()
             opt_actor.zero_grad()
             # one backward: the actor loss sees detached critic weights, the critic loss the targets
-            (out["loss_value"] + actor_loss).backward()
+            sum(out[k] for k in ("loss_value", "loss_actor", "loss_imitation") if k in out.keys()).backward()
             torch.nn.utils.clip_grad_norm_(loss.value_network_params.flatten_keys().values(), cfg.optim.max_grad_norm)
             torch.nn.utils.clip_grad_norm_(loss.actor_network_params.flatten_keys().values(), cfg.optim.max_grad_norm)
             opt_critic.step()

@@ -20,6 +20,9 @@ an acceleration it is the follower's acceleration in the route frame. Where noth
 way (θ ≤ θ₀) the loss is 0 and the actor learns from the critic alone; the recipe adds
 λ·|L_actor|·L to DDPG's actor loss (the |Q| scale of TD3+BC, Fujimoto & Gu 2021, so that λ does
 not depend on the reward's units).
+
+:class:`RouteImitationDDPGLoss` is TorchRL's ``DDPGLoss`` with that term, computed on the action that
+the actor loss's own forward pass writes: one pass of the network per update, not two.
 """
 
 from __future__ import annotations
@@ -31,11 +34,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.objectives import DDPGLoss
 
 from safe_torchrl.assist import RouteAssist
 from safe_torchrl.envs.frames import from_frame, heading_frame, to_frame
 
-__all__ = ["RouteImitationLoss"]
+__all__ = ["RouteImitationLoss", "RouteImitationDDPGLoss"]
 
 
 class RouteImitationLoss(nn.Module):
@@ -104,14 +108,18 @@ class RouteImitationLoss(nn.Module):
             expert = to_frame(frame, follower.action(position, velocity, target, way=way))
         return expert, share
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = tensordict.select(*self.state_keys)
+    def error(self, tensordict: TensorDictBase, action: torch.Tensor) -> TensorDictBase:
+        """``loss_imitation`` (L) and ``imitation_share`` (the batch's mean s) for ``action``, the network's
+        action on ``tensordict``'s state; the gradient reaches ``action`` only."""
         with torch.no_grad():
-            expert, share = self.target(*(state.get(k) for k in self.state_keys))
-        action = self.network(state).get(self.action_key)
+            expert, share = self.target(*(tensordict.get(k) for k in self.state_keys))
         error = ((action - expert.to(action.dtype)) / self.assist.follower.u_max).square().sum(-1, keepdim=True)
         return TensorDict({"loss_imitation": (share.to(action.dtype) * error).mean(),
                            "imitation_share": share.mean()}, [])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.select(*self.state_keys)
+        return self.error(state, self.network(state).get(self.action_key))
 
     def regularise(self, loss_actor: torch.Tensor, tensordict: TensorDictBase,
                    weight: float) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -120,3 +128,73 @@ class RouteImitationLoss(nn.Module):
         depend on the reward's units."""
         imitated = self(tensordict)["loss_imitation"]
         return loss_actor + weight * loss_actor.detach().abs() * imitated, imitated
+
+    def action_module(self) -> TensorDictModuleBase:
+        """The last of the network's modules that writes ``action_key``: where its action leaves it."""
+        writers = [m for m in self.network.modules() if isinstance(m, TensorDictModuleBase)
+                   and m is not self.network and self.action_key in m.out_keys]
+        if not writers:
+            raise ValueError(f"no module of the network writes {self.action_key!r}")
+        return writers[-1]
+
+
+class RouteImitationDDPGLoss(DDPGLoss):
+    """TorchRL's ``DDPGLoss`` whose actor also learns the route follower's action where the route turns.
+
+    The output is ``DDPGLoss``'s, with ``loss_imitation`` = weight·|loss_actor|·L added (L the
+    :class:`RouteImitationLoss` error of the action that the actor loss's forward pass writes, at
+    TD3+BC's |Q| scale) and, as metadata, ``imitation_error`` (L) and ``imitation_share``. Minimising
+    ``loss_actor + loss_value + loss_imitation`` is the recipe's ``optim.imitation``: the same objective
+    as :meth:`RouteImitationLoss.regularise`, with one pass of the network per update where that
+    takes two.
+
+    The action is read by a forward hook on the network's action module (:meth:`RouteImitationLoss.action_module`,
+    one of the actor's own modules), armed only inside :meth:`loss_actor`, so that the target actor's pass in
+    the value loss is never read. The imitation module is held outside the loss's submodules: its network
+    is the actor's, whose weights the loss already holds, so the state dict is ``DDPGLoss``'s.
+
+    Args:
+        actor_network, value_network: as ``DDPGLoss``'s; the imitation's network must be part of the actor.
+        imitation: the term (its ``network`` the actor's weighted part).
+        weight: λ ≥ 0.
+        **kwargs: ``DDPGLoss``'s.
+
+    Examples:
+        >>> from safe_torchrl.envs import DroneScenario, MultiDroneEnv
+        >>> from safe_torchrl.models import make_actor, make_critic
+        >>> sc = DroneScenario()
+        >>> actor, _ = make_actor(sc)
+        >>> loss = RouteImitationDDPGLoss(actor, make_critic(sc), RouteImitationLoss.from_scenario(actor[:2], sc), 0.4)
+        >>> "loss_imitation" in loss.out_keys
+        True
+    """
+
+    def __init__(self, actor_network, value_network, imitation: RouteImitationLoss, weight: float, **kwargs) -> None:
+        if not weight >= 0:
+            raise ValueError(f"the imitation weight must be >= 0, got {weight!r}")
+        super().__init__(actor_network, value_network, **kwargs)
+        module = imitation.action_module()
+        if not any(m is module for m in actor_network.modules()):
+            raise ValueError("the imitation's network is not part of the actor: its action would never be read")
+        # plain attributes, not submodules (see the class docstring)
+        self.__dict__["_imitation"] = imitation
+        self.__dict__["_action_module"] = module
+        self.imitation_weight = float(weight)
+
+    out_keys = [*DDPGLoss.out_keys, "loss_imitation", "imitation_error", "imitation_share"]
+
+    def loss_actor(self, tensordict: TensorDictBase):
+        seen = []
+        key = self._imitation.action_key
+        handle = self._action_module.register_forward_hook(lambda _m, _args, out: seen.append(out.get(key)))
+        try:
+            loss_actor, metadata = super().loss_actor(tensordict)
+        finally:
+            handle.remove()
+        if len(seen) != 1:
+            raise RuntimeError(f"the actor loss's forward pass wrote the network's action {len(seen)} times, not once")
+        imitation = self._imitation.error(tensordict, seen[0])
+        metadata = {**metadata, "imitation_error": imitation["loss_imitation"].detach(),
+                    "imitation_share": imitation["imitation_share"],
+                    "loss_imitation": self.imitation_weight * loss_actor.detach().abs() * imitation["loss_imitation"]}
+        return loss_actor, metadata

@@ -9,8 +9,12 @@ import torch
 from safe_torchrl.assist import RouteAssist
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.envs.frames import from_frame, heading_frame
-from safe_torchrl.imitation import RouteImitationLoss
-from safe_torchrl.models import FrameToWorld, VelocitySetpoint, make_actor
+from torchrl.objectives import DDPGLoss
+
+from safe_torchrl.envs import MultiDroneEnv
+from safe_torchrl.imitation import RouteImitationDDPGLoss, RouteImitationLoss
+from safe_torchrl.models import FrameToWorld, VelocitySetpoint, make_actor, make_critic
+from safe_torchrl.training import make_ddpg_loss
 
 from test_assist import BLEND, _batch
 
@@ -82,3 +86,51 @@ def test_bad_arguments_are_refused():
     paper = DroneScenario(observation="paper")
     with pytest.raises(ValueError, match="observation='route'"):
         RouteImitationLoss.from_scenario(make_actor(paper, route_assist=None)[0][:2], paper)
+
+
+def _transitions(sc, actor, seed=3):
+    env = MultiDroneEnv(sc, num_envs=16, seed=seed)
+    with torch.no_grad():
+        return env.rollout(20, actor, break_when_any_done=False).reshape(-1)
+
+
+def test_the_ddpg_loss_reads_the_imitation_from_its_own_actor_pass():
+    """RouteImitationDDPGLoss's loss_actor + loss_imitation is regularise()'s objective, value and gradient,
+    from one pass of the network; the target actor's pass is never read; the state dict is DDPGLoss's."""
+    torch.manual_seed(0)
+    sc = DroneScenario(n_obstacles=4, observation="route")
+    actor, _ = make_actor(sc)
+    critic = make_critic(sc)
+    data = _transitions(sc, actor)
+    imitation = RouteImitationLoss.from_scenario(actor[:2], sc, blend=BLEND)
+    fused = make_ddpg_loss(actor, critic, 0.95, imitation, 0.4)
+    plain = make_ddpg_loss(actor, critic, 0.95)
+    assert isinstance(fused, RouteImitationDDPGLoss) and type(plain) is DDPGLoss
+    weights = [w for w in fused.actor_network_params.flatten_keys().values() if w.requires_grad]
+
+    out = fused(data.clone())
+    total = out["loss_actor"] + out["loss_imitation"]
+    want, error = imitation.regularise(plain(data.clone())["loss_actor"], data.clone(), 0.4)
+    torch.testing.assert_close(total, want)
+    torch.testing.assert_close(out["imitation_error"], error.detach())
+    assert float(out["imitation_share"]) > 0 and float(out["imitation_error"]) > 0  # the term is not empty
+    for got, ref in zip(torch.autograd.grad(total, weights), torch.autograd.grad(want, weights)):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-7)
+    assert set(fused.state_dict()) == set(plain.state_dict())  # checkpoints and resume unchanged
+
+    with torch.no_grad():  # another target actor changes the value loss, not what the imitation reads
+        for p in fused.target_actor_network_params.flatten_keys().values():
+            p.add_(0.5 * torch.randn_like(p))
+    moved = fused(data.clone())
+    torch.testing.assert_close(moved["imitation_error"], out["imitation_error"])
+    assert not torch.allclose(moved["loss_value"], out["loss_value"])
+
+
+def test_the_ddpg_loss_refuses_an_imitation_of_another_network():
+    sc = DroneScenario(observation="route")
+    actor, _ = make_actor(sc)
+    other, _ = make_actor(sc)
+    with pytest.raises(ValueError, match="not part of the actor"):
+        make_ddpg_loss(actor, make_critic(sc), 0.95, RouteImitationLoss.from_scenario(other[:2], sc), 0.4)
+    with pytest.raises(ValueError, match="weight must be >= 0"):
+        make_ddpg_loss(actor, make_critic(sc), 0.95, RouteImitationLoss.from_scenario(actor[:2], sc), -1.0)

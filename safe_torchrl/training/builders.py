@@ -13,7 +13,7 @@ from torchrl.objectives import DDPGLoss, ValueEstimators
 from safe_torchrl.checkpoint import load
 from safe_torchrl.envs import DroneScenario
 from safe_torchrl.factory import make_env as build_env
-from safe_torchrl.imitation import RouteImitationLoss
+from safe_torchrl.imitation import RouteImitationDDPGLoss, RouteImitationLoss
 from safe_torchrl.models import KEYS, BoundedNormalParams, executes_nominal, make_actor, make_nominal_chain, network_action_key
 from safe_torchrl.training.config import (intervention_penalty, make_scenario, route_assist, shield_kwargs,
                                           target_hold, trained_with_ppo, upgrade_config)
@@ -67,10 +67,17 @@ def build_actor(cfg: DictConfig, scenario: DroneScenario, assist="as_trained", h
                       target_hold=_pick(hold, target_hold(cfg)))
 
 
-def make_ddpg_loss(actor, critic, gamma: float) -> DDPGLoss:
+def make_ddpg_loss(actor, critic, gamma: float, imitation: "RouteImitationLoss | None" = None,
+                   imitation_weight: float = 0.0) -> DDPGLoss:
     """TorchRL's ``DDPGLoss`` on the drones' keys (per-drone values, rewards and done flags under ``"agents"``),
-    with target actor and critic and a TD(0) value estimator at ``gamma``."""
-    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    with target actor and critic and a TD(0) value estimator at ``gamma``.
+
+    With ``imitation`` (:func:`build_imitation`'s), a :class:`~safe_torchrl.imitation.RouteImitationDDPGLoss`:
+    the same losses, and ``loss_imitation`` at ``imitation_weight`` computed on the actor loss's own pass."""
+    if imitation is None:
+        loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    else:
+        loss = RouteImitationDDPGLoss(actor, critic, imitation, imitation_weight, delay_actor=True, delay_value=True)
     loss.set_keys(state_action_value=KEYS["value"], reward=("agents", "reward"),
                   done=("agents", "done"), terminated=("agents", "terminated"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
