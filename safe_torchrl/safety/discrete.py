@@ -45,12 +45,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import TYPE_CHECKING, Mapping, Optional, Sequence, Tuple
 
 import torch
 
 from safe_torchrl.safety.barriers import _dot, _nearest, _pairs, _take, _with_speed_and_box
 from safe_torchrl.safety._validation import _is_finite, _is_int
+
+if TYPE_CHECKING:
+    from safe_torchrl.safety.bodies import Barrier
 
 __all__ = ["StepModel", "discrete_rows", "stopping_barriers", "decay_from_pole", "rounding_bound", "ROUNDING_GUARD"]
 
@@ -322,6 +325,7 @@ def discrete_rows(
     bounds: Optional[Tuple[Tuple[float, float], ...]] = None,
     n_rows: Optional[int] = None,
     state_eps: float = 0.0,
+    barriers: Sequence[Tuple["Barrier", Mapping[str, torch.Tensor]]] = (),
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """(G, h) of every drone's safety QP with the discrete-time rows (the module docstring).
 
@@ -332,8 +336,11 @@ def discrete_rows(
     of acceleration). A wall is a half-space the stopping segment must stay in, with the same
     row (share 1), so braking meets it too. ``state_eps``: the unit precision of the simulated
     state (``torch.finfo(dtype).eps`` of the simulator's dtype; 0: exact arithmetic), whose
-    rounding at the bodies' coordinates every guard covers (:func:`rounding_bound`). Options
-    are assumed checked (the layer checks them once, at construction).
+    rounding at the bodies' coordinates every guard covers (:func:`rounding_bound`). ``barriers``:
+    (:class:`~safe_torchrl.safety.bodies.Barrier`, its geometry) pairs, whose rows come after the walls,
+    one per body (at least ``max_obstacles`` of each kind, and every body within one period's motion), at
+    the safety distance r_d + the body's radius + margin. Options are assumed checked (the layer checks
+    them once, at construction).
     """
     *batch, n, d = position.shape
     device = position.device
@@ -408,4 +415,17 @@ def discrete_rows(
             G, h = row((nrm, m_i, m_i - level), 1.0, tolerance)
             rows_G.append(G)
             rows_h.append(h)
+    for barrier, geometry in barriers:
+        at = barrier.at_bodies(geometry, position.dtype, device)
+        nrm, m_i, top = barrier.separation(position.unsqueeze(-2), reach.unsqueeze(-2), at)
+        base = (drone_radius + margin + barrier.radius(at)) + torch.zeros_like(m_i)
+        inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (the bodies do not move)
+        terms = (nrm, m_i, m_i - top - base - inflation)
+        if max_obstacles is not None and max_obstacles < m_i.shape[-1]:
+            keep = _keep(terms[2], max_obstacles, motion)
+            terms = (_take(terms[0], keep), terms[1].gather(-1, keep), terms[2].gather(-1, keep))
+            tolerance = tolerance.gather(-1, keep)
+        G, h = row(terms, 1.0, tolerance)
+        rows_G.append(G)
+        rows_h.append(h)
     return _with_speed_and_box(rows_G, rows_h, velocity, u_max=u_max, v_max=v_max, k_v=k_v, n_rows=n_rows)

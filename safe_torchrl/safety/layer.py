@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Optional
+from typing import Dict, List, Optional, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -21,6 +21,7 @@ from safe_torchrl.safety._validation import (
     _is_finite,
     _require,
 )
+from safe_torchrl.safety.bodies import Barrier
 from safe_torchrl.safety.discrete import StepModel, decay_from_pole, discrete_rows
 # (_check_key stays importable from here, where it used to live)
 from safe_torchrl.safety.keys import (DIAGNOSTICS, STATE, UNSET, ShieldKeys, _check_key,  # noqa: F401
@@ -129,6 +130,12 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             step (instead of ``dt``), e.g. ``StepModel.semi_implicit`` (VMAS).
         bounds: per axis, None or (low, high) (either may be None): walls the drone's centre must
             stay within, as barrier rows on its stopping segment (rows="discrete" only).
+        barriers: more kinds of bodies to keep clear of (rows="discrete" only), each a
+            :class:`~safe_torchrl.safety.bodies.Barrier`: :class:`~safe_torchrl.safety.bodies.HalfSpaces`,
+            :class:`~safe_torchrl.safety.bodies.Boxes`, :class:`~safe_torchrl.safety.bodies.Polygons`,
+            :class:`~safe_torchrl.safety.bodies.Segments`, or a user's own subclass. Their rows follow the
+            walls'; a barrier whose geometry is keyed adds its keys to ``in_keys`` (:meth:`project` takes
+            them as ``barrier_geometry``).
         keys: a :class:`~safe_torchrl.safety.ShieldKeys` (default: ``ShieldKeys()``, the keys above).
         action_key, out_action_key, position_key, velocity_key, obstacle_position_key,
             obstacle_radius_key, diagnostics_key: shorthand for the fields of ``keys`` above; each
@@ -189,6 +196,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         dt: Optional[float] = None,
         step_model: Optional[StepModel] = None,
         bounds: Optional[tuple] = None,
+        barriers: Sequence[Barrier] = (),
         keys: Optional[ShieldKeys] = None,
         action_key: NestedKey = UNSET,
         out_action_key: NestedKey = UNSET,
@@ -228,6 +236,12 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         bounds = _check_bounds(owner, bounds)
         if bounds is not None and rows != "discrete":
             raise ValueError(f"{owner}: bounds are rows of the discrete-time barrier: give rows='discrete', got rows={rows!r}")
+        barriers = tuple(barriers)
+        for b in barriers:
+            _require(isinstance(b, Barrier), owner, "barriers", "a sequence of Barrier (safe_torchrl.safety.bodies)", b)
+        if barriers and rows != "discrete":
+            raise ValueError(f"{owner}: barriers are rows of the discrete-time barrier: give rows='discrete', "
+                             f"got rows={rows!r}")
         if step_model is None and dt is not None:
             step_model = StepModel.zoh(float(dt))
         if rows == "continuous" and dt is not None:
@@ -248,6 +262,8 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
                      diagnostics=diagnostics_key)
         self._keys = _resolve_keys(owner, keys, given, _LAYER_KEY_ARGS)
         self.slack_mode = slack_mode
+        #: the kinds of bodies beyond the discs, teammates and walls
+        self.barriers = barriers
         self.escape_distance = None if escape_distance is None else float(escape_distance)
         self.row_kwargs = dict(
             drone_radius=float(drone_radius), margin=float(margin), u_max=float(u_max), v_max=float(v_max),
@@ -310,7 +326,8 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
 
     def _derive_keys(self) -> None:
         keys = self._keys
-        self.in_keys = [keys.nominal_action, *keys.state]
+        extra = [k for b in self.barriers for k in b.keys]
+        self.in_keys = [keys.nominal_action, *keys.state, *dict.fromkeys(k for k in extra if k not in keys.state)]
         self.out_keys = [keys.action, *keys.diagnostic_keys()]
 
     # Read-only views of :attr:`tensor_keys` under the constructor's names (one source of truth).
@@ -330,16 +347,26 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         return cls(**base)
 
     # ------------------------------------------------------------------ math
-    def rows(self, position, velocity, obstacle_position, obstacle_radius):
+    def barrier_geometry(self, tensordict: Optional[TensorDictBase] = None) -> List[Dict[str, torch.Tensor]]:
+        """Each barrier's geometry (:meth:`Barrier.geometry`): the fixed one, and the keyed one read from ``tensordict``."""
+        return [b.geometry(tensordict) for b in self.barriers]
+
+    def rows(self, position, velocity, obstacle_position, obstacle_radius, barrier_geometry=None):
         """(G, h) of every drone's QP, [*B, N, m, d+1] and [*B, N, m], for the layer's rows and options."""
         _check_inputs(position, position, velocity, obstacle_position, obstacle_radius)
-        return self._rows(position, velocity, obstacle_position, obstacle_radius, state_dtype=position.dtype)
+        return self._rows(position, velocity, obstacle_position, obstacle_radius, state_dtype=position.dtype,
+                          barrier_geometry=barrier_geometry)
 
-    def _rows(self, position, velocity, obstacle_position, obstacle_radius, state_dtype):
+    def _rows(self, position, velocity, obstacle_position, obstacle_radius, state_dtype, barrier_geometry=None):
         if self.rows_mode == "discrete":
+            if barrier_geometry is None:
+                barrier_geometry = self.barrier_geometry()
+            if len(barrier_geometry) != len(self.barriers):
+                raise ValueError(f"barrier_geometry has {len(barrier_geometry)} entries for {len(self.barriers)} barriers")
             # the state arrives in the simulator's precision: the rows' guards cover its rounding
             return discrete_rows(position, velocity, obstacle_position, obstacle_radius, **self.discrete_kwargs,
-                                 state_eps=torch.finfo(state_dtype).eps)
+                                 state_eps=torch.finfo(state_dtype).eps,
+                                 barriers=tuple(zip(self.barriers, barrier_geometry)))
         return _hocbf_rows(position, velocity, obstacle_position, obstacle_radius, **self.row_kwargs)
 
     def project(
@@ -349,15 +376,17 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         velocity: torch.Tensor,
         obstacle_position: torch.Tensor,
         obstacle_radius: torch.Tensor,
+        barrier_geometry: Optional[Sequence[Dict[str, torch.Tensor]]] = None,
     ) -> dict:
-        """Safe action and diagnostics for plain tensors (shapes as the keys above)."""
+        """Safe action and diagnostics for plain tensors (shapes as the keys above); ``barrier_geometry``:
+        :meth:`barrier_geometry` of the tensordict, needed when a barrier's geometry is keyed."""
         start = time.perf_counter()
         try:
-            return self._project(nominal, position, velocity, obstacle_position, obstacle_radius)
+            return self._project(nominal, position, velocity, obstacle_position, obstacle_radius, barrier_geometry)
         finally:
             self.solve_seconds += time.perf_counter() - start
 
-    def _project(self, nominal, position, velocity, obstacle_position, obstacle_radius) -> dict:
+    def _project(self, nominal, position, velocity, obstacle_position, obstacle_radius, barrier_geometry=None) -> dict:
         _check_inputs(nominal, position, velocity, obstacle_position, obstacle_radius)
         dtype = nominal.dtype
         sd = self.solver_dtype
@@ -365,7 +394,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
             nominal, position, velocity = nominal.detach(), position.detach(), velocity.detach()
         d = nominal.shape[-1]
         state = [x.to(sd) for x in (position, velocity, obstacle_position, obstacle_radius)]
-        G, h = self._rows(*state, state_dtype=position.dtype)
+        G, h = self._rows(*state, state_dtype=position.dtype, barrier_geometry=barrier_geometry)
         # Into the box first: beyond it the nominal asks for nothing executable, and a nominal far
         # outside would otherwise drive the soft stage's slack (and the QP's round-off) with its size.
         u_max = self.row_kwargs["u_max"]
@@ -409,7 +438,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"HOCBFSafetyLayer needs the keys {missing}, missing from the tensordict")
-        out = self.project(*(tensordict.get(k) for k in self.in_keys))
+        n_state = 1 + len(self._keys.state)
+        out = self.project(*(tensordict.get(k) for k in self.in_keys[:n_state]),
+                           barrier_geometry=self.barrier_geometry(tensordict))
         tensordict.set(self._keys.action, out.pop("action"))
         for key, name in zip(self._keys.diagnostic_keys(), DIAGNOSTICS):
             tensordict.set(key, out[name])

@@ -237,7 +237,8 @@ class HOCBFSafetyTransform(Transform):
         if any(getattr(self.layer.tensor_keys, f) != k for f, k in shared.items()):
             self.layer.set_keys(**shared)
         self._keys = keys
-        self.in_keys_inv = [keys.action, *keys.state]
+        self.in_keys_inv = [keys.action, *keys.state,
+                            *dict.fromkeys(k for b in self.layer.barriers for k in b.keys if k not in keys.state)]
         self.out_keys_inv = [keys.action]
         self._diag_keys = keys.diagnostic_keys()
         self._intervention_key = self._diag_keys[_DIAGNOSTICS.index("intervention")]
@@ -251,7 +252,8 @@ class HOCBFSafetyTransform(Transform):
         missing = [k for k in [self.action_key, *self._keys.state] if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"HOCBFSafetyTransform needs the keys {missing}, missing from the tensordict")
-        return self.layer.project(tensordict.get(self.action_key), *(tensordict.get(k) for k in self._keys.state))
+        return self.layer.project(tensordict.get(self.action_key), *(tensordict.get(k) for k in self._keys.state),
+                                  barrier_geometry=self.layer.barrier_geometry(tensordict))
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = self._shield(tensordict)
