@@ -52,7 +52,7 @@ exploration:
 
 eval:
   episodes: 100
-  interval: 25           # iterations between evaluations (and at the end)
+  interval: 50           # iterations between evaluations (and at the end)
   seed: 1000
 
 logger:
