@@ -4,12 +4,22 @@
     python benchmarks/bench_discrete.py --quick    # 8 scenes per cell, continuous rows only on one period
     python benchmarks/bench_discrete.py --out benchmarks/results/bench_discrete.json   # the committed reference
     python benchmarks/bench_discrete.py --large 300 --out benchmarks/results/bench_discrete_large.json
+    python benchmarks/bench_discrete.py --bodies 64 --out benchmarks/results/bench_discrete_bodies.json
 
 ``--large K``: instead, K random configurations in large worlds at margin 0 (20-1,000 km, drones of
 0.5-10 m, speeds that cross a good part of the world in an episode, each with one of the three
 nominals), where the simulator's float32 rounding at the drones' coordinates exceeds a guard
 relative to the safety distance: the default rows, and beside them the same rows with the
 rounding term of their guard removed (``rounding_bound`` at 0: the guard before it existed).
+
+``--bodies K``: instead, K random configurations of the bodies beyond discs
+(``safe_torchrl.safety.bodies``): rotated boxes and 3-D boxes, convex polygons, segments (capsules)
+and half-spaces, a random mix of them in each, 2-D and 3-D, 3 or 8 drones with one radius or mixed
+radii, dt up to 2 s, margin 0, each with one nominal (random at twice the box, full thrust at each
+drone's target across the world, or at the nearest body). The state is the env's float32 step
+(``integrate``); the starts are safe, at rest. Contacts are counted from each body's exact point
+distance (``Barrier.distance``): a sampled centre nearer a body than its drone's radius, or two
+drones nearer than the sum of their radii.
 
 Margin 0 (the paper has none), from the env's safe starts, with nominal actions random (2× the
 box) or adversarial (5× thrust at the nearest obstacle / at the swarm's centre). The grid:
@@ -39,7 +49,8 @@ import torch
 from tqdm import tqdm
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
-from safe_torchrl.safety import HOCBFSafetyTransform, discrete
+from safe_torchrl.envs.dynamics import integrate
+from safe_torchrl.safety import Boxes, HalfSpaces, HOCBFSafetyLayer, HOCBFSafetyTransform, Polygons, Segments, discrete
 from safe_torchrl.testing.invariance import POLICIES
 
 DTS = (0.25, 0.5, 1.0, 2.0)
@@ -152,10 +163,149 @@ def large_worlds(configs: int, envs: int, seed: int, out: str) -> None:
     print(f"wrote {out}")
 
 
+def _draw_bodies(g: torch.Generator, d: int) -> list:
+    """A random mix (at least one kind) of boxes, polygons (2-D), segments and half-spaces in a 3 km world, 3 of each."""
+    rand = lambda *shape: torch.rand(*shape, generator=g, dtype=torch.float64)  # noqa: E731
+    k, kinds = 3, []
+    while not kinds:
+        if float(rand(())) < 0.6:
+            q, _ = torch.linalg.qr(torch.randn(k, d, d, generator=g, dtype=torch.float64))
+            kinds.append(Boxes(3 * rand(k, d), 0.05 + 0.3 * rand(k, d), rotation=q, radius=0.05 * rand(k)))
+        if d == 2 and float(rand(())) < 0.5:
+            angle = (2 * math.pi * rand(k, 6)).sort(-1).values
+            axes = 0.1 + 0.3 * rand(k, 1, 2)
+            vertices = torch.stack([angle.cos(), angle.sin()], -1) * axes + 3 * rand(k, 1, 2)
+            kinds.append(Polygons(vertices, radius=0.03 * rand(k)))
+        if float(rand(())) < 0.5:
+            a = 3 * rand(k, d)
+            kinds.append(Segments(a, a + 0.8 * (2 * rand(k, d) - 1), radius=0.03 * rand(k)))
+        if float(rand(())) < 0.4:
+            normal = torch.randn(k, d, generator=g, dtype=torch.float64)
+            normal = normal / normal.norm(dim=-1, keepdim=True)
+            # each plane 1.4-1.8 km from the world's centre: the forbidden side clips a corner or an edge
+            kinds.append(HalfSpaces(normal, (normal * 1.5).sum(-1) - (1.4 + 0.4 * rand(k))))
+    return kinds
+
+
+def _body_gaps(position, kinds, geometries, radii):
+    """[B, N]: each drone's smallest distance to a body less its own radius, and to a teammate less r_i + r_j."""
+    p = position.to(torch.float64)
+    gap = torch.stack([b.distance(p, geo).amin(-1) for b, geo in zip(kinds, geometries)]).amin(0) - radii
+    team = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) - (radii.unsqueeze(-1) + radii)
+    team = team + 1e9 * torch.eye(p.shape[-2], dtype=p.dtype)
+    return torch.minimum(gap, team.amin(-1))
+
+
+def bodies(configs: int, envs: int, steps: int, seed: int, out: str) -> None:
+    """The ``--bodies`` grid (module docstring)."""
+    g = torch.Generator().manual_seed(seed)
+    pick = lambda options: options[int(torch.randint(len(options), (), generator=g))]  # noqa: E731
+    rows, start_all = [], time.perf_counter()
+    for k in tqdm(range(configs), desc="configurations"):
+        d, n, dt, pole, u_max = pick((2, 3)), pick((3, 8)), pick(DTS), pick(POLES), pick(U_MAX)
+        nominal = pick(("random", "at_target", "at_nearest_body"))
+        mixed = bool(torch.rand((), generator=g) < 0.5)
+        sc = DroneScenario(dim=d, n_drones=n, n_obstacles=0, world_size=3.0, barrier_margin=0.0, dt=dt, u_max=u_max,
+                           max_steps=steps, observation="paper")
+        radii = (0.02 + 0.08 * torch.rand(n, generator=g, dtype=torch.float64)) if mixed \
+            else torch.full((n,), sc.drone_radius, dtype=torch.float64)
+        kinds = _draw_bodies(g, d)
+        layer = HOCBFSafetyLayer.from_scenario(sc, drone_radius=radii if mixed else sc.drone_radius, barriers=kinds,
+                                               poles=(pole, pole), escape_distance=None, differentiable=False)
+        geometries = [b.at_bodies(b.geometry(), torch.float64, "cpu") for b in kinds]
+        # safe starts at rest: each drone drawn until it is clear of every body and of the drones before it
+        p = torch.empty(envs, n, d, dtype=torch.float64)
+        for i in range(n):
+            todo = torch.ones(envs, dtype=torch.bool)
+            for _ in range(2000):
+                cand = 3 * torch.rand(envs, 1, d, generator=g, dtype=torch.float64)
+                near = torch.stack([b.distance(cand, geo).amin(-1) for b, geo in zip(kinds, geometries)]).amin(0)[:, 0]
+                ok = near > radii[i] * 1.001 + 1e-6
+                if i:
+                    ok &= ((cand - p[:, :i]).norm(dim=-1) > (radii[:i] + radii[i]) * 1.001 + 1e-6).all(-1)
+                take = ok & todo
+                p[take, i] = cand[take, 0]
+                todo &= ~take
+                if not bool(todo.any()):
+                    break
+            assert not bool(todo.any()), "could not draw a safe start"
+        position, velocity = p.to(torch.float32), torch.zeros(envs, n, d)
+        target = 3 * torch.rand(envs, n, d, generator=g)
+        counts = dict(agent_steps=0, contact_steps=0, contact_steps_healthy=0, slack_steps=0, qp_not_ok=0)
+        smallest = float("inf")
+        with torch.no_grad():
+            for _ in range(steps):
+                if nominal == "random":
+                    u = (torch.rand(position.shape, generator=g) * 2 - 1) * 2 * u_max
+                else:
+                    aim = target if nominal == "at_target" else _nearest_body_point(position, kinds, geometries)
+                    way = aim - position
+                    u = 5 * u_max * way / way.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+                empty = position.new_zeros(envs, 0, d), position.new_zeros(envs, 0)
+                shielded = layer.project(u, position, velocity, *empty)
+                position, velocity = integrate(position, velocity, shielded["action"], dt, sc.v_max)
+                gap = _body_gaps(position, kinds, geometries, radii)
+                contact = gap < 0
+                slack = shielded["slack"].squeeze(-1) > 0
+                healthy = ~slack & shielded["qp_ok"].squeeze(-1)
+                counts["agent_steps"] += contact.numel()
+                counts["contact_steps"] += int(contact.sum())
+                counts["contact_steps_healthy"] += int((contact & healthy).sum())
+                counts["slack_steps"] += int(slack.sum())
+                counts["qp_not_ok"] += int((~shielded["qp_ok"]).sum())
+                smallest = min(smallest, float(gap.min()))
+        rows.append({"config": k, "dim": d, "n_drones": n, "dt": dt, "poles": pole, "u_max": u_max, "nominal": nominal,
+                     "mixed_radii": mixed, "kinds": [type(b).__name__ for b in kinds], **counts,
+                     "min_clearance": smallest})
+    total = {key: sum(r[key] for r in rows) for key in
+             ("agent_steps", "contact_steps", "contact_steps_healthy", "slack_steps", "qp_not_ok")}
+    print("\n| kind | configurations | agent-steps | contact-steps | of them healthy | slack share | smallest clearance (m) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    summary = {}
+    for kind in ("Boxes", "Polygons", "Segments", "HalfSpaces", "mixed radii", "all"):
+        sel = [r for r in rows if kind == "all" or kind in r["kinds"] or (kind == "mixed radii" and r["mixed_radii"])]
+        if not sel:
+            continue
+        s = summary[kind] = {"configurations": len(sel), **{key: sum(r[key] for r in sel) for key in total},
+                             "min_clearance": min(r["min_clearance"] for r in sel)}
+        print(f"| {kind} | {s['configurations']} | {s['agent_steps']:,} | {s['contact_steps']:,} | "
+              f"{s['contact_steps_healthy']:,} | {s['slack_steps'] / s['agent_steps']:.2e} | {s['min_clearance'] * 1e3:+.2f} |")
+    result = {"benchmark": "bench_discrete --bodies", "configurations": configs, "envs": envs, "steps": steps,
+              "seed": seed, "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+              "seconds": time.perf_counter() - start_all, "summary": summary, "rows": rows}
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+
+
+def _nearest_body_point(position, kinds, geometries):
+    """A point to push each drone at: the centre of the nearest box, polygon or segment (or a far point
+    behind the nearest half-space's plane)."""
+    p = position.to(torch.float64)
+    best, where = None, None
+    for b, geo in zip(kinds, geometries):
+        dist = b.distance(p, geo)  # [B, N, K]
+        if isinstance(b, HalfSpaces):
+            n = geo["normal"].expand(*dist.shape, p.shape[-1])
+            point = p.unsqueeze(-2) - (dist.unsqueeze(-1) + 1.0) * n
+        else:
+            point = b.centre(geo).expand(*dist.shape, p.shape[-1])
+        near, idx = dist.min(-1)
+        pt = point.gather(-2, idx[..., None, None].expand(*idx.shape, 1, p.shape[-1])).squeeze(-2)
+        if best is None:
+            best, where = near, pt
+        else:
+            closer = (near < best).unsqueeze(-1)
+            best, where = torch.minimum(near, best), torch.where(closer, pt, where)
+    return where.to(position.dtype)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--large", type=int, default=0, metavar="K", help="K random large-world configurations instead")
+    parser.add_argument("--bodies", type=int, default=0, metavar="K",
+                        help="K random configurations of boxes, polygons, segments and half-spaces instead")
     parser.add_argument("--envs", type=int, default=None,
                         help="scenes per cell (24; 8 with --quick) or per --large configuration (8)")
     parser.add_argument("--steps", type=int, default=150)
@@ -163,6 +313,9 @@ def main() -> None:
     parser.add_argument("--out", default=str(OUT / "bench_discrete.json"))
     args = parser.parse_args()
     torch.set_num_threads(2)
+    if args.bodies:
+        out = args.out if args.out != str(OUT / "bench_discrete.json") else str(OUT / "bench_discrete_bodies.json")
+        return bodies(args.bodies, args.envs or 128, args.steps, args.seed, out)
     if args.large:
         out = args.out if args.out != str(OUT / "bench_discrete.json") else str(OUT / "bench_discrete_large.json")
         return large_worlds(args.large, args.envs or 8, args.seed, out)

@@ -40,8 +40,14 @@ substeps, ``v ← (1 − c)·v`` once (c = ``drag``), then S times ``v ← v + (
 Agents with ``collide=False`` get no rows and are left out of the contact count; agents moved by an
 ``action_script`` are refused by :class:`VmasShield` (no row bounds a script). Not covered: action
 noise (``u_noise``), movable landmarks (ignored), non-holonomic agents (rejected). Agents of
-different radii share the largest radius; in the shield's rows a Box or Line landmark is enclosed
-by its circumscribed circle (``("obstacles", "radius")``); the box is the smallest over agents.
+different radii keep their own (r_i + r_j + margin apart; the continuous rows give every agent the largest);
+the box is the smallest over agents. With the discrete
+rows (``exact_shapes=True``, the default) the shield's rows see each landmark as its own shape: a
+Sphere as a disc, a Box as a rotated :class:`~safe_torchrl.safety.bodies.Boxes` body and a Line (and
+each side of a hollow Box) as a :class:`~safe_torchrl.safety.bodies.Segments` body, both with VMAS's
+``LINE_MIN_DIST`` skin as their radius; ``exact_shapes=False`` and the continuous rows enclose a Box
+or Line by its circumscribed circle (``("obstacles", "radius")``), which is conservative and closes
+gaps narrower than those circles (VMAS's ``passage``).
 
 Counting contacts
 -----------------
@@ -103,6 +109,7 @@ from safe_torchrl.safety._validation import (
     _check_positive,
     _require,
 )
+from safe_torchrl.safety.bodies import Boxes, Segments
 from safe_torchrl.safety.discrete import StepModel
 from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view
@@ -737,6 +744,65 @@ def _bounds(world):
 
 
 # ---------------------------------------------------------------------------------------------- shield
+class _LandmarkShapes:
+    """How the shield's rows see a world's static landmarks: which are discs (indices into the obstacles), and the
+    Boxes and Segments bodies of the others, with their per-scene geometry (centres and rotations change at reset)."""
+
+    _BOX = (("obstacles", "box_centre"), ("obstacles", "box_rotation"))  # (never read: the geometry is passed)
+    _SEGMENT = (("obstacles", "segment_start"), ("obstacles", "segment_end"))
+
+    def __init__(self, obstacles: list, exact: bool, device) -> None:
+        self.obstacles = obstacles
+        discs, boxes, segments = [], [], []  # segments: (landmark index, local start, local end)
+        for j, o in enumerate(obstacles):
+            shape = o.shape
+            if not exact or isinstance(shape, Sphere):
+                discs.append(j)
+            elif isinstance(shape, Box) and not shape.hollow:
+                boxes.append(j)
+            elif isinstance(shape, Box):  # a hollow box: its four sides
+                hx, hy = float(shape.length) / 2, float(shape.width) / 2
+                corners = [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+                segments += [(j, corners[k], corners[(k + 1) % 4]) for k in range(4)]
+            else:  # a Line along its rotation
+                half = float(shape.length) / 2
+                segments.append((j, (-half, 0.0), (half, 0.0)))
+        skin = float(_vmas_core.LINE_MIN_DIST) if exact else 0.0
+        self.discs = torch.tensor(discs, dtype=torch.long, device=device)
+        self.boxes = torch.tensor(boxes, dtype=torch.long, device=device)
+        self.segment_of = torch.tensor([j for j, _, _ in segments], dtype=torch.long, device=device)
+        self.segment_ends = torch.tensor([[a, b] for _, a, b in segments], dtype=torch.float64, device=device).view(-1, 2, 2)
+        self.barriers = []
+        self.skin = torch.tensor([skin], dtype=torch.float64)
+        if boxes:
+            self.box_half = torch.tensor([[float(obstacles[j].shape.length) / 2, float(obstacles[j].shape.width) / 2]
+                                 for j in boxes], dtype=torch.float64)
+            self.barriers.append(Boxes(centre=self._BOX[0], half_size=self.box_half, rotation=self._BOX[1], radius=skin))
+        if segments:
+            self.barriers.append(Segments(start=self._SEGMENT[0], end=self._SEGMENT[1], radius=skin))
+
+    def geometry(self, obstacle_position: torch.Tensor, world) -> list:
+        """The barriers' geometry for the scenes' landmark positions [B, M, 2] and the world's rotations."""
+        if not self.barriers:
+            return []
+        rot = torch.cat([o.state.rot for o in self.obstacles], dim=-1).to(obstacle_position)  # [B, M]
+        cos, sin = rot.cos(), rot.sin()
+        R = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # [B, M, 2, 2]
+        out = []
+        if self.boxes.numel():
+            idx = self.boxes.to(rot.device)
+            out.append({"centre": obstacle_position.index_select(-2, idx), "half_size": self.box_half,
+                        "rotation": R.index_select(-3, idx), "radius": self.skin})
+        if self.segment_of.numel():
+            idx = self.segment_of.to(rot.device)
+            c, Rs = obstacle_position.index_select(-2, idx), R.index_select(-3, idx)  # [B, S, 2], [B, S, 2, 2]
+            ends = self.segment_ends.to(obstacle_position)
+            start = c + (Rs @ ends[:, 0].unsqueeze(-1)).squeeze(-1)
+            end = c + (Rs @ ends[:, 1].unsqueeze(-1)).squeeze(-1)
+            out.append({"start": start, "end": end, "radius": self.skin})
+        return out
+
+
 class VmasShield(VmasState):
     """Shields a VMAS env: every holonomic agent's force is projected onto the HOCBF-safe set.
 
@@ -750,10 +816,11 @@ class VmasShield(VmasState):
     ``("next", *safe_action_key)``, the shield's ``slack``/``intervention`` (in m/s²)/
     ``active_rows``/``qp_ok`` are under ``("next", *diagnostics_key)``.
 
-    The scene's numbers are read from the world: the contact distance uses the largest agent
-    radius and each obstacle's ``("obstacles", "radius")``, the enclosing circle (a Box's or Line's
-    circumscribed one, a conservative model; the contact count itself is exact, see
-    :func:`clearance`); ``u_max`` is the smallest ``u_range·μ/m``; ``v_max``
+    The scene's numbers are read from the world: each agent keeps its own radius (with the continuous
+    rows, the largest); a Sphere landmark is a disc of its radius, a Box and a Line (each side of a hollow Box)
+    their exact shapes with VMAS's skin (``exact_shapes``; the module docstring), or with
+    ``exact_shapes=False`` (and the continuous rows) the enclosing circle ``("obstacles", "radius")``,
+    a conservative model (the contact count itself is exact either way, see :func:`clearance`); ``u_max`` is the smallest ``u_range·μ/m``; ``v_max``
     defaults to 1.25 × the fastest speed VMAS can reach (``max_speed``, ``v_range``·√2, or the
     drag-limited √2·u_max·dt/c), so the speed row stays out of the way.
 
@@ -765,6 +832,8 @@ class VmasShield(VmasState):
             the continuous-time rows only).
         rows: ``"discrete"`` (default; exact for VMAS's step, world bounds as walls) or
             ``"continuous"`` (see the module docstring).
+        exact_shapes: with the discrete rows, Box and Line landmarks as their own shapes (default True),
+            or as their circumscribed circles (False).
         action_key, safe_action_key, diagnostics_key: where the action, the executed action and
             the diagnostics live (``keys.action``, ``keys.safe_action``, ``keys.diagnostics``; the
             state, contact and clearance keys as in :class:`VmasState`).
@@ -811,6 +880,7 @@ class VmasShield(VmasState):
         drone_radius: Optional[float] = None,
         team_mode: str = "velocity",
         rows: str = "discrete",
+        exact_shapes: bool = True,
         group: str = "agents",
         action_key: NestedKey = UNSET,
         safe_action_key: NestedKey = UNSET,
@@ -832,7 +902,8 @@ class VmasShield(VmasState):
             _check_positive(owner, name, value, optional=True)
         _check_choice(owner, "team_mode", team_mode, _TEAM_MODES)
         _check_choice(owner, "rows", rows, ("discrete", "continuous"))
-        for name in ("step_model", "dt", "bounds"):
+        _require(isinstance(exact_shapes, bool), owner, "exact_shapes", "a bool", exact_shapes)
+        for name in ("step_model", "dt", "bounds", "barriers"):
             if name in layer_kwargs:
                 raise ValueError(f"{owner}: {name} is read from the VMAS world, got {layer_kwargs[name]!r}")
         given = dict(action=action_key, safe_action=safe_action_key, diagnostics=diagnostics_key,
@@ -851,7 +922,9 @@ class VmasShield(VmasState):
                          team_mode=team_mode, rows=rows, step_model=StepModel.zoh(1.0) if rows == "discrete" else None,
                          **{**self._LAYER_DEFAULTS, **layer_kwargs})
         self._options = dict(margin=float(margin), poles=tuple(poles), u_max=u_max, v_max=v_max,
-                             drone_radius=drone_radius, team_mode=team_mode, rows=rows, layer_kwargs=layer_kwargs)
+                             drone_radius=drone_radius, team_mode=team_mode, rows=rows, layer_kwargs=layer_kwargs,
+                             exact_shapes=exact_shapes and rows == "discrete")
+        self._shapes: Optional[_LandmarkShapes] = None
         self._layer: Optional[HOCBFSafetyLayer] = None
         self._scale: Optional[torch.Tensor] = None  # [N, 2]: a = x · scale
         self._x_max: Optional[torch.Tensor] = None  # [N, 2]: |x| ≤ x_max
@@ -909,8 +982,15 @@ class VmasShield(VmasState):
         o = self._options
         u_max = float((x_max * self._scale).min()) if o["u_max"] is None else float(o["u_max"])
         v_max = self._reachable_speed(world, agents, self._scale * x_max) * 1.25 if o["v_max"] is None else float(o["v_max"])
-        radius = max((_radius(a) for a in agents if a.collide), default=_radius(agents[0])) \
-            if o["drone_radius"] is None else float(o["drone_radius"])
+        # each colliding agent's own radius (the layer's drones are those agents), one number where they agree; the
+        # continuous rows take one radius, the largest
+        own = [_radius(a) for a in agents if a.collide] or [_radius(agents[0])]
+        if o["drone_radius"] is not None:
+            radius = float(o["drone_radius"])
+        elif len(set(own)) == 1 or o["rows"] != "discrete":
+            radius = max(own)
+        else:
+            radius = torch.tensor(own, dtype=torch.float64)
         kwargs = {**self._LAYER_DEFAULTS, **o["layer_kwargs"]}
         bounds = _bounds(world)
         if o["rows"] == "discrete":
@@ -926,6 +1006,8 @@ class VmasShield(VmasState):
                 RuntimeWarning, stacklevel=2)
         collide = [i for i, a in enumerate(agents) if a.collide]
         self._colliding = None if len(collide) == len(agents) else torch.tensor(collide, dtype=torch.long, device=dev)
+        self._shapes = _LandmarkShapes(_obstacles(world), exact=o["exact_shapes"], device=dev)
+        kwargs["barriers"] = self._shapes.barriers
         self._layer = HOCBFSafetyLayer(
             drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],
             team_mode=o["team_mode"], rows=o["rows"],
@@ -967,13 +1049,17 @@ class VmasShield(VmasState):
         scale, x_max = self._scale.to(action.device), self._x_max.to(action.device)
         nominal = action[..., :2].clamp(-x_max, x_max) * scale
         position, velocity = position.to(nominal.dtype), velocity.to(nominal.dtype)
-        obstacles = (obstacle_position.to(nominal.dtype), obstacle_radius.to(nominal.dtype))
+        shapes = self._shapes
+        discs = shapes.discs.to(action.device)
+        obstacles = (obstacle_position.index_select(-2, discs).to(nominal.dtype),
+                     obstacle_radius.index_select(-1, discs).to(nominal.dtype))
+        geometry = shapes.geometry(obstacle_position.to(nominal.dtype), self.world)
         if self._colliding is None:
-            out = layer.project(nominal, position, velocity, *obstacles)
+            out = layer.project(nominal, position, velocity, *obstacles, barrier_geometry=geometry)
         else:  # agents that do not collide pass through everything: no rows, their action as given
             idx = self._colliding.to(action.device)
             part = layer.project(nominal.index_select(-2, idx), position.index_select(-2, idx),
-                                 velocity.index_select(-2, idx), *obstacles)
+                                 velocity.index_select(-2, idx), *obstacles, barrier_geometry=geometry)
             out = quiet_diagnostics(list(_DIAGNOSTICS), (*nominal.shape[:-1], 1), nominal.dtype, nominal.device)
             out["action"] = nominal.clone()
             for name, value in part.items():  # (the others keep intervention 0, slack 0, qp_ok True)

@@ -147,6 +147,11 @@ class Barrier(ABC):
         M may bound the body's support from above; n must be unit or zero (a zero n leaves the row to the slack).
         """
 
+    def distance(self, point: torch.Tensor, geometry: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Each point's signed distance to each body's surface, radius included ([*B, N, d] → [*B, N, K]; < 0 inside):
+        what a contact count compares with a drone's radius. ``geometry`` from :meth:`at_bodies`."""
+        raise NotImplementedError(f"{type(self).__name__} does not give point distances (only its rows)")
+
     def __repr__(self) -> str:
         parts = [f"{k}={v!r}" if not torch.is_tensor(v) else f"{k}=[{', '.join(map(str, v.shape))}]"
                  for k, v in self._geometry.items()]
@@ -220,6 +225,11 @@ class HalfSpaces(Barrier):
         n = n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)  # (keyed normals too)
         n = n.expand(torch.broadcast_shapes(start.shape, n.shape))  # [*B, N, K, d]
         return n, _lowest(n, start, reach), geometry["offset"].expand(n.shape[:-1])
+
+    def distance(self, point, geometry):
+        n = geometry["normal"]
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
+        return _dot(point.unsqueeze(-2), n) - geometry["offset"]
 
 
 class Boxes(ConvexBarrier):
@@ -333,6 +343,12 @@ class Boxes(ConvexBarrier):
         local = self._local(n, geometry)
         return _dot(n, geometry["centre"]) + _dot(local.abs(), geometry["half_size"])
 
+    def distance(self, point, geometry):
+        q = self._local(point.unsqueeze(-2) - geometry["centre"], geometry)
+        excess = q.abs() - geometry["half_size"]
+        outside = excess.clamp_min(0).norm(dim=-1)
+        return torch.where(outside > 0, outside, excess.amax(-1)) - geometry["radius"]
+
 
 class Polygons(ConvexBarrier):
     """Convex polygons in 2-D, each given by its V vertices in order (either orientation), optionally rounded.
@@ -392,6 +408,17 @@ class Polygons(ConvexBarrier):
         v = geometry["vertices"]
         return (n.unsqueeze(-2) * v).sum(-1).amax(-1)
 
+    def distance(self, point, geometry):
+        v = geometry["vertices"]
+        edges = v.roll(-1, -2) - v
+        q = point.unsqueeze(-2).unsqueeze(-2)  # [*B, N, 1, 1, 2] against [..., K, V, 2]
+        t = (_dot(q - v, edges) / _dot(edges, edges).clamp_min(torch.finfo(v.dtype).tiny)).clamp(0, 1)
+        to_edge = (q - v - t.unsqueeze(-1) * edges).norm(dim=-1).amin(-1)
+        w = q - v
+        cross = edges[..., 0] * w[..., 1] - edges[..., 1] * w[..., 0]
+        inside = (cross >= 0).all(-1) | (cross <= 0).all(-1)
+        return torch.where(inside, -to_edge, to_edge) - geometry["radius"]
+
 
 class Segments(ConvexBarrier):
     """Segments [a_k, b_k] (VMAS ``Line`` landmarks), optionally capsules of a radius.
@@ -433,3 +460,10 @@ class Segments(ConvexBarrier):
 
     def support(self, n, geometry):
         return torch.maximum(_dot(n, geometry["start"]), _dot(n, geometry["end"]))
+
+    def distance(self, point, geometry):
+        a, b = geometry["start"], geometry["end"]
+        q = point.unsqueeze(-2)
+        ab = b - a
+        t = (_dot(q - a, ab) / _dot(ab, ab).clamp_min(torch.finfo(ab.dtype).tiny)).clamp(0, 1)
+        return (q - a - t.unsqueeze(-1) * ab).norm(dim=-1) - geometry["radius"]

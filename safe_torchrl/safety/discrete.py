@@ -294,11 +294,24 @@ def stopping_barriers(position, velocity, obstacle_position, obstacle_radius, *,
     """
     reach = c * velocity
     n_drones = position.shape[-2]
-    delta_o = drone_radius + obstacle_radius.unsqueeze(-2) + margin
+    mine, pair = _radii(drone_radius, position)
+    delta_o = mine + obstacle_radius.unsqueeze(-2) + margin
     _, _, g_o = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacle_position.unsqueeze(-3), delta_o)
     other = _others(n_drones, position.device).expand(*position.shape[:-2], n_drones, n_drones - 1)
-    _, _, g_t = _team_terms(position, reach, other, 2 * drone_radius + margin)
+    _, _, g_t = _team_terms(position, reach, other, pair(other) + margin)
     return g_o, g_t
+
+
+def _radii(drone_radius, position):
+    """(r_i broadcastable to [*B, N, K], a function of the teammate indices [*B, N, K] giving r_i + r_j) for one
+    radius (a number) or one per drone ([N])."""
+    if not torch.is_tensor(drone_radius):
+        return drone_radius, lambda other: 2 * drone_radius
+    n = position.shape[-2]
+    if drone_radius.shape != (n,):
+        raise ValueError(f"the per-drone radii are {tuple(drone_radius.shape)} for {n} drones")
+    r = drone_radius.to(dtype=position.dtype, device=position.device)
+    return r.unsqueeze(-1), lambda other: r.unsqueeze(-1) + r[other]
 
 
 def _others(n: int, device) -> torch.Tensor:
@@ -312,7 +325,7 @@ def discrete_rows(
     obstacle_position: torch.Tensor,
     obstacle_radius: torch.Tensor,
     *,
-    drone_radius: float,
+    drone_radius: "float | torch.Tensor",
     margin: float,
     u_max: float,
     v_max: float,
@@ -329,7 +342,9 @@ def discrete_rows(
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """(G, h) of every drone's safety QP with the discrete-time rows (the module docstring).
 
-    Same layout as :func:`~safe_torchrl.safety.barriers.hocbf_rows`: obstacle rows, teammate
+    ``drone_radius``: one radius, or one per drone ([N]: drone i keeps r_i + r_j + margin from teammate j,
+    r_i + R_k + margin from obstacle k). Same layout as :func:`~safe_torchrl.safety.barriers.hocbf_rows`:
+    obstacle rows, teammate
     rows, then with ``bounds`` (per axis, (low, high) or None, for the drone's centre) two wall
     rows per bounded axis, the speed row, 2·d box rows, then inert padding to ``n_rows``;
     G [*B, N, m, d+1], h [*B, N, m]; the last column is −1 on barrier rows (the slack, in units
@@ -344,6 +359,7 @@ def discrete_rows(
     """
     *batch, n, d = position.shape
     device = position.device
+    mine, pair = _radii(drone_radius, position)  # r_i, and r_i + r_j of a pair
     c = step.segment_gain(v_max, u_max)
     reach = c * velocity
     rows_G, rows_h = [], []
@@ -361,7 +377,7 @@ def discrete_rows(
 
     if obstacle_position.shape[-2] > 0:
         m = obstacle_position.shape[-2]
-        base = (drone_radius + obstacle_radius.unsqueeze(-2) + margin).expand(*batch, n, m)
+        base = (mine + obstacle_radius.unsqueeze(-2) + margin).expand(*batch, n, m)
         inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (obstacles do not move)
         delta = base + inflation
         terms = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacle_position.unsqueeze(-3), delta)
@@ -380,7 +396,7 @@ def discrete_rows(
 
     if n > 1:
         other = _others(n, device).expand(*batch, n, n - 1)
-        base = 2 * drone_radius + margin
+        base = pair(other) + margin
         # both drones of a pair round: the pair's η is the sum, the same seen from either side
         pair_err = err.unsqueeze(-1) + err.gather(-1, other.flatten(-2)).view_as(other)
         inflation, tolerance = _guards(base, pair_err, gamma)
@@ -418,7 +434,7 @@ def discrete_rows(
     for barrier, geometry in barriers:
         at = barrier.at_bodies(geometry, position.dtype, device)
         nrm, m_i, top = barrier.separation(position.unsqueeze(-2), reach.unsqueeze(-2), at)
-        base = (drone_radius + margin + barrier.radius(at)) + torch.zeros_like(m_i)
+        base = (mine + margin + barrier.radius(at)) + torch.zeros_like(m_i)
         inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (the bodies do not move)
         terms = (nrm, m_i, m_i - top - base - inflation)
         if max_obstacles is not None and max_obstacles < m_i.shape[-1]:

@@ -89,7 +89,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         [*B, N, 1]. The other fields of ``keys`` are carried unused.
 
     Args:
-        drone_radius, margin, u_max, v_max: the scene (see :class:`DroneScenario`).
+        drone_radius, margin, u_max, v_max: the scene (see :class:`DroneScenario`). ``drone_radius`` may
+            also be one radius per drone (a sequence or tensor of N, rows="discrete"): drone i then keeps
+            r_i + r_j + margin from teammate j and r_i + R_k + margin from obstacle k (the deadlock escape
+            uses the largest).
         poles: real poles (p1, p2) of the HOCBF; or give ``k1``/``k2`` directly.
         k_v: gain of the speed row. slack_weight: K_ε.
         max_neighbours, max_obstacles, sensing_radius: bound the rows per drone (default
@@ -217,6 +220,9 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         elif team_mode == "velocity":
             raise ValueError(f"{owner}: team_mode='velocity' is parameterised by poles, not k1/k2")
         team_poles = poles if team_mode == "velocity" else None
+        radii = _drone_radii(owner, drone_radius, rows)
+        if radii is not None:  # the scalar options below see the largest (the escape's, the checks')
+            drone_radius = float(radii.max())
         _check_row_options(owner, drone_radius=drone_radius, margin=margin, u_max=u_max, v_max=v_max, k1=k1, k2=k2,
                            k_v=k_v, max_neighbours=max_neighbours, max_obstacles=max_obstacles,
                            sensing_radius=sensing_radius, team_mode=team_mode, team_poles=team_poles)
@@ -283,6 +289,10 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
                       "sensing_radius")
             self.discrete_kwargs = dict({k: self.row_kwargs[k] for k in shared}, step=step_model, bounds=bounds,
                                         gamma=decay_from_pole(slow, step_model.beta_u))
+            if radii is not None:
+                self.discrete_kwargs["drone_radius"] = radii
+        #: each drone's own radius [N] (None: all ``row_kwargs["drone_radius"]``)
+        self.drone_radii = radii
         #: wall time spent in :meth:`project` so far (the recipe reports the shield's time share)
         self.solve_seconds = 0.0
         self.backend, self.differentiable, self.solver_dtype = backend, bool(differentiable), solver_dtype
@@ -488,6 +498,24 @@ def escape(nominal, position, obstacle_position, obstacle_radius, drone_radius, 
         inward = (-_dot(u, normal)).clamp_min(0.0)
         out = out + ((weight * inward).unsqueeze(-1) * _tangent(normal)).sum(-2)
     return out
+
+
+def _drone_radii(owner: str, drone_radius, rows: str) -> Optional[torch.Tensor]:
+    """None for one radius (a number), or the checked per-drone radii [N] in float64."""
+    if torch.is_tensor(drone_radius) and drone_radius.dim() == 0:
+        return None
+    if not (torch.is_tensor(drone_radius) or isinstance(drone_radius, (list, tuple))):
+        return None  # a number (or something else, which the scalar checks refuse with its value)
+    try:
+        radii = torch.as_tensor(drone_radius, dtype=torch.float64).reshape(-1)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{owner}: drone_radius must be a number or one number per drone, got {drone_radius!r}") from None
+    if radii.numel() == 0 or not bool((torch.isfinite(radii) & (radii > 0)).all()):
+        raise ValueError(f"{owner}: every drone_radius must be finite and > 0, got {radii.tolist()}")
+    if rows != "discrete":
+        raise ValueError(f"{owner}: one radius per drone needs rows='discrete' (the continuous rows take one radius), "
+                         f"got rows={rows!r}")
+    return radii
 
 
 def _check_bounds(owner: str, bounds):

@@ -5,6 +5,9 @@ import pytest
 
 pytest.importorskip("vmas", reason="vmas is an optional extra (pip install 'safe_torchrl[vmas]')")
 
+import sys
+from pathlib import Path
+
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
@@ -124,3 +127,76 @@ def test_vmas_own_scenarios_stay_out_of_contact_and_off_the_walls(name):
         for axis, semidim in enumerate((world._x_semidim, world._y_semidim)):
             if semidim is not None:
                 assert bool((p[..., axis].abs() < semidim).all())
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # the probe's scenes and policies
+from probe_vmas_shapes import zero_policy  # noqa: E402
+
+
+def _line_scene_env(exact_shapes: bool, num_envs: int = 4):
+    from probe_vmas_shapes import line_scenario
+    return TransformedEnv(VmasEnv(line_scenario(), num_envs=num_envs, seed=0, max_steps=30),
+                          VmasShield(exact_shapes=exact_shapes))
+
+
+def test_the_shield_leaves_a_safe_start_beside_a_line_alone():
+    """Two agents at rest beside a Line, inside its circumscribed circle but clear of the segment, zero actions:
+    with the exact shapes the shield changes nothing and nobody moves; the circle model pushes them."""
+    for exact in (True, False):
+        env = _line_scene_env(exact)
+        td = env.rollout(30, policy=zero_policy(env), break_when_any_done=False)
+        moved = float((td["next", "agents", "position"] - td["agents", "position"][:, :1]).norm(dim=-1).max())
+        if exact:
+            assert int(td["next", "agents", "contact"].sum()) == 0
+            assert moved == 0.0 and float(td["next", "agents", "shield", "intervention"].max()) == 0.0
+        else:
+            assert moved > 0.01  # the circle reads the start as unsafe and pushes
+
+
+def test_passage_is_crossable_behind_the_exact_shield_with_no_contact():
+    """VMAS's passage (a wall of Boxes with one gap): a waypoint policy gets agents through behind the shield."""
+    from probe_vmas_shapes import passage_policy
+    env = TransformedEnv(VmasEnv("passage", num_envs=4, seed=0, max_steps=200), VmasShield())
+    td = env.rollout(200, policy=passage_policy(env), break_when_any_done=False)
+    assert int(td["next", "agents", "contact"].sum()) == 0
+    assert float((td["next", "agents", "shield", "slack"] > 0).float().mean()) == 0.0
+    y = td["next", "agents", "position"][:, -1, :, 1]
+    across = y > 0.1 + 0.034  # above the wall (half width 0.1) at the end, by more than an agent's radius
+    assert bool(across.any(-1).all())  # through the gap in every scene (the circles closed it: none did)
+
+
+def test_agents_of_different_radii_keep_their_own():
+    """Two small agents (r = 0.05) pushed at each other beside a large one (r = 0.25): the layer gets each agent's
+    radius, and the small pair closes to its own 0.1 + margin (the largest radius would hold it at 0.5), no contact."""
+    from vmas.simulator.core import Agent, Sphere, World
+    from vmas.simulator.scenario import BaseScenario
+
+    class Mixed(BaseScenario):
+        def make_world(self, batch_dim, device, **kwargs):
+            world = World(batch_dim, device, dt=0.1)
+            for i, r in enumerate((0.05, 0.05, 0.25)):
+                world.add_agent(Agent(name=f"agent_{i}", shape=Sphere(r), u_range=1.0))
+            return world
+
+        def reset_world_at(self, env_index=None):
+            for agent, x in zip(self.world.agents, ((-0.6, 0.0), (0.6, 0.0), (0.0, 1.0))):
+                agent.set_pos(torch.tensor(x, device=self.world.device), batch_index=env_index)
+
+        def observation(self, agent):
+            return agent.state.pos
+
+        def reward(self, agent):
+            return torch.zeros(self.world.batch_dim, device=self.world.device)
+
+    env = TransformedEnv(VmasEnv(Mixed(), num_envs=2, seed=0, max_steps=80), VmasShield())
+    assert env.transform.layer.drone_radii.tolist() == [0.05, 0.05, 0.25]
+
+    def inward(p):  # the two small agents at full force towards each other, the large one still
+        return torch.stack([torch.ones_like(p[..., 0, 0]), -torch.ones_like(p[..., 0, 0]),
+                            torch.zeros_like(p[..., 0, 0])], -1).unsqueeze(-1) * torch.tensor([1.0, 0.0])
+
+    td = env.rollout(80, policy=TensorDictModule(inward, in_keys=[("agents", "position")], out_keys=[("agents", "action")]),
+                     break_when_any_done=False)
+    assert int(td["next", "agents", "contact"].sum()) == 0
+    gap = (td["next", "agents", "position"][..., 0, :] - td["next", "agents", "position"][..., 1, :]).norm(dim=-1)
+    assert float(gap.min()) < 0.2  # their own 0.1 + margin, not the largest radius's 0.5

@@ -278,3 +278,41 @@ def test_bad_barriers_are_refused():
         Boxes([[0.0, 0.0]], [[0.1, 0.1]], rotation=[[[1.0, 0.5], [0.0, 1.0]]])
     with pytest.raises(ValueError, match="NaN"):
         Segments([[0.0, float("nan")]], [[1.0, 0.0]])
+
+
+def test_small_drones_keep_their_own_radii():
+    """Per-drone radii: two r = 0.05 drones pushed head-on, beside an r = 0.25 one, stop at their own 0.1 (not at the
+    largest radius's 0.5), and never come nearer than r_i + r_j; a pair beside the large drone keeps r_i + 0.25."""
+    g = torch.Generator().manual_seed(3)
+    sc = DroneScenario(n_drones=4, n_obstacles=0, barrier_margin=0.0)
+    radii = torch.tensor([0.05, 0.05, 0.25, 0.05], dtype=F64)
+    layer = HOCBFSafetyLayer.from_scenario(sc, drone_radius=radii, escape_distance=None)
+    p = torch.tensor([[[-0.6, 0.0], [0.6, 0.0], [0.0, 1.2], [0.0, 0.2]]], dtype=F64).expand(8, 4, 2).clone()
+    p[..., 1] += 0.002 * torch.randn(p[..., 1].shape, generator=g, dtype=F64)
+    target = torch.tensor([[[0.8, 0.0], [-0.8, 0.0], [0.0, 0.0], [0.0, 1.5]]], dtype=F64).expand_as(p)
+    sum_r = radii.unsqueeze(-1) + radii
+
+    def gap(q):  # [B, N]: each drone's smallest distance to a teammate less r_i + r_j
+        return ((q.unsqueeze(-2) - q.unsqueeze(-3)).norm(dim=-1) - sum_r + 1e3 * torch.eye(4, dtype=F64)).amin(-1)
+
+    v = torch.zeros_like(p)
+    worst, closest_small = float("inf"), float("inf")
+    empty = p.new_zeros(p.shape[0], 0, 2), p.new_zeros(p.shape[0], 0)
+    for _ in range(200):
+        d = target - p
+        out = layer.project(sc.u_max * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9), p, v, *empty)
+        assert float(out["slack"].max()) == 0.0
+        u = out["action"]
+        p, v = p + v * sc.dt + 0.5 * u * sc.dt**2, v + u * sc.dt
+        speed = v.norm(dim=-1, keepdim=True)
+        v = torch.where(speed > sc.v_max, v * sc.v_max / speed, v)
+        worst = min(worst, float(gap(p).min()))
+        closest_small = min(closest_small, float((p[:, 0] - p[:, 1]).norm(dim=-1).min()))
+    assert worst >= -1e-9
+    assert closest_small < 0.2  # they came within their own 0.1 + a little, far inside the 0.5 of the largest radius
+    with pytest.raises(ValueError, match="rows='discrete'"):
+        HOCBFSafetyLayer.from_scenario(sc, drone_radius=radii, rows="continuous", margin=1.0)
+    with pytest.raises(ValueError, match="> 0"):
+        HOCBFSafetyLayer.from_scenario(sc, drone_radius=[0.05, -0.1])
+    with pytest.raises(ValueError, match="per-drone radii"):
+        layer.project(torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), torch.zeros(1, 0, 2), torch.zeros(1, 0))

@@ -1,0 +1,143 @@
+"""VMAS worlds of Boxes and Lines behind the shield: exact shapes against circumscribed circles.
+
+    python benchmarks/probe_vmas_shapes.py              # writes benchmarks/out/probe_vmas_shapes.json
+    python benchmarks/probe_vmas_shapes.py --envs 8 --steps 100
+
+Two scenes, each unshielded (``VmasState``), behind ``VmasShield(exact_shapes=False)`` (every Box
+and Line its circumscribed circle, the shield before) and behind ``VmasShield()`` (the exact shapes):
+
+* ``passage`` (VMAS's own): 5 agents below a wall of Boxes with one gap, going to goals above it.
+  The policy is a waypoint follower: full force to a point below the gap, then to one above it, then
+  to the agent's goal. Reported: the share of agents above the wall at the end, and at their goal.
+* ``line``: two agents at rest beside a Line of length 1 (inside its circumscribed circle, clear of
+  the segment), zero actions: a safe start that a shield must leave alone.
+
+Contacts are VMAS's exact ones (``("agents", "contact")``), counted on every step; slack and
+uncertified QPs from the shield's diagnostics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def line_scenario():
+    from vmas.simulator.core import Agent, Landmark, Line, Sphere, World
+    from vmas.simulator.scenario import BaseScenario
+
+    class LineScene(BaseScenario):
+        """Two agents of r = 0.1 at rest at (∓0.15, 0.2), 0.1 from a Line from (−0.5, 0) to (0.5, 0)."""
+
+        def make_world(self, batch_dim, device, **kwargs):
+            world = World(batch_dim, device, dt=0.1)
+            for i in range(2):
+                world.add_agent(Agent(name=f"agent_{i}", shape=Sphere(0.1), u_range=1.0))
+            world.add_landmark(Landmark(name="line", shape=Line(length=1.0), collide=True, movable=False))
+            return world
+
+        def reset_world_at(self, env_index=None):
+            for i, agent in enumerate(self.world.agents):
+                agent.set_pos(torch.tensor([0.15 * (2 * i - 1), 0.2], device=self.world.device), batch_index=env_index)
+                agent.set_vel(torch.zeros(2, device=self.world.device), batch_index=env_index)
+            self.world.landmarks[0].set_pos(torch.zeros(2, device=self.world.device), batch_index=env_index)
+            self.world.landmarks[0].set_rot(torch.zeros(1, device=self.world.device), batch_index=env_index)
+
+        def observation(self, agent):
+            return torch.cat([agent.state.pos, agent.state.vel], dim=-1)
+
+        def reward(self, agent):
+            return torch.zeros(self.world.batch_dim, device=self.world.device)
+
+    return LineScene()
+
+
+def passage_policy(env):
+    """Full force to below the gap, then above it, then to the goal (the gap read from the world)."""
+    world = env.base_env._env.world
+    gap = next(lm for lm in world.landmarks if lm.name.startswith("passage") and not lm.collide)
+
+    def act(p):
+        x, y = p[..., :1], p[..., 1:]
+        gx = gap.state.pos[:, :1].unsqueeze(-2).expand_as(x)  # [B, N, 1]: the gap's centre, on the wall y = 0
+        goal = torch.stack([a.goal.state.pos for a in world.agents], dim=-2)
+        # below the gap first (unless lined up with it or already in it), then through, then home
+        through = ((x - gx).abs() < 0.02) | (y > -0.15)
+        point = torch.cat([gx, torch.where(through, 0.25, -0.25).to(p.dtype)], dim=-1)
+        point = torch.where(y > 0.15, goal, point)
+        d = point - p
+        return d / d.abs().amax(-1, keepdim=True).clamp_min(1e-9)
+
+    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
+
+
+def zero_policy(env):
+    return TensorDictModule(torch.zeros_like, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
+
+
+def run(scene: str, variant: str, envs: int, steps: int, seed: int) -> dict:
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.libs.vmas import VmasEnv
+
+    from safe_torchrl.integrations.vmas import VmasShield, VmasState
+
+    transform = {"none": VmasState, "circles": lambda: VmasShield(exact_shapes=False), "exact": VmasShield}[variant]()
+    scenario = "passage" if scene == "passage" else line_scenario()
+    env = TransformedEnv(VmasEnv(scenario, num_envs=envs, seed=seed, max_steps=steps), transform)
+    policy = passage_policy(env) if scene == "passage" else zero_policy(env)
+    start = time.perf_counter()
+    with torch.no_grad():
+        td = env.rollout(steps, policy=policy, break_when_any_done=False)
+    wall = time.perf_counter() - start
+    contact = td["next", "agents", "contact"]
+    row = {"scene": scene, "shield": variant, "agent_steps": contact.numel(), "contact_steps": int(contact.sum()),
+           "wall_s": round(wall, 1)}
+    if variant != "none":
+        shield = td["next", "agents", "shield"]
+        row["slack_share"] = float((shield["slack"] > 0).float().mean())
+        row["uncertified_share"] = float((~shield["qp_ok"]).float().mean())
+    p = td["next", "agents", "position"][:, -1]
+    if scene == "passage":
+        world = env.base_env._env.world
+        goal = torch.stack([a.goal.state.pos for a in world.agents], dim=-2)
+        row["across_share"] = float((p[..., 1] > 0.1 + 0.034).float().mean())
+        row["home_share"] = float(((p - goal).norm(dim=-1) < 0.05).float().mean())
+    else:
+        row["moved_max"] = float((td["next", "agents", "position"] - td["agents", "position"][:, :1]).norm(dim=-1).max())
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "out" / "probe_vmas_shapes.json"))
+    args = ap.parse_args()
+    torch.manual_seed(args.seed)
+    rows = []
+    for scene, steps, envs in (("passage", args.steps, args.envs), ("line", 30, 4)):
+        for variant in ("none", "circles", "exact"):
+            rows.append(run(scene, variant, envs, steps, args.seed))
+            print(rows[-1], flush=True)
+    print("\n| scene | shield | agent-steps | contact-steps | agents across | at goal | slack share | uncertified |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        cell = lambda k, f: "–" if k not in r else format(r[k], f)  # noqa: E731
+        print(f"| {r['scene']} | {r['shield']} | {r['agent_steps']:,} | {r['contact_steps']:,} | {cell('across_share', '.2f')} "
+              f"| {cell('home_share', '.2f')} | {cell('slack_share', '.4f')} | {cell('uncertified_share', '.4f')} |")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"envs": args.envs, "steps": args.steps, "seed": args.seed, "rows": rows}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
