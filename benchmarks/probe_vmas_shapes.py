@@ -11,6 +11,10 @@ and Line its circumscribed circle, the shield before) and behind ``VmasShield()`
   to the agent's goal. Reported: the share of agents above the wall at the end, and at their goal.
 * ``line``: two agents at rest beside a Line of length 1 (inside its circumscribed circle, clear of
   the segment), zero actions: a safe start that a shield must leave alone.
+* ``flocking`` (VMAS's own): 4 agents among 5 obstacles and a scripted target that circles at up to
+  0.4 m/s (its unit force against VMAS's drag 0.25 at dt 0.1). Every agent pushes at full force at
+  the target. Unshielded (``VmasState``) against ``VmasShield(mover_bounds=(0.45, 2.0))``, the
+  target a mover whose declared bounds cover what its script does.
 
 Contacts are VMAS's exact ones (``("agents", "contact")``), counted on every step; slack and
 uncertified QPs from the shield's diagnostics.
@@ -78,6 +82,18 @@ def passage_policy(env):
     return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
 
 
+def at_target_policy(env):
+    """Full force at the scripted target (flocking's), which every agent is meant to stay near."""
+    world = env.base_env._env.world
+    target = next(a for a in world.agents if getattr(a, "action_script", None) is not None)
+
+    def act(p):
+        d = target.state.pos.unsqueeze(-2) - p
+        return d / d.abs().amax(-1, keepdim=True).clamp_min(1e-9)
+
+    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
+
+
 def zero_policy(env):
     return TensorDictModule(torch.zeros_like, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
 
@@ -88,10 +104,11 @@ def run(scene: str, variant: str, envs: int, steps: int, seed: int) -> dict:
 
     from safe_torchrl.integrations.vmas import VmasShield, VmasState
 
-    transform = {"none": VmasState, "circles": lambda: VmasShield(exact_shapes=False), "exact": VmasShield}[variant]()
-    scenario = "passage" if scene == "passage" else line_scenario()
+    transform = {"none": VmasState, "circles": lambda: VmasShield(exact_shapes=False), "exact": VmasShield,
+                 "movers": lambda: VmasShield(mover_bounds=(0.45, 2.0))}[variant]()
+    scenario = line_scenario() if scene == "line" else scene
     env = TransformedEnv(VmasEnv(scenario, num_envs=envs, seed=seed, max_steps=steps), transform)
-    policy = passage_policy(env) if scene == "passage" else zero_policy(env)
+    policy = {"passage": passage_policy, "line": zero_policy, "flocking": at_target_policy}[scene](env)
     start = time.perf_counter()
     with torch.no_grad():
         td = env.rollout(steps, policy=policy, break_when_any_done=False)
@@ -109,7 +126,7 @@ def run(scene: str, variant: str, envs: int, steps: int, seed: int) -> dict:
         goal = torch.stack([a.goal.state.pos for a in world.agents], dim=-2)
         row["across_share"] = float((p[..., 1] > 0.1 + 0.034).float().mean())
         row["home_share"] = float(((p - goal).norm(dim=-1) < 0.05).float().mean())
-    else:
+    elif scene == "line":
         row["moved_max"] = float((td["next", "agents", "position"] - td["agents", "position"][:, :1]).norm(dim=-1).max())
     return row
 
@@ -123,8 +140,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     rows = []
-    for scene, steps, envs in (("passage", args.steps, args.envs), ("line", 30, 4)):
-        for variant in ("none", "circles", "exact"):
+    for scene, steps, envs, variants in (("passage", args.steps, args.envs, ("none", "circles", "exact")),
+                                         ("line", 30, 4, ("none", "circles", "exact")),
+                                         ("flocking", args.steps, args.envs, ("none", "movers"))):
+        for variant in variants:
             rows.append(run(scene, variant, envs, steps, args.seed))
             print(rows[-1], flush=True)
     print("\n| scene | shield | agent-steps | contact-steps | agents across | at goal | slack share | uncertified |")

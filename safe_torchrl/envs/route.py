@@ -43,9 +43,15 @@ from safe_torchrl.envs.frames import heading_frame
 __all__ = ["route_direction"]
 
 
+#: The route looks at each drone's this many nearest discs (obstacles and teammates, by the distance to
+#: their surface): every disc of every shipped scene, and of the swarm transfer's scenes up to 24 drones
+#: (39 discs), and in larger swarms a cost of O(N·k²) per step where all the discs would cost O(N³).
+ROUTE_DISCS = 64
+
+
 def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_position: torch.Tensor,
                     radius: float, frame: "torch.Tensor | None" = None,
-                    team_radius: "float | None" = None) -> torch.Tensor:
+                    team_radius: "float | None" = None, max_discs: "int | None" = None) -> torch.Tensor:
     """Unit route direction [..., N, d] in world coordinates (module docstring).
 
     Args:
@@ -54,6 +60,8 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         radius: r of every obstacle disc, km (safety distance plus clearance), > 0.
         frame: :func:`~safe_torchrl.envs.heading_frame` of (position, target), when the caller has it.
         team_radius: None (obstacles only), or each teammate is a disc of this radius too.
+        max_discs: the route considers each drone's this many nearest discs (by surface distance; default
+            :data:`ROUTE_DISCS`); a cluster that reaches beyond them is cut there.
 
     Examples:
         >>> import torch
@@ -77,6 +85,14 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         team = rolled(position)[..., 1:, :]  # [..., N, N−1, d]
         centre = torch.cat([centre, team], -2)
         size = torch.cat([size, torch.full(team.shape[:-1], float(team_radius), dtype=size.dtype, device=size.device)], -1)
+    k = ROUTE_DISCS if max_discs is None else int(max_discs)
+    if k < 1:
+        raise ValueError(f"max_discs must be >= 1, got {max_discs!r}")
+    if centre.shape[-2] > k:  # the k nearest surfaces: a top-k over [..., N, K] instead of a K × K link per drone
+        surface = (centre - position.unsqueeze(-2)).norm(dim=-1) - size
+        keep = surface.topk(k, dim=-1, largest=False).indices
+        centre = centre.gather(-2, keep.unsqueeze(-1).expand(*keep.shape, centre.shape[-1]))
+        size = size.gather(-1, keep)
     return _route(position, target, centre, size, frame)
 
 

@@ -15,6 +15,7 @@ import torch
 
 from safe_torchrl.envs import dynamics
 from safe_torchrl.envs.observation import encode_observation
+from safe_torchrl.envs.route import ROUTE_DISCS
 from safe_torchrl.envs.sampling import sample_scene, sampling_bytes
 from safe_torchrl.envs.scenario import DroneScenario
 
@@ -37,7 +38,7 @@ def estimate_reset_bytes(scenario: DroneScenario, num_envs: int) -> int:
     [B, N, obs] (obs ≈ (3d+1)N in the route layout, 2dN in the paper's), of which the env's spec keeps
     two more (its bounds), and :func:`~safe_torchrl.envs.dynamics.geometry`'s offsets and distances
     [d, B, N, N + M] with the observation's parts; the route layout adds its overlap and arc matrices
-    [B, N, K, K] over the K = N − 1 + M discs round each drone (an N³ term), and sampling adds
+    [B, N, k, k] over each drone's k = min(N − 1 + M, ``route.ROUTE_DISCS``) nearest discs, and sampling adds
     :func:`sampling_bytes`. The coefficients are fitted to the peak RSS growth of construction and
     reset over N = 3…1024, M = 0…160, B = 1…4096, both layouts, d = 2 and 3, crowded and sparse,
     and rounded up so that the estimate stays above the measured peak (the arc matrices are sized
@@ -50,7 +51,8 @@ def estimate_reset_bytes(scenario: DroneScenario, num_envs: int) -> int:
     evaluate = (40 * d + 8) * b * n * (n + m) + 8 * n * n  # geometry and the observation's parts; the cached roll index
     if sc.observation == "route":
         k = n - 1 + m
-        evaluate += 48 * b * n * k * k + 64 * d * b * n * k  # overlap and arc matrices; per-disc offsets and angles
+        near = min(k, ROUTE_DISCS)  # the route's overlap and arc matrices are over each drone's nearest discs
+        evaluate += 48 * b * n * near * near + 64 * d * b * n * k  # those matrices; per-disc offsets and distances
     # the observation spec's bounds are two observations, four while they are built, and the heap
     # they leave behind is not all reused by the reset that follows
     return 16 * 2**20 + 4 * observation + max(sampling_bytes(sc, b), evaluate)
@@ -88,7 +90,7 @@ def check_reset_memory(scenario: DroneScenario, num_envs: int, limit: "float | N
             f"{num_envs} scene(s) of {sc.n_drones} drones and {sc.n_obstacles} obstacles (dim={sc.dim}, "
             f"observation={sc.observation!r}) would need about {_size(need)} ({need:.3g} bytes) to reset, over the "
             f"bound of {_size(bound)} ({bound:.3g} bytes); lower n_drones, n_obstacles or num_envs"
-            + (", or use observation='paper' (no N^3 route term)" if sc.observation == "route" else "")
+            + (", or use observation='paper' (no route term)" if sc.observation == "route" else "")
             + f", or raise the bound (memory_limit_bytes= or ${MEMORY_LIMIT_VARIABLE})"
         )
     return need

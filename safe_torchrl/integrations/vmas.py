@@ -109,7 +109,7 @@ from safe_torchrl.safety._validation import (
     _check_positive,
     _require,
 )
-from safe_torchrl.safety.bodies import Boxes, Segments
+from safe_torchrl.safety.bodies import Boxes, Movers, Segments
 from safe_torchrl.safety.discrete import StepModel
 from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view
@@ -834,6 +834,9 @@ class VmasShield(VmasState):
             ``"continuous"`` (see the module docstring).
         exact_shapes: with the discrete rows, Box and Line landmarks as their own shapes (default True),
             or as their circumscribed circles (False).
+        mover_bounds: None (scripted agents are refused), or (max_speed, max_acceleration) that every
+            scripted agent keeps (m/s, m/s²): each becomes a :class:`~safe_torchrl.safety.bodies.Movers`
+            disc, kept clear of every position it can reach in a step (rows="discrete").
         action_key, safe_action_key, diagnostics_key: where the action, the executed action and
             the diagnostics live (``keys.action``, ``keys.safe_action``, ``keys.diagnostics``; the
             state, contact and clearance keys as in :class:`VmasState`).
@@ -881,6 +884,7 @@ class VmasShield(VmasState):
         team_mode: str = "velocity",
         rows: str = "discrete",
         exact_shapes: bool = True,
+        mover_bounds: Optional[tuple] = None,
         group: str = "agents",
         action_key: NestedKey = UNSET,
         safe_action_key: NestedKey = UNSET,
@@ -903,6 +907,14 @@ class VmasShield(VmasState):
         _check_choice(owner, "team_mode", team_mode, _TEAM_MODES)
         _check_choice(owner, "rows", rows, ("discrete", "continuous"))
         _require(isinstance(exact_shapes, bool), owner, "exact_shapes", "a bool", exact_shapes)
+        if mover_bounds is not None:
+            ok = isinstance(mover_bounds, (tuple, list)) and len(mover_bounds) == 2 and all(
+                isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) for b in mover_bounds) \
+                and mover_bounds[0] > 0 and mover_bounds[1] >= 0
+            _require(ok, owner, "mover_bounds", "None or (max_speed > 0, max_acceleration >= 0), finite", mover_bounds)
+            mover_bounds = (float(mover_bounds[0]), float(mover_bounds[1]))
+        if mover_bounds is not None and rows != "discrete":
+            raise ValueError(f"{owner}: mover_bounds are rows of the discrete-time barrier: give rows='discrete'")
         for name in ("step_model", "dt", "bounds", "barriers"):
             if name in layer_kwargs:
                 raise ValueError(f"{owner}: {name} is read from the VMAS world, got {layer_kwargs[name]!r}")
@@ -923,8 +935,9 @@ class VmasShield(VmasState):
                          **{**self._LAYER_DEFAULTS, **layer_kwargs})
         self._options = dict(margin=float(margin), poles=tuple(poles), u_max=u_max, v_max=v_max,
                              drone_radius=drone_radius, team_mode=team_mode, rows=rows, layer_kwargs=layer_kwargs,
-                             exact_shapes=exact_shapes and rows == "discrete")
+                             exact_shapes=exact_shapes and rows == "discrete", mover_bounds=mover_bounds)
         self._shapes: Optional[_LandmarkShapes] = None
+        self._movers: list = []
         self._layer: Optional[HOCBFSafetyLayer] = None
         self._scale: Optional[torch.Tensor] = None  # [N, 2]: a = x · scale
         self._x_max: Optional[torch.Tensor] = None  # [N, 2]: |x| ≤ x_max
@@ -937,14 +950,15 @@ class VmasShield(VmasState):
         keys._check_safe_action(type(self).__name__)
 
     def _check_world(self, world) -> None:
-        """Refuses scripted agents: the shield's rows need every body it keeps apart to brake on them."""
+        """Refuses scripted agents unless their bounds are declared (``mover_bounds``): no row bounds a script."""
         scripted = [a.name for a in world.agents if _scripted(a)]
-        if scripted:
+        if scripted and self._options["mover_bounds"] is None:
             raise ValueError(
-                f"{type(self).__name__}: agents {scripted} move by an action_script, which no row can bound (a pair's "
-                "guarantee needs both bodies to brake on the shield's rows); give them no script so that the policy "
-                "(and the shield) drives them, or make them static landmarks (collide=True, movable=False), which "
-                "the shield treats as obstacles (VmasState alone counts contacts in such a world)")
+                f"{type(self).__name__}: agents {scripted} move by an action_script, which no row can bound; declare "
+                "the speed and acceleration the scripts keep, mover_bounds=(max_speed, max_acceleration), and the "
+                "shield keeps clear of every position they can reach in a step (Movers), or give them no script so "
+                "that the policy (and the shield) drives them, or make them static landmarks (collide=True, "
+                "movable=False), which the shield treats as obstacles (VmasState alone counts contacts in such a world)")
 
     def _derive_keys(self) -> None:
         keys = self._keys
@@ -968,7 +982,9 @@ class VmasShield(VmasState):
     def _build(self, env) -> None:
         if not env.continuous_actions:
             raise ValueError("VmasShield needs continuous actions (VmasEnv(..., continuous_actions=True))")
-        world, agents = env.world, env.world.agents
+        world = env.world
+        agents = _policy_agents(world)  # the group's; scripted agents are movers (mover_bounds)
+        self._movers = [a for a in world.agents if _scripted(a) and a.collide]
         for a in agents:
             if not isinstance(a.dynamics, (Holonomic, HolonomicWithRotation)):
                 raise ValueError(f"VmasShield supports holonomic force dynamics only; {a.name} has {type(a.dynamics).__name__}")
@@ -1007,7 +1023,12 @@ class VmasShield(VmasState):
         collide = [i for i, a in enumerate(agents) if a.collide]
         self._colliding = None if len(collide) == len(agents) else torch.tensor(collide, dtype=torch.long, device=dev)
         self._shapes = _LandmarkShapes(_obstacles(world), exact=o["exact_shapes"], device=dev)
-        kwargs["barriers"] = self._shapes.barriers
+        kwargs["barriers"] = list(self._shapes.barriers)
+        if self._movers:
+            speed, accel = o["mover_bounds"]
+            radii = torch.tensor([_radius(a) for a in self._movers], dtype=torch.float64)
+            kwargs["barriers"].append(Movers(("movers", "position"), radius=radii, max_speed=speed, dt=float(world.dt),
+                                             velocity=("movers", "velocity"), max_acceleration=accel))
         self._layer = HOCBFSafetyLayer(
             drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],
             team_mode=o["team_mode"], rows=o["rows"],
@@ -1054,6 +1075,10 @@ class VmasShield(VmasState):
         obstacles = (obstacle_position.index_select(-2, discs).to(nominal.dtype),
                      obstacle_radius.index_select(-1, discs).to(nominal.dtype))
         geometry = shapes.geometry(obstacle_position.to(nominal.dtype), self.world)
+        if self._movers:  # where the scripts have them now, and how fast they go
+            geometry.append({"centre": torch.stack([a.state.pos for a in self._movers], -2).to(nominal.dtype),
+                             "radius": torch.tensor([_radius(a) for a in self._movers], dtype=nominal.dtype),
+                             "velocity": torch.stack([a.state.vel for a in self._movers], -2).to(nominal.dtype)})
         if self._colliding is None:
             out = layer.project(nominal, position, velocity, *obstacles, barrier_geometry=geometry)
         else:  # agents that do not collide pass through everything: no rows, their action as given

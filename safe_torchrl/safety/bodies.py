@@ -24,7 +24,8 @@ decrease and every row holds at once with the same action.
 
 Kinds: :class:`HalfSpaces` (world bounds, floor, ceiling, no-fly half-planes), :class:`Boxes`
 (axis-aligned or rotated rectangles and boxes), :class:`Polygons` (convex, 2-D), :class:`Segments`
-(VMAS ``Line``, capsules with a radius); a user adds a kind by subclassing :class:`ConvexBarrier`
+(VMAS ``Line``, capsules with a radius), :class:`Movers` (discs that move by themselves, under
+declared speed and acceleration bounds); a user adds a kind by subclassing :class:`ConvexBarrier`
 (closest points and support) or :class:`Barrier` (any (n, m, M)), without editing the package.
 
 Every kind's geometry is either fixed (tensors of shape [K, ...], the same in every scene of the
@@ -44,7 +45,7 @@ from tensordict.utils import NestedKey
 from safe_torchrl.safety.barriers import _dot
 from safe_torchrl.safety.discrete import _lowest, _segment_segment, _unit
 
-__all__ = ["Barrier", "ConvexBarrier", "HalfSpaces", "Boxes", "Polygons", "Segments"]
+__all__ = ["Barrier", "ConvexBarrier", "HalfSpaces", "Boxes", "Polygons", "Segments", "Movers"]
 
 Geometry = Union[torch.Tensor, NestedKey, float, Sequence]
 
@@ -146,6 +147,11 @@ class Barrier(ABC):
         body towards each drone, the segment's lowest and the body's highest value of nᵀq (module docstring).
         M may bound the body's support from above; n must be unit or zero (a zero n leaves the row to the slack).
         """
+
+    def reach(self, geometry: Mapping[str, torch.Tensor]) -> Union[torch.Tensor, float]:
+        """ρ [..., K]: how far each body may move (any direction) within one control period; 0 for a static body.
+        The rows of a body that moves keep M + ρ/γ (see :class:`Movers`)."""
+        return 0.0
 
     def distance(self, point: torch.Tensor, geometry: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Each point's signed distance to each body's surface, radius included ([*B, N, d] → [*B, N, K]; < 0 inside):
@@ -467,3 +473,80 @@ class Segments(ConvexBarrier):
         ab = b - a
         t = (_dot(q - a, ab) / _dot(ab, ab).clamp_min(torch.finfo(ab.dtype).tiny)).clamp(0, 1)
         return (q - a - t.unsqueeze(-1) * ab).norm(dim=-1) - geometry["radius"]
+
+
+class Movers(Barrier):
+    """Discs that move by themselves (a scripted agent, a target, a vehicle), under declared bounds.
+
+    Mover k is a disc of radius R_k at o_k with velocity w_k that nothing shields: within one control period
+    dt it may move anywhere within ρ_k = min(‖w_k‖·dt + ½·a_max·dt², w_max·dt) of o_k (``max_speed`` w_max,
+    ``max_acceleration`` a_max: bounds the user declares). With h = m − nᵀo_k − δ the drone's separation
+    along n (n along the closest points of its stopping segment and o_k), the next sample has
+    h⁺ ≥ m⁺ − nᵀo_k − ρ_k − δ wherever the mover went, so the row m⁺ ≥ m − γ·h + ρ_k keeps
+    h⁺ ≥ (1 − γ)·h: the layer's row with M = nᵀo_k + ρ_k/γ (:meth:`reach`; γ the rows' decay). The drones
+    keep an extra ρ/γ from a mover, and in the "no nearer" band of the guards h⁺ ≥ h − ρ ≥ ρ/γ − ρ > 0.
+    So no sampled position comes within δ of a mover that keeps its bounds, on every certified step. Unlike a
+    static body, a mover can close in faster than a drone can get away, so a safe action need not exist at
+    every step: where none does, the slack says so on the drone it presses.
+
+    Args:
+        centre: [K, d] or a key of [*B, K, d]. radius: ≥ 0, a number, [K] or a key.
+        max_speed: w_max > 0 (the bound the mover keeps). dt: the control period (s) of the shield's step.
+        velocity: the movers' velocities (a key or [K, d]), or None: then ρ = w_max·dt.
+        max_acceleration: a_max ≥ 0 or None (only w_max then bounds the step).
+
+    Raises:
+        ValueError: no ``max_speed`` (a mover without a bound cannot be kept clear of), or a bound that is not
+            finite and positive.
+
+    Examples:
+        >>> import torch
+        >>> target = Movers(centre=[[1.0, 0.0]], radius=0.05, max_speed=0.08, dt=0.5)
+        >>> geo = target.at_bodies(target.geometry(), torch.float64, "cpu")
+        >>> n, m, M = target.separation(torch.zeros(1, 1, 1, 2, dtype=torch.float64),
+        ...                             torch.zeros(1, 1, 1, 2, dtype=torch.float64), geo)
+        >>> round(float(m - M), 6), float(target.reach(geo))  # 1 km away; the rows keep ρ/γ more
+        (1.0, 0.04)
+    """
+
+    fields = {"centre": 1, "radius": 0, "velocity": 1}
+    radius_field = "radius"
+
+    def __init__(self, centre: Geometry, radius: Geometry = 0.0, *, max_speed: Optional[float] = None,
+                 dt: Optional[float] = None, velocity: Optional[Geometry] = None,
+                 max_acceleration: Optional[float] = None) -> None:
+        import math
+        if max_speed is None:
+            raise ValueError("Movers: declare max_speed, the bound the movers keep: nothing can be kept clear of a "
+                             "body that may move arbitrarily fast")
+        for name, value, strict in (("max_speed", max_speed, True), ("dt", dt, True),
+                                    ("max_acceleration", max_acceleration, False)):
+            if value is None and name == "max_acceleration":
+                continue
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) \
+                and (value > 0 if strict else value >= 0)
+            if not ok:
+                raise ValueError(f"Movers: {name} must be a finite number {'> 0' if strict else '>= 0'}, got {value!r}")
+        self.max_speed, self.dt = float(max_speed), float(dt)
+        self.max_acceleration = None if max_acceleration is None else float(max_acceleration)
+        super().__init__(centre=centre, radius=radius, velocity=[0.0] if velocity is None else velocity)
+        self._has_velocity = velocity is not None
+
+    def reach(self, geometry) -> torch.Tensor:
+        """ρ [..., K]: how far each mover can get in one step."""
+        bound = self.max_speed * self.dt
+        if not self._has_velocity or self.max_acceleration is None:
+            return torch.full_like(geometry["centre"][..., 0], bound)
+        speed = geometry["velocity"].norm(dim=-1)
+        return (speed * self.dt + 0.5 * self.max_acceleration * self.dt ** 2).clamp(max=bound).expand_as(
+            geometry["centre"][..., 0])
+
+    def separation(self, start, reach, geometry):
+        from safe_torchrl.safety.discrete import _point_segment
+        c = geometry["centre"]
+        q = _point_segment(start, reach, c)
+        n = _unit(q - c, start - c)
+        return n, _lowest(n, start, reach), _dot(n, c)
+
+    def distance(self, point, geometry):
+        return (point.unsqueeze(-2) - geometry["centre"]).norm(dim=-1) - geometry["radius"]

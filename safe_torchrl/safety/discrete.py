@@ -434,6 +434,7 @@ def discrete_rows(
     for barrier, geometry in barriers:
         at = barrier.at_bodies(geometry, position.dtype, device)
         nrm, m_i, top = barrier.separation(position.unsqueeze(-2), reach.unsqueeze(-2), at)
+        top = top + barrier.reach(at) / gamma  # a body that moves by up to ρ in the step: M + ρ/γ (bodies.Movers)
         base = (mine + margin + barrier.radius(at)) + torch.zeros_like(m_i)
         inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (the bodies do not move)
         terms = (nrm, m_i, m_i - top - base - inflation)

@@ -269,3 +269,24 @@ def test_a_swarm_routes_the_same_whichever_way_the_cluster_is_found(monkeypatch)
     grown = route_direction(p, t, o, R, team_radius=0.25)
     assert torch.equal(squared, grown)
     assert (squared != (t - p) / (t - p).norm(dim=-1, keepdim=True)).any()  # some routes do turn
+
+
+def test_the_route_reads_each_drones_nearest_discs():
+    """max_discs: with at least as many as there are discs the route is unchanged; with fewer, it is the route
+    computed from the nearest discs alone (by surface distance), so a crowd far away changes nothing; 0 is refused."""
+    g = torch.Generator().manual_seed(4)
+    p, t = torch.tensor([[0.0, 0.0]]), torch.tensor([[3.0, 0.0]])
+    wall = torch.tensor([[1.0, -0.2], [1.0, 0.25], [1.0, 0.7]])  # a wall ahead, chained by overlap
+    far = 20.0 + 5 * torch.rand(200, 2, generator=g)  # a crowd far behind the target
+    both = torch.cat([wall, far])
+    near_only = route_direction(p, t, wall, radius=0.3)
+    torch.testing.assert_close(route_direction(p, t, both, radius=0.3, max_discs=3), near_only)
+    assert not torch.allclose(near_only, torch.tensor([[1.0, 0.0]]))  # the wall turns the route
+    sc = DroneScenario(n_drones=6, n_obstacles=4, world_size=3.0, observation="route")
+    sim = DroneSimulator(sc, 32, seed=1)
+    sim.reset()
+    pos, tgt, obs = sim.position, sim.target, sim.obstacle_position
+    full = route_direction(pos, tgt, obs, sc.route_radius, team_radius=sc.route_team_radius, max_discs=10**6)
+    torch.testing.assert_close(route_direction(pos, tgt, obs, sc.route_radius, team_radius=sc.route_team_radius), full)
+    with pytest.raises(ValueError, match="max_discs"):
+        route_direction(p, t, wall, radius=0.3, max_discs=0)

@@ -88,7 +88,7 @@ def _peak_growth(fn):
 
 
 @pytest.mark.parametrize("kw, b", [
-    (dict(n_drones=64, n_obstacles=0, world_size=3.5), 8),  # crowded: every drone's cluster takes in every disc
+    (dict(n_drones=256, n_obstacles=0, world_size=7.0), 8),  # crowded: every drone's nearest discs in its cluster
     (dict(n_drones=512, n_obstacles=8, world_size=60.0, observation="paper"), 4),
 ])
 def test_the_estimate_covers_the_measured_peak(kw, b):

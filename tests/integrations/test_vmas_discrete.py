@@ -200,3 +200,19 @@ def test_agents_of_different_radii_keep_their_own():
     assert int(td["next", "agents", "contact"].sum()) == 0
     gap = (td["next", "agents", "position"][..., 0, :] - td["next", "agents", "position"][..., 1, :]).norm(dim=-1)
     assert float(gap.min()) < 0.2  # their own 0.1 + margin, not the largest radius's 0.5
+
+
+def test_flocking_s_scripted_target_is_a_mover_the_agents_never_touch():
+    """flocking's target moves by its script; declared bounds make it a mover: agents pushing at it at full force
+    never touch it (unshielded they do), and without the bounds the shield refuses the world, saying what to pass."""
+    from probe_vmas_shapes import at_target_policy
+    unshielded = TransformedEnv(VmasEnv("flocking", num_envs=4, seed=0, max_steps=60), VmasState())
+    td = unshielded.rollout(60, policy=at_target_policy(unshielded), break_when_any_done=False)
+    assert int(td["next", "agents", "contact"].sum()) > 0
+    env = TransformedEnv(VmasEnv("flocking", num_envs=4, seed=0, max_steps=60), VmasShield(mover_bounds=(0.45, 2.0)))
+    td = env.rollout(60, policy=at_target_policy(env), break_when_any_done=False)
+    assert int(td["next", "agents", "contact"].sum()) == 0
+    with pytest.raises(ValueError, match="mover_bounds"):
+        TransformedEnv(VmasEnv("flocking", num_envs=2, seed=0), VmasShield()).reset()
+    with pytest.raises(ValueError, match="mover_bounds"):
+        VmasShield(mover_bounds=(0.0, 1.0))

@@ -316,3 +316,42 @@ def test_small_drones_keep_their_own_radii():
         HOCBFSafetyLayer.from_scenario(sc, drone_radius=[0.05, -0.1])
     with pytest.raises(ValueError, match="per-drone radii"):
         layer.project(torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), torch.zeros(1, 0, 2), torch.zeros(1, 0))
+
+
+def test_a_mover_at_its_declared_bounds_never_reaches_a_drone():
+    """A disc crossing a row of drones at rest, at half their top speed, keyed per step: behind Movers the drones
+    get out of its way; no sampled contact, and none while the shield reads healthy; no bound is refused."""
+    from safe_torchrl.safety.bodies import Movers
+    sc = DroneScenario(n_drones=4, n_obstacles=0, barrier_margin=0.0)
+    speed, R = 0.5 * sc.v_max, 0.1
+    layer = HOCBFSafetyLayer.from_scenario(sc, barriers=[Movers(("movers", "position"), radius=R, max_speed=speed,
+                                                                dt=sc.dt)], escape_distance=None)
+    B = 16
+    g = torch.Generator().manual_seed(2)
+    p = torch.stack([torch.linspace(-0.6, 0.6, 4, dtype=F64), torch.zeros(4, dtype=F64)], -1).expand(B, 4, 2).clone()
+    p[..., 1] += 0.05 * (2 * torch.rand(B, 4, generator=g, dtype=F64) - 1)
+    o = torch.stack([0.8 * (2 * torch.rand(B, generator=g, dtype=F64) - 1), torch.full((B,), -1.5, dtype=F64)], -1)
+    w = torch.tensor([0.0, speed], dtype=F64)  # straight up through the row
+    v = torch.zeros_like(p)
+    contact_steps, slack_steps, closest = 0, 0, float("inf")
+    for _ in range(80):
+        geometry = [{"centre": o.unsqueeze(-2), "radius": torch.tensor([R], dtype=F64), "velocity": torch.zeros(1, 2)}]
+        out = layer.project(torch.zeros_like(p), p, v, p.new_zeros(B, 0, 2), p.new_zeros(B, 0), barrier_geometry=geometry)
+        u = out["action"]
+        p, v = p + v * sc.dt + 0.5 * u * sc.dt**2, v + u * sc.dt
+        speed_now = v.norm(dim=-1, keepdim=True)
+        v = torch.where(speed_now > sc.v_max, v * sc.v_max / speed_now, v)
+        o = o + w * sc.dt  # the mover keeps its bound
+        gap = (p - o.unsqueeze(-2)).norm(dim=-1) - R - sc.drone_radius
+        contact_steps += int((gap < 0).sum())
+        slack_steps += int((out["slack"] > 0).sum())
+        closest = min(closest, float(gap.min()))
+    assert contact_steps == 0
+    # slower than the drones: a safe action almost always exists (a drone squeezed between the mover and a
+    # teammate may need a little slack, which the diagnostics report)
+    assert slack_steps <= 0.01 * 80 * B * 4
+    assert closest < 0.1  # it came close: the rows were exercised
+    with pytest.raises(ValueError, match="max_speed"):
+        Movers([[0.0, 0.0]], radius=0.1, dt=0.5)
+    with pytest.raises(ValueError, match="dt"):
+        Movers([[0.0, 0.0]], radius=0.1, max_speed=0.1)
