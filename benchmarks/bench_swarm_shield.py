@@ -3,6 +3,8 @@
     python benchmarks/bench_swarm_shield.py            # writes benchmarks/out/bench_swarm_shield.json
     python benchmarks/bench_swarm_shield.py --quick    # N up to 16
     python benchmarks/bench_swarm_shield.py --out benchmarks/results/bench_swarm_shield.json
+    python benchmarks/bench_swarm_shield.py --sizes 64 128 256 512 1024 --bounds 8 --envs 2 --steps 30 \
+        --out benchmarks/results/bench_swarm_shield_1024.json      # the floor's rows up to 1,024 drones
 
 The default shield (discrete-time rows; every teammate and obstacle in the rows, or
 ``max_neighbours = max_obstacles = 8`` as a floor) on MultiDroneEnv at N = 3 … 256 drones, with M = round(0.625·N) obstacles (40 at 64) and
@@ -11,7 +13,8 @@ the world's side scaled with √N (10 km at 64 drones, 20 km at 256), so that th
 or adversarial (5× thrust at the nearest obstacle / at the swarm's centre); 8 scenes × 60 steps
 per cell, one thread. Reports contact-steps, the share of agent-steps with slack, uncertified
 QPs, and the shield's wall time per agent-step (``HOCBFSafetyLayer.solve_seconds``, medians
-over the three nominals) with its ratio to N = 8.
+over the three nominals) with its ratio to the smallest N measured (``--sizes``; ``--bounds`` picks the row
+sets, ``none`` for every body).
 """
 
 from __future__ import annotations
@@ -50,12 +53,15 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--envs", type=int, default=8)
     parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--sizes", type=int, nargs="+", default=None, help="swarm sizes (default 3 … 256; --quick 3 … 16)")
+    parser.add_argument("--bounds", nargs="+", default=None, help="row sets: none (every body) and/or floors k (default none 8)")
     parser.add_argument("--out", default=str(OUT / "bench_swarm_shield.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
-    sizes = (3, 8, 16) if args.quick else (3, 8, 16, 32, 64, 128, 256)
+    sizes = tuple(args.sizes) if args.sizes else (3, 8, 16) if args.quick else (3, 8, 16, 32, 64, 128, 256)
+    bounds = BOUNDS if args.bounds is None else tuple(None if b == "none" else int(b) for b in args.bounds)
     rows = []
-    cells = [(n, p, k) for k in BOUNDS for n in sizes for p in POLICIES]
+    cells = [(n, p, k) for k in bounds for n in sizes for p in POLICIES]
     for n, policy, k in tqdm(cells, desc="cells"):
         sc = scene(n).replace(max_steps=args.steps)
         shield = HOCBFSafetyTransform.from_scenario(sc, escape_distance=None, differentiable=False,
@@ -70,10 +76,11 @@ def main() -> None:
                      "agent_steps": steps, "contact_steps": int(contact.sum()),
                      "slack_share": float((diag["slack"] > 0).float().mean()), "qp_not_ok": int((~diag["qp_ok"]).sum()),
                      "shield_us_per_agent_step": shield.layer.solve_seconds / steps * 1e6})
-    print("\n| rows | N | M | world (km) | agent-steps | contact-steps | slack | uncertified | shield µs / agent-step | vs N = 8 |")
+    print(f"\n| rows | N | M | world (km) | agent-steps | contact-steps | slack | uncertified | shield µs / agent-step | "
+          f"vs N = {sizes[0]} |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     summary = []
-    for k in BOUNDS:
+    for k in bounds:
         cost = {n: statistics.median(r["shield_us_per_agent_step"] for r in rows if r["n_drones"] == n
                                      and r["rows_bound"] == k) for n in sizes}
         for n in sizes:
@@ -82,12 +89,12 @@ def main() -> None:
                  "agent_steps": sum(r["agent_steps"] for r in sel), "contact_steps": sum(r["contact_steps"] for r in sel),
                  "slack_share": statistics.mean(r["slack_share"] for r in sel),
                  "qp_not_ok": sum(r["qp_not_ok"] for r in sel), "shield_us_per_agent_step": cost[n],
-                 "vs_8": cost[n] / cost[8]}
+                 "vs_smallest": cost[n] / cost[sizes[0]]}
             summary.append(s)
             name = "every body" if k is None else f"k = {k} (floor)"
             print(f"| {name} | {n} | {s['n_obstacles']} | {s['world_size']:.2f} | {s['agent_steps']:,} | "
                   f"{s['contact_steps']} | {s['slack_share']:.3%} | {s['qp_not_ok']} | "
-                  f"{s['shield_us_per_agent_step']:.1f} | {s['vs_8']:.2f}× |")
+                  f"{s['shield_us_per_agent_step']:.1f} | {s['vs_smallest']:.2f}× |")
     out = {"benchmark": "bench_swarm_shield", "envs": args.envs, "steps": args.steps, "quick": args.quick,
            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "summary": summary,
            "rows": rows}

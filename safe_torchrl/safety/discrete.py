@@ -277,6 +277,35 @@ def _keep(g: torch.Tensor, k: int, motion: float) -> torch.Tensor:
     return _nearest(g, max(k, needed))
 
 
+#: Above this many teammates per kept row (``max_neighbours``), the pairs are first narrowed to those the
+#: row selection can keep (:func:`_candidates`), so that a swarm's exact terms cost O(N·k), not O(N²).
+PREFILTER_FACTOR = 4
+
+
+def _candidates(centre, reaches, delta, k: int, motion: float) -> torch.Tensor:
+    """Indices into the bodies [..., N, K] of those :func:`_keep` could keep, from bounds alone.
+
+    With ``centre`` the centre distances and ``reaches`` the sum of the stopping segments' lengths (the drone's,
+    and a teammate's), a body's g = dist(S_i, body) − δ lies in [centre − reaches − δ, centre − δ]. :func:`_keep`
+    keeps each drone's K' = max(k, needed) smallest g, needed being the most bodies any drone of the call has
+    within ``motion``; K' is at most K = max(k, the most bodies any drone has with the lower bound within
+    ``motion``), and each kept g is at most the K-th smallest upper bound of its drone. So every body
+    :func:`_keep` keeps has its lower bound at most τ = max(motion, that K-th smallest upper bound): taking, for
+    every drone, as many bodies of smallest lower bound as the most crowded drone has below τ keeps the selection
+    exactly as it is over all bodies, for cheap bounds instead of the exact terms over all.
+    """
+    upper = centre - delta
+    lower = upper - reaches
+    slack = 1e-9 * (centre.abs() + 1.0)  # the bounds in floating point: never narrower than the exact terms
+    lower, upper = lower - slack, upper + slack
+    size = centre.shape[-1]
+    many = max(k, int((lower <= motion).sum(-1).max()))
+    if many >= size:
+        return torch.arange(size, device=centre.device).expand(centre.shape)
+    tau = torch.clamp_min(upper.kthvalue(many, dim=-1, keepdim=True).values, motion)
+    return _nearest(lower, int((lower <= tau).sum(-1).max()))
+
+
 def _sense(G, h, centre_distance, delta, sensing_radius, g, motion):
     """Inert rows (0·z ≤ 1) for bodies whose surface is farther than the sensing radius, and only
     those whose barrier exceeds one period's motion (so none that could matter is dropped)."""
@@ -380,7 +409,14 @@ def discrete_rows(
         base = (mine + obstacle_radius.unsqueeze(-2) + margin).expand(*batch, n, m)
         inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (obstacles do not move)
         delta = base + inflation
-        terms = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacle_position.unsqueeze(-3), delta)
+        obstacles = obstacle_position.unsqueeze(-3)
+        if max_obstacles is not None and m > PREFILTER_FACTOR * max_obstacles:
+            # many obstacles: the exact terms only for those the selection below can keep (_candidates)
+            pick = _candidates(_norm(position.unsqueeze(-2) - obstacles), _norm(reach).unsqueeze(-1), delta,
+                               max_obstacles, motion)
+            obstacles = _take(obstacles.expand(*batch, n, m, d), pick)
+            delta, tolerance = delta.gather(-1, pick), tolerance.gather(-1, pick)
+        terms = _obstacle_terms(position.unsqueeze(-2), reach.unsqueeze(-2), obstacles, delta)
         keep = None
         if max_obstacles is not None and max_obstacles < m:
             keep = _keep(terms[2], max_obstacles, motion)
@@ -388,7 +424,7 @@ def discrete_rows(
             delta, tolerance = delta.gather(-1, keep), tolerance.gather(-1, keep)
         G, h = row(terms, 1.0, tolerance)
         if sensing_radius is not None:
-            o = obstacle_position.unsqueeze(-3).expand(*batch, n, m, d)
+            o = obstacles.expand(*batch, n, obstacles.shape[-2], d)  # (the candidates, where prefiltered)
             o = o if keep is None else _take(o, keep)
             G, h = _sense(G, h, _norm(position.unsqueeze(-2) - o), delta, sensing_radius, terms[2], motion)
         rows_G.append(G)
@@ -401,8 +437,16 @@ def discrete_rows(
         pair_err = err.unsqueeze(-1) + err.gather(-1, other.flatten(-2)).view_as(other)
         inflation, tolerance = _guards(base, pair_err, gamma)
         delta_t = base + inflation
+        if max_neighbours is not None and n - 1 > PREFILTER_FACTOR * max_neighbours:
+            # a swarm: the exact terms only for the pairs that the selection below can keep (_candidates)
+            mate = _take(position.unsqueeze(-3).expand(*batch, n, n, d), other)
+            length = _norm(reach)
+            pick = _candidates(_norm(position.unsqueeze(-2) - mate),
+                               length.unsqueeze(-1) + length.gather(-1, other.flatten(-2)).view_as(other),
+                               delta_t, max_neighbours, 2 * motion)
+            other, delta_t, tolerance = other.gather(-1, pick), delta_t.gather(-1, pick), tolerance.gather(-1, pick)
         terms = _team_terms(position, reach, other, delta_t)
-        if max_neighbours is not None and max_neighbours < n - 1:
+        if max_neighbours is not None and max_neighbours < n - 1:  # (sorted by g, candidates or not)
             keep = _keep(terms[2], max_neighbours, 2 * motion)  # (the same for both drones of a pair)
             terms = (_take(terms[0], keep), terms[1].gather(-1, keep), terms[2].gather(-1, keep))
             other, delta_t, tolerance = other.gather(-1, keep), delta_t.gather(-1, keep), tolerance.gather(-1, keep)

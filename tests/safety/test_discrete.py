@@ -282,3 +282,28 @@ def test_margin_zero_in_a_large_world_makes_no_contact_where_a_guard_relative_to
 def test_a_period_whose_step_overflows_or_vanishes_is_refused_naming_dt(dt):
     with pytest.raises(ValueError, match=r"dt=.*out of range"):
         StepModel.zoh(dt)
+
+
+@pytest.mark.parametrize("sensing_radius, mixed", [(None, False), (0.4, True)])
+def test_a_swarms_rows_are_the_same_with_the_pairs_narrowed_first(sensing_radius, mixed):
+    """Beyond PREFILTER_FACTOR × the row floor, the exact terms are computed only for the bodies the selection can keep
+    (discrete._candidates, from distance bounds): the rows must equal, bit for bit, those computed over every body."""
+    from safe_torchrl.safety import discrete
+    g = torch.Generator().manual_seed(8)
+    n, m, B = 48, 40, 3
+    sc = DroneScenario(n_drones=n, n_obstacles=m, world_size=6.0, obstacle_radius=0.1, observation="paper")
+    radius = (0.02 + 0.06 * torch.rand(n, generator=g, dtype=torch.float64)) if mixed else sc.drone_radius
+    layer = HOCBFSafetyLayer.from_scenario(sc, sensing_radius=sensing_radius, drone_radius=radius)
+    p = 6.0 * torch.rand(B, n, 2, generator=g, dtype=torch.float64)
+    v = sc.v_max * (2 * torch.rand(B, n, 2, generator=g, dtype=torch.float64) - 1) / 1.5
+    o = 6.0 * torch.rand(B, m, 2, generator=g, dtype=torch.float64)
+    R = 0.05 + 0.1 * torch.rand(B, m, generator=g, dtype=torch.float64)
+    assert n - 1 > discrete.PREFILTER_FACTOR * 8 and m > discrete.PREFILTER_FACTOR * 8  # both narrowed
+    G1, h1 = layer.rows(p, v, o, R)
+    default = discrete.PREFILTER_FACTOR
+    discrete.PREFILTER_FACTOR = 10**9  # every body's exact terms
+    try:
+        G0, h0 = layer.rows(p, v, o, R)
+    finally:
+        discrete.PREFILTER_FACTOR = default
+    assert torch.equal(G0, G1) and torch.equal(h0, h1)
