@@ -115,7 +115,7 @@ from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 from safe_torchrl.safety.transform import _refuse_in_env
-from safe_torchrl.safety.transform import diagnostics_specs, quiet_diagnostics
+from safe_torchrl.safety.transform import ShieldOutputs, quiet_diagnostics
 
 try:  # vmas is an optional extra: the module imports without it, its classes then say so
     from vmas.simulator import core as _vmas_core
@@ -803,7 +803,7 @@ class _LandmarkShapes:
         return out
 
 
-class VmasShield(VmasState):
+class VmasShield(ShieldOutputs, VmasState):
     """Shields a VMAS env: every holonomic agent's force is projected onto the HOCBF-safe set.
 
     On the inverse path (policy → VMAS) it reads the state keys written by :class:`VmasState`
@@ -1090,37 +1090,22 @@ class VmasShield(VmasState):
             for name, value in part.items():  # (the others keep intervention 0, slack 0, qp_ok True)
                 out[name] = out[name].index_copy(-2, idx, value.to(out[name].dtype))
         safe_xy = (out.pop("action") / scale).clamp(-x_max, x_max)
-        safe = torch.cat([safe_xy, action[..., 2:]], dim=-1) if action.shape[-1] > 2 else safe_xy
-        tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps the policy's action
-        tensordict.set(self.safe_action_key, safe)
-        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
-            tensordict.set(key, out[name])
-        return tensordict
+        out["action"] = torch.cat([safe_xy, action[..., 2:]], dim=-1) if action.shape[-1] > 2 else safe_xy
+        return self._write_outputs(tensordict, out)  # (the policy's own action stays in the caller's data)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for key in (self.safe_action_key, *self._diag_keys):
-            next_tensordict.set(key, tensordict.get(key))
-        return self._write_state(next_tensordict)
+        return self._write_state(self._carry_outputs(tensordict, next_tensordict))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         tensordict_reset = self._write_state(tensordict_reset)
-        # nothing executed yet: a zero action and a quiet shield
         position = tensordict_reset.get(self.state_keys[0])
-        action_shape = self.parent.full_action_spec[self.action_key].shape
-        tensordict_reset.set(self.safe_action_key, torch.zeros(action_shape, dtype=position.dtype, device=position.device))
-        quiet = quiet_diagnostics(self._diag_keys, (*position.shape[:-1], 1), position.dtype, position.device)
-        for key, value in quiet.items():
-            tensordict_reset.set(key, value)
-        return tensordict_reset
+        return self._quiet_outputs(tensordict_reset, self.parent.full_action_spec[self.action_key].shape,
+                                   position.dtype, position.device)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         observation_spec = super().transform_observation_spec(observation_spec)
-        action_spec = self.parent.full_action_spec[self.action_key]
-        dev = observation_spec.device
-        observation_spec[self.safe_action_key] = Unbounded(action_spec.shape, device=dev)
-        for key, spec in diagnostics_specs(self._diag_keys, (*action_spec.shape[:-1], 1), torch.float32, dev).items():
-            observation_spec[key] = spec
-        return observation_spec
+        return self._output_specs(observation_spec, self.parent.full_action_spec[self.action_key].shape,
+                                  torch.float32, observation_spec.device)
 
     def __repr__(self) -> str:
         o = self._options

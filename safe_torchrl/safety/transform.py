@@ -54,7 +54,41 @@ def quiet_diagnostics(keys, shape, dtype, device) -> dict:
     return quiet
 
 
-class HOCBFSafetyTransform(Transform):
+class ShieldOutputs:
+    """What every shield transform writes around the projection (a mixin for :class:`HOCBFSafetyTransform` and
+    :class:`~safe_torchrl.integrations.vmas.VmasShield`): on the inverse path the executed action under
+    ``action_key`` and ``safe_action_key`` with the diagnostics under ``_diag_keys``; after the env's step the
+    same carried into ``"next"``; at reset a zero action and a quiet shield; and their specs. The host class has
+    ``action_key``, ``safe_action_key`` and ``_diag_keys``."""
+
+    def _write_outputs(self, tensordict: TensorDictBase, out: dict) -> TensorDictBase:
+        safe = out.pop("action")
+        tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps its own action
+        tensordict.set(self.safe_action_key, safe)
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            tensordict.set(key, out[name])
+        return tensordict
+
+    def _carry_outputs(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for key in (self.safe_action_key, *self._diag_keys):
+            next_tensordict.set(key, tensordict.get(key))
+        return next_tensordict
+
+    def _quiet_outputs(self, tensordict_reset: TensorDictBase, action_shape, dtype, device) -> TensorDictBase:
+        # Nothing was executed yet: report a zero action and a quiet shield.
+        tensordict_reset.set(self.safe_action_key, torch.zeros(action_shape, dtype=dtype, device=device))
+        for key, value in quiet_diagnostics(self._diag_keys, (*action_shape[:-1], 1), dtype, device).items():
+            tensordict_reset.set(key, value)
+        return tensordict_reset
+
+    def _output_specs(self, observation_spec: Composite, action_shape, dtype, device) -> Composite:
+        observation_spec[self.safe_action_key] = Unbounded(action_shape, device=device, dtype=dtype)
+        for key, spec in diagnostics_specs(self._diag_keys, (*action_shape[:-1], 1), dtype, device).items():
+            observation_spec[key] = spec
+        return observation_spec
+
+
+class HOCBFSafetyTransform(ShieldOutputs, Transform):
     """Replaces the policy's action by its HOCBF-safe projection before the env steps.
 
     The policy's own action stays under ``action_key`` in the collected data (so on-policy
@@ -256,17 +290,10 @@ class HOCBFSafetyTransform(Transform):
                                   barrier_geometry=self.layer.barrier_geometry(tensordict))
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = self._shield(tensordict)
-        safe = out.pop("action")
-        tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps its own action
-        tensordict.set(self.safe_action_key, safe)
-        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
-            tensordict.set(key, out[name])
-        return tensordict
+        return self._write_outputs(tensordict, self._shield(tensordict))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for key in (self.safe_action_key, *self._diag_keys):
-            next_tensordict.set(key, tensordict.get(key))
+        self._carry_outputs(tensordict, next_tensordict)
         if self.intervention_penalty > 0:
             self._penalise(next_tensordict)
         return next_tensordict
@@ -290,13 +317,8 @@ class HOCBFSafetyTransform(Transform):
         next_tensordict.set(self.reward_key, reward - term.to(reward.dtype))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # Nothing was executed yet: report a zero action and a quiet shield.
         position = tensordict_reset.get(self._keys.position)
-        tensordict_reset.set(self.safe_action_key, torch.zeros_like(position))
-        quiet = quiet_diagnostics(self._diag_keys, (*position.shape[:-1], 1), position.dtype, position.device)
-        for key, value in quiet.items():
-            tensordict_reset.set(key, value)
-        return tensordict_reset
+        return self._quiet_outputs(tensordict_reset, position.shape, position.dtype, position.device)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Offline use (e.g. on replay data): write the safe action and diagnostics in place."""
@@ -309,11 +331,7 @@ class HOCBFSafetyTransform(Transform):
     # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         position = observation_spec[self._keys.position]
-        shape, device = position.shape, position.device
-        observation_spec[self.safe_action_key] = Unbounded(shape, device=device, dtype=position.dtype)
-        for key, spec in diagnostics_specs(self._diag_keys, (*shape[:-1], 1), position.dtype, device).items():
-            observation_spec[key] = spec
-        return observation_spec
+        return self._output_specs(observation_spec, position.shape, position.dtype, position.device)
 
     def __repr__(self) -> str:
         penalty = f", intervention_penalty={self.intervention_penalty}" if self.intervention_penalty > 0 else ""
