@@ -330,8 +330,8 @@ def world_state(world) -> dict:
       ``agent_shape`` (N shape class names); ``collide`` [N] (bool: the agent collides; VMAS lets
       the others pass through everything); ``scripted`` [N] (bool: it moves by an ``action_script``);
     * ``obstacle_position`` [B, M, 2] and ``obstacle_radius`` [B, M]: the centre and the
-      *enclosing* circle (a Sphere's radius, a Box's or Line's circumscribed circle), what the
-      shield's rows use; not used for counting;
+      *enclosing* circle (a Sphere's radius, a Box's or Line's circumscribed circle): the shield's disc
+      rows for a Sphere (and for a Box or Line with ``exact_shapes=False``); not used for counting;
     * the obstacles' exact shapes: ``obstacle_shape`` (M class names), ``obstacle_rotation``
       [B, M] (``state.rot``), ``obstacle_half_size`` [M, 2] (half ``length`` along the rotation, half
       ``width`` across; a Line's width and a Sphere's both are 0), ``obstacle_sphere_radius`` [M] (0
