@@ -138,6 +138,13 @@ class RouteImitationLoss(nn.Module):
         return writers[-1]
 
 
+def _ddpg_out_keys() -> list:
+    """DDPGLoss's own output keys: its class list, which tensordict moves to ``_out_keys`` (leaving a property) at
+    the first instance, so a module imported after one exists reads it there."""
+    keys = DDPGLoss.__dict__.get("out_keys")
+    return list(DDPGLoss._out_keys if isinstance(keys, property) else keys)
+
+
 class RouteImitationDDPGLoss(DDPGLoss):
     """TorchRL's ``DDPGLoss`` whose actor also learns the route follower's action where the route turns.
 
@@ -181,7 +188,7 @@ class RouteImitationDDPGLoss(DDPGLoss):
         self.__dict__["_action_module"] = module
         self.imitation_weight = float(weight)
 
-    out_keys = [*DDPGLoss.out_keys, "loss_imitation", "imitation_error", "imitation_share"]
+    out_keys = [*_ddpg_out_keys(), "loss_imitation", "imitation_error", "imitation_share"]
 
     def loss_actor(self, tensordict: TensorDictBase):
         seen = []

@@ -134,3 +134,14 @@ def test_the_ddpg_loss_refuses_an_imitation_of_another_network():
         make_ddpg_loss(actor, make_critic(sc), 0.95, RouteImitationLoss.from_scenario(other[:2], sc), 0.4)
     with pytest.raises(ValueError, match="weight must be >= 0"):
         make_ddpg_loss(actor, make_critic(sc), 0.95, RouteImitationLoss.from_scenario(actor[:2], sc), -1.0)
+
+
+def test_the_module_imports_after_a_ddpg_loss_exists():
+    """tensordict turns DDPGLoss.out_keys into a property at its first instance: the keys RouteImitationDDPGLoss
+    builds on (read at import) must be DDPGLoss's list either way."""
+    from safe_torchrl.imitation import _ddpg_out_keys
+    sc = DroneScenario(observation="route")
+    actor, _ = make_actor(sc)
+    loss = make_ddpg_loss(actor, make_critic(sc), 0.95)  # a DDPGLoss instance exists
+    assert isinstance(DDPGLoss.__dict__["out_keys"], property)
+    assert _ddpg_out_keys() == list(loss.out_keys) and "loss_actor" in _ddpg_out_keys()

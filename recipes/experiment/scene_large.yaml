@@ -16,14 +16,12 @@ env:
 model:
   encoder: swarm
   action: velocity               # the network outputs a velocity setpoint (stopping is an output of 0)
-  route_assist: [15.0, 60.0]     # as results/scene_large was trained (the default became imitation without
-                                 # the assist after it)
+                                 # (route imitation, no route assist: the library's defaults)
 collector:
   frames_per_batch: 4800         # one episode per scene per batch: 32 × 150
   total_frames: 720000           # 150 batches
 optim:
   updates_per_batch: 32          # one network for six drones: each update sees 6 × 1024 drone-samples
-  imitation: 0.0
 eval:
   interval: 50
 logger:
