@@ -60,6 +60,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="*", default=[3, 8, 16, 32, 64, 128, 256],
                         help="swarm sizes of the second table (none: skip it)")
     parser.add_argument("--route-max", type=int, default=64, help="largest N measured with the route observation")
+    parser.add_argument("--no-squaring", action="store_true", help="skip the squaring-closure comparison")
+    parser.add_argument("--no-pettingzoo", action="store_true", help="skip the first table (3 drones, PettingZoo twin)")
     parser.add_argument("--out", default=str(OUT / "bench_env.json"),
                         help="default benchmarks/out/bench_env.json; the reference: benchmarks/results/bench_env.json")
     args = parser.parse_args()
@@ -68,30 +70,31 @@ def main() -> None:
     batches = [1, 64, 1024] if args.quick else [1, 64, 1024, 8192]
     repeats = 3 if args.quick else 5
     rows = []
-    for b in batches:
+    for b in ([] if args.no_pettingzoo else batches):
         steps = max(20, min(2000, 200_000 // b)) // (4 if args.quick else 1)
         rate = steps_per_second(MultiDroneEnv(sc, num_envs=b, seed=0), steps, repeats)
         rows.append({"path": "MultiDroneEnv", "batch": b, "env_steps_per_s": rate})
         print(f"MultiDroneEnv B={b:<5d} {rate:>12,.0f} env-steps/s", flush=True)
 
-    from torchrl.envs import PettingZooWrapper
+    if not args.no_pettingzoo:
+        from torchrl.envs import PettingZooWrapper
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        pz = PettingZooWrapper(MultiDroneParallelEnv(sc, seed=0), use_mask=False)
-        pz_rate = steps_per_second(pz, 100 if args.quick else 400, repeats)
-    rows.append({"path": "PettingZooWrapper(MultiDroneParallelEnv)", "batch": 1, "env_steps_per_s": pz_rate})
-    print(f"PettingZoo twin B=1     {pz_rate:>12,.0f} env-steps/s", flush=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pz = PettingZooWrapper(MultiDroneParallelEnv(sc, seed=0), use_mask=False)
+            pz_rate = steps_per_second(pz, 100 if args.quick else 400, repeats)
+        rows.append({"path": "PettingZooWrapper(MultiDroneParallelEnv)", "batch": 1, "env_steps_per_s": pz_rate})
+        print(f"PettingZoo twin B=1     {pz_rate:>12,.0f} env-steps/s", flush=True)
 
-    print("\n| path | batch | env-steps/s | × PettingZoo path |\n|---|---:|---:|---:|")
-    for r in rows:
-        print(f"| {r['path']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['env_steps_per_s'] / pz_rate:,.0f}× |")
+        print("\n| path | batch | env-steps/s | × PettingZoo path |\n|---|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['path']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['env_steps_per_s'] / pz_rate:,.0f}× |")
     swarm = []
     for n in args.sizes:
         variants = [("paper", None)]
         if n <= args.route_max:
             variants.append(("route", None))
-            if swarm_scene(n).n_obstacles + n - 1 > route.SQUARING_MAX:  # the squaring closure, side by side
+            if swarm_scene(n).n_obstacles + n - 1 > route.SQUARING_MAX and not args.no_squaring:  # side by side
                 variants.append(("route", "squaring"))
         for observation, closure in variants:
             scene = swarm_scene(n, max_steps=10_000, observation=observation)
@@ -102,15 +105,25 @@ def main() -> None:
                 rate = steps_per_second(MultiDroneEnv(scene, num_envs=8, seed=0), steps, repeats) * n
             finally:
                 route.SQUARING_MAX = default_max
+            reset_s = None
+            if closure is None:  # building one scene and its first reset, as a user does (median of 3)
+                times = []
+                for _ in range(3):
+                    start = time.perf_counter()
+                    MultiDroneEnv(scene, num_envs=1, seed=1).reset()
+                    times.append(time.perf_counter() - start)
+                reset_s = statistics.median(times)
             swarm.append({"n_drones": n, "n_obstacles": scene.n_obstacles, "world_size": scene.world_size,
                           "observation": observation if closure is None else f"{observation} ({closure} closure)",
-                          "agent_steps_per_s": rate})
+                          "agent_steps_per_s": rate, "reset_s": reset_s})
             print(f"MultiDroneEnv N={n:<4d} {swarm[-1]['observation']:<26s} {rate:>12,.0f} agent-steps/s", flush=True)
     if swarm:
-        print("\n| N | M | side km | observation | agent-steps/s | µs per agent-step |\n|---:|---:|---:|---|---:|---:|")
+        print("\n| N | M | side km | observation | agent-steps/s | µs per agent-step | one scene: build + reset (s) |\n"
+              "|---:|---:|---:|---|---:|---:|---:|")
         for r in swarm:
+            reset = "" if r["reset_s"] is None else f"{r['reset_s']:.2f}"
             print(f"| {r['n_drones']} | {r['n_obstacles']} | {r['world_size']:.1f} | {r['observation']} | "
-                  f"{r['agent_steps_per_s']:,.0f} | {1e6 / r['agent_steps_per_s']:.1f} |")
+                  f"{r['agent_steps_per_s']:,.0f} | {1e6 / r['agent_steps_per_s']:.1f} | {reset} |")
     result = {
         "benchmark": "bench_env",
         "scenario": sc.to_dict(),
