@@ -42,17 +42,14 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from safe_torchrl.safety._validation import _check_positive
 from safe_torchrl.safety.barriers import _dot
-from safe_torchrl.safety.discrete import _lowest, _segment_segment, _unit
+from safe_torchrl.safety.discrete import _lowest, _point_segment, _segment_segment, _unit
+from safe_torchrl.safety.keys import _is_key
 
 __all__ = ["Barrier", "ConvexBarrier", "HalfSpaces", "Boxes", "Polygons", "Segments", "Movers"]
 
 Geometry = Union[torch.Tensor, NestedKey, float, Sequence]
-
-
-def _is_key(value) -> bool:
-    return isinstance(value, str) or (isinstance(value, tuple) and len(value) > 0
-                                      and all(isinstance(v, str) for v in value))
 
 
 class Barrier(ABC):
@@ -61,7 +58,8 @@ class Barrier(ABC):
     Subclasses declare ``fields``: the name of each geometry tensor and how many trailing
     dimensions one body's entry has (a centre [d]: 1; a rotation [d, d]: 2; a radius: 0), and
     implement :meth:`separation`. The constructor of a subclass passes each field's value to
-    ``super().__init__``: a tensor (fixed; [K, ...]) or a key of the tensordict ([*B, K, ...]).
+    ``super().__init__``: a tensor (fixed; [K, ...]), a key of the tensordict ([*B, K, ...]), or None
+    for an optional field the body does without (a box's rotation, a mover's velocity).
 
     Attributes:
         radius_field: the field that holds each body's own radius (added to the safety distance), or None.
@@ -79,6 +77,8 @@ class Barrier(ABC):
                              f"unknown {unknown}, missing {missing}")
         self._geometry: Dict[str, Union[torch.Tensor, NestedKey]] = {}
         for name, value in geometry.items():
+            if value is None:  # an optional field this body does without
+                continue
             if _is_key(value):
                 self._geometry[name] = value
                 continue
@@ -129,11 +129,6 @@ class Barrier(ABC):
                 value = value.unsqueeze(-(trailing + 2))
             out[name] = value
         return out
-
-    def count(self, geometry: Mapping[str, torch.Tensor]) -> int:
-        """K, the number of bodies."""
-        name, value = next(iter(geometry.items()))
-        return value.shape[-(self.fields[name] + 1)]
 
     def radius(self, geometry: Mapping[str, torch.Tensor]) -> Union[torch.Tensor, float]:
         """Each body's own radius, broadcastable to [*B, N, K] (0 without a radius field)."""
@@ -199,7 +194,7 @@ class HalfSpaces(Barrier):
     least δ = r_d + margin inside the free side (r_d the drone's radius).
 
     Args:
-        normal: [K, d] (normalised here) or a key of [*B, K, d].
+        normal: [K, d] or a key of [*B, K, d] (non-zero; normalised where used).
         offset: [K] or a key of [*B, K].
 
     Examples:
@@ -215,27 +210,26 @@ class HalfSpaces(Barrier):
 
     def __init__(self, normal: Geometry, offset: Geometry) -> None:
         super().__init__(normal=normal, offset=offset)
-        if torch.is_tensor(self._geometry["normal"]):
-            normal = self._geometry["normal"]
-            length = normal.norm(dim=-1, keepdim=True)
-            if not bool((length > 0).all()):
-                raise ValueError("HalfSpaces: every normal must be non-zero")
-            self._geometry["normal"] = normal / length
+        if torch.is_tensor(self._geometry["normal"]) and not bool((self._geometry["normal"].norm(dim=-1) > 0).all()):
+            raise ValueError("HalfSpaces: every normal must be non-zero")
 
     def _check_fixed(self, fixed):
         if "normal" in fixed and "offset" in fixed and fixed["normal"].shape[0] != fixed["offset"].shape[0]:
             raise ValueError(f"HalfSpaces: {fixed['normal'].shape[0]} normals and {fixed['offset'].shape[0]} offsets")
 
-    def separation(self, start, reach, geometry):
+    @staticmethod
+    def _normal(geometry):
+        """The unit normals (keyed normals come as given)."""
         n = geometry["normal"]
-        n = n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)  # (keyed normals too)
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
+
+    def separation(self, start, reach, geometry):
+        n = self._normal(geometry)
         n = n.expand(torch.broadcast_shapes(start.shape, n.shape))  # [*B, N, K, d]
         return n, _lowest(n, start, reach), geometry["offset"].expand(n.shape[:-1])
 
     def distance(self, point, geometry):
-        n = geometry["normal"]
-        n = n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
-        return _dot(point.unsqueeze(-2), n) - geometry["offset"]
+        return _dot(point.unsqueeze(-2), self._normal(geometry)) - geometry["offset"]
 
 
 class Boxes(ConvexBarrier):
@@ -270,15 +264,12 @@ class Boxes(ConvexBarrier):
 
     def __init__(self, centre: Geometry, half_size: Geometry, rotation: Optional[Geometry] = None,
                  radius: Geometry = 0.0) -> None:
-        self._axis_aligned = rotation is None
         if rotation is not None and not _is_key(rotation):
             rotation = torch.as_tensor(rotation, dtype=torch.float64 if not torch.is_tensor(rotation) else rotation.dtype)
             if rotation.dim() <= 1:  # 2-D angles
                 angle = rotation.reshape(-1)
                 cos, sin = angle.cos(), angle.sin()
                 rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
-        if rotation is None:
-            rotation = torch.zeros(1, 1, 1)  # unused placeholder (axis-aligned)
         super().__init__(centre=centre, half_size=half_size, rotation=rotation, radius=radius)
 
     def _check_fixed(self, fixed):
@@ -289,7 +280,7 @@ class Boxes(ConvexBarrier):
         if "centre" in fixed and "half_size" in fixed and fixed["centre"].shape != fixed["half_size"].shape:
             raise ValueError(f"Boxes: centre {tuple(fixed['centre'].shape)} and half_size "
                              f"{tuple(fixed['half_size'].shape)} must share the shape [K, d]")
-        if not self._axis_aligned and "rotation" in fixed:
+        if "rotation" in fixed:
             R = fixed["rotation"]
             eye = torch.eye(R.shape[-1], dtype=R.dtype)
             if R.shape[-1] != R.shape[-2] or not torch.allclose(R.transpose(-1, -2) @ R, eye.expand_as(R), atol=1e-5):
@@ -298,14 +289,14 @@ class Boxes(ConvexBarrier):
             raise ValueError(f"Boxes: centres must be 2-D or 3-D, got d={fixed['centre'].shape[-1]}")
 
     def _local(self, x, geometry):
-        """World vectors x [..., K, d] in each box's frame (Rᵀx)."""
-        if self._axis_aligned:
+        """World vectors x [..., K, d] in each box's frame (Rᵀx; x itself for an axis-aligned box)."""
+        if "rotation" not in geometry:
             return x
         R = geometry["rotation"]
         return (R.transpose(-1, -2) @ x.unsqueeze(-1)).squeeze(-1)
 
     def _world(self, x, geometry):
-        if self._axis_aligned:
+        if "rotation" not in geometry:
             return x
         return (geometry["rotation"] @ x.unsqueeze(-1)).squeeze(-1)
 
@@ -418,8 +409,7 @@ class Polygons(ConvexBarrier):
         v = geometry["vertices"]
         edges = v.roll(-1, -2) - v
         q = point.unsqueeze(-2).unsqueeze(-2)  # [*B, N, 1, 1, 2] against [..., K, V, 2]
-        t = (_dot(q - v, edges) / _dot(edges, edges).clamp_min(torch.finfo(v.dtype).tiny)).clamp(0, 1)
-        to_edge = (q - v - t.unsqueeze(-1) * edges).norm(dim=-1).amin(-1)
+        to_edge = (q - _point_segment(v, edges, q)).norm(dim=-1).amin(-1)
         w = q - v
         cross = edges[..., 0] * w[..., 1] - edges[..., 1] * w[..., 0]
         inside = (cross >= 0).all(-1) | (cross <= 0).all(-1)
@@ -468,11 +458,8 @@ class Segments(ConvexBarrier):
         return torch.maximum(_dot(n, geometry["start"]), _dot(n, geometry["end"]))
 
     def distance(self, point, geometry):
-        a, b = geometry["start"], geometry["end"]
-        q = point.unsqueeze(-2)
-        ab = b - a
-        t = (_dot(q - a, ab) / _dot(ab, ab).clamp_min(torch.finfo(ab.dtype).tiny)).clamp(0, 1)
-        return (q - a - t.unsqueeze(-1) * ab).norm(dim=-1) - geometry["radius"]
+        a, q = geometry["start"], point.unsqueeze(-2)
+        return (q - _point_segment(a, geometry["end"] - a, q)).norm(dim=-1) - geometry["radius"]
 
 
 class Movers(Barrier):
@@ -515,34 +502,26 @@ class Movers(Barrier):
     def __init__(self, centre: Geometry, radius: Geometry = 0.0, *, max_speed: Optional[float] = None,
                  dt: Optional[float] = None, velocity: Optional[Geometry] = None,
                  max_acceleration: Optional[float] = None) -> None:
-        import math
         if max_speed is None:
             raise ValueError("Movers: declare max_speed, the bound the movers keep: nothing can be kept clear of a "
                              "body that may move arbitrarily fast")
-        for name, value, strict in (("max_speed", max_speed, True), ("dt", dt, True),
-                                    ("max_acceleration", max_acceleration, False)):
-            if value is None and name == "max_acceleration":
-                continue
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) \
-                and (value > 0 if strict else value >= 0)
-            if not ok:
-                raise ValueError(f"Movers: {name} must be a finite number {'> 0' if strict else '>= 0'}, got {value!r}")
+        _check_positive("Movers", "max_speed", max_speed)
+        _check_positive("Movers", "dt", dt)
+        _check_positive("Movers", "max_acceleration", max_acceleration, optional=True, strict=False)
         self.max_speed, self.dt = float(max_speed), float(dt)
         self.max_acceleration = None if max_acceleration is None else float(max_acceleration)
-        super().__init__(centre=centre, radius=radius, velocity=[0.0] if velocity is None else velocity)
-        self._has_velocity = velocity is not None
+        super().__init__(centre=centre, radius=radius, velocity=velocity)
 
     def reach(self, geometry) -> torch.Tensor:
         """ρ [..., K]: how far each mover can get in one step."""
         bound = self.max_speed * self.dt
-        if not self._has_velocity or self.max_acceleration is None:
+        if "velocity" not in geometry or self.max_acceleration is None:
             return torch.full_like(geometry["centre"][..., 0], bound)
         speed = geometry["velocity"].norm(dim=-1)
         return (speed * self.dt + 0.5 * self.max_acceleration * self.dt ** 2).clamp(max=bound).expand_as(
             geometry["centre"][..., 0])
 
     def separation(self, start, reach, geometry):
-        from safe_torchrl.safety.discrete import _point_segment
         c = geometry["centre"]
         q = _point_segment(start, reach, c)
         n = _unit(q - c, start - c)

@@ -41,11 +41,15 @@ def _as_tuple(key: NestedKey) -> tuple:
     return (key,) if isinstance(key, str) else tuple(key)
 
 
+def _is_key(key) -> bool:
+    """Whether ``key`` is a tensordict key: a non-empty str, or a non-empty tuple of them (a nested key)."""
+    flat = (key,) if isinstance(key, str) else key
+    return isinstance(flat, tuple) and len(flat) > 0 and all(isinstance(k, str) and k for k in flat)
+
+
 def _check_key(owner: str, name: str, key) -> None:
     """A tensordict key: a non-empty str, or a non-empty tuple of them (a nested key)."""
-    flat = (key,) if isinstance(key, str) else key
-    ok = isinstance(flat, tuple) and len(flat) > 0 and all(isinstance(k, str) and k for k in flat)
-    _require(ok, owner, name, "a key (a non-empty str or a tuple of them)", key)
+    _require(_is_key(key), owner, name, "a key (a non-empty str or a tuple of them)", key)
 
 
 @dataclass(frozen=True)
