@@ -336,8 +336,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
 
     def _derive_keys(self) -> None:
         keys = self._keys
-        extra = [k for b in self.barriers for k in b.keys]
-        self.in_keys = [keys.nominal_action, *keys.state, *dict.fromkeys(k for k in extra if k not in keys.state)]
+        self.in_keys = [keys.nominal_action, *keys.state, *self.barrier_keys]
         self.out_keys = [keys.action, *keys.diagnostic_keys()]
 
     # Read-only views of :attr:`tensor_keys` under the constructor's names (one source of truth).
@@ -357,6 +356,12 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         return cls(**base)
 
     # ------------------------------------------------------------------ math
+    @property
+    def barrier_keys(self) -> List[NestedKey]:
+        """The keys the barriers read (each once, none of the state keys), after the state in ``in_keys``."""
+        state = self._keys.state
+        return list(dict.fromkeys(k for b in self.barriers for k in b.keys if k not in state))
+
     def barrier_geometry(self, tensordict: Optional[TensorDictBase] = None) -> List[Dict[str, torch.Tensor]]:
         """Each barrier's geometry (:meth:`Barrier.geometry`): the fixed one, and the keyed one read from ``tensordict``."""
         return [b.geometry(tensordict) for b in self.barriers]

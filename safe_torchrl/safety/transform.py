@@ -271,8 +271,7 @@ class HOCBFSafetyTransform(ShieldOutputs, Transform):
         if any(getattr(self.layer.tensor_keys, f) != k for f, k in shared.items()):
             self.layer.set_keys(**shared)
         self._keys = keys
-        self.in_keys_inv = [keys.action, *keys.state,
-                            *dict.fromkeys(k for b in self.layer.barriers for k in b.keys if k not in keys.state)]
+        self.in_keys_inv = [keys.action, *keys.state, *self.layer.barrier_keys]
         self.out_keys_inv = [keys.action]
         self._diag_keys = keys.diagnostic_keys()
         self._intervention_key = self._diag_keys[_DIAGNOSTICS.index("intervention")]
