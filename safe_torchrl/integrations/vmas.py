@@ -107,6 +107,7 @@ from safe_torchrl.safety._validation import (
     _check_choice,
     _check_poles,
     _check_positive,
+    _is_finite,
     _require,
 )
 from safe_torchrl.safety.bodies import Boxes, Movers, Segments
@@ -908,8 +909,8 @@ class VmasShield(ShieldOutputs, VmasState):
         _check_choice(owner, "rows", rows, ("discrete", "continuous"))
         _require(isinstance(exact_shapes, bool), owner, "exact_shapes", "a bool", exact_shapes)
         if mover_bounds is not None:
-            ok = isinstance(mover_bounds, (tuple, list)) and len(mover_bounds) == 2 and all(
-                isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) for b in mover_bounds) \
+            ok = isinstance(mover_bounds, (tuple, list)) and len(mover_bounds) == 2 \
+                and _is_finite(mover_bounds[0]) and _is_finite(mover_bounds[1]) \
                 and mover_bounds[0] > 0 and mover_bounds[1] >= 0
             _require(ok, owner, "mover_bounds", "None or (max_speed > 0, max_acceleration >= 0), finite", mover_bounds)
             mover_bounds = (float(mover_bounds[0]), float(mover_bounds[1]))
@@ -1024,11 +1025,12 @@ class VmasShield(ShieldOutputs, VmasState):
         self._colliding = None if len(collide) == len(agents) else torch.tensor(collide, dtype=torch.long, device=dev)
         self._shapes = _LandmarkShapes(_obstacles(world), exact=o["exact_shapes"], device=dev)
         kwargs["barriers"] = list(self._shapes.barriers)
+        self._mover_radius = torch.tensor([_radius(a) for a in self._movers], dtype=torch.float64)
         if self._movers:
             speed, accel = o["mover_bounds"]
-            radii = torch.tensor([_radius(a) for a in self._movers], dtype=torch.float64)
-            kwargs["barriers"].append(Movers(("movers", "position"), radius=radii, max_speed=speed, dt=float(world.dt),
-                                             velocity=("movers", "velocity"), max_acceleration=accel))
+            kwargs["barriers"].append(Movers(("movers", "position"), radius=self._mover_radius, max_speed=speed,
+                                             dt=float(world.dt), velocity=("movers", "velocity"),
+                                             max_acceleration=accel))
         self._layer = HOCBFSafetyLayer(
             drone_radius=radius, margin=o["margin"], u_max=u_max, v_max=v_max, poles=o["poles"],
             team_mode=o["team_mode"], rows=o["rows"],
@@ -1077,7 +1079,7 @@ class VmasShield(ShieldOutputs, VmasState):
         geometry = shapes.geometry(obstacle_position.to(nominal.dtype), self.world)
         if self._movers:  # where the scripts have them now, and how fast they go
             geometry.append({"centre": torch.stack([a.state.pos for a in self._movers], -2).to(nominal.dtype),
-                             "radius": torch.tensor([_radius(a) for a in self._movers], dtype=nominal.dtype),
+                             "radius": self._mover_radius,
                              "velocity": torch.stack([a.state.vel for a in self._movers], -2).to(nominal.dtype)})
         if self._colliding is None:
             out = layer.project(nominal, position, velocity, *obstacles, barrier_geometry=geometry)
