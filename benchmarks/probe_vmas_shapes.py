@@ -28,87 +28,22 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModule
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def line_scenario():
-    from vmas.simulator.core import Agent, Landmark, Line, Sphere, World
-    from vmas.simulator.scenario import BaseScenario
-
-    class LineScene(BaseScenario):
-        """Two agents of r = 0.1 at rest at (∓0.15, 0.2), 0.1 from a Line from (−0.5, 0) to (0.5, 0)."""
-
-        def make_world(self, batch_dim, device, **kwargs):
-            world = World(batch_dim, device, dt=0.1)
-            for i in range(2):
-                world.add_agent(Agent(name=f"agent_{i}", shape=Sphere(0.1), u_range=1.0))
-            world.add_landmark(Landmark(name="line", shape=Line(length=1.0), collide=True, movable=False))
-            return world
-
-        def reset_world_at(self, env_index=None):
-            for i, agent in enumerate(self.world.agents):
-                agent.set_pos(torch.tensor([0.15 * (2 * i - 1), 0.2], device=self.world.device), batch_index=env_index)
-                agent.set_vel(torch.zeros(2, device=self.world.device), batch_index=env_index)
-            self.world.landmarks[0].set_pos(torch.zeros(2, device=self.world.device), batch_index=env_index)
-            self.world.landmarks[0].set_rot(torch.zeros(1, device=self.world.device), batch_index=env_index)
-
-        def observation(self, agent):
-            return torch.cat([agent.state.pos, agent.state.vel], dim=-1)
-
-        def reward(self, agent):
-            return torch.zeros(self.world.batch_dim, device=self.world.device)
-
-    return LineScene()
-
-
-def passage_policy(env):
-    """Full force to below the gap, then above it, then to the goal (the gap read from the world)."""
-    world = env.base_env._env.world
-    gap = next(lm for lm in world.landmarks if lm.name.startswith("passage") and not lm.collide)
-
-    def act(p):
-        x, y = p[..., :1], p[..., 1:]
-        gx = gap.state.pos[:, :1].unsqueeze(-2).expand_as(x)  # [B, N, 1]: the gap's centre, on the wall y = 0
-        goal = torch.stack([a.goal.state.pos for a in world.agents], dim=-2)
-        # below the gap first (unless lined up with it or already in it), then through, then home
-        through = ((x - gx).abs() < 0.02) | (y > -0.15)
-        point = torch.cat([gx, torch.where(through, 0.25, -0.25).to(p.dtype)], dim=-1)
-        point = torch.where(y > 0.15, goal, point)
-        d = point - p
-        return d / d.abs().amax(-1, keepdim=True).clamp_min(1e-9)
-
-    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
-
-
-def at_target_policy(env):
-    """Full force at the scripted target (flocking's), which every agent is meant to stay near."""
-    world = env.base_env._env.world
-    target = next(a for a in world.agents if getattr(a, "action_script", None) is not None)
-
-    def act(p):
-        d = target.state.pos.unsqueeze(-2) - p
-        return d / d.abs().amax(-1, keepdim=True).clamp_min(1e-9)
-
-    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
-
-
-def zero_policy(env):
-    return TensorDictModule(torch.zeros_like, in_keys=[("agents", "position")], out_keys=[("agents", "action")])
 
 
 def run(scene: str, variant: str, envs: int, steps: int, seed: int) -> dict:
     from torchrl.envs import TransformedEnv
     from torchrl.envs.libs.vmas import VmasEnv
 
-    from safe_torchrl.integrations.vmas import VmasShield, VmasState
+    from safe_torchrl.integrations.vmas import (BesideLineScenario, VmasShield, VmasState, passage_waypoint_policy,
+                                                toward_scripted_policy, zero_policy)
 
     transform = {"none": VmasState, "circles": lambda: VmasShield(exact_shapes=False), "exact": VmasShield,
                  "movers": lambda: VmasShield(mover_bounds=(0.45, 2.0))}[variant]()
-    scenario = line_scenario() if scene == "line" else scene
+    scenario = BesideLineScenario() if scene == "line" else scene
     env = TransformedEnv(VmasEnv(scenario, num_envs=envs, seed=seed, max_steps=steps), transform)
-    policy = {"passage": passage_policy, "line": zero_policy, "flocking": at_target_policy}[scene](env)
+    policy = {"passage": passage_waypoint_policy, "line": zero_policy, "flocking": toward_scripted_policy}[scene](env)
     start = time.perf_counter()
     with torch.no_grad():
         td = env.rollout(steps, policy=policy, break_when_any_done=False)

@@ -142,6 +142,10 @@ __all__ = [
     "uniform_policy",
     "toward_nearest_policy",
     "toward_centre_policy",
+    "BesideLineScenario",
+    "passage_waypoint_policy",
+    "toward_scripted_policy",
+    "zero_policy",
     "DEFAULT_MARGIN",
     "DEFAULT_POLES",
 ]
@@ -702,6 +706,79 @@ def toward_centre_policy(env, action_key: NestedKey = ("agents", "action")):
         return _full_force(p.mean(-2, keepdim=True) - p, high)
 
     return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[action_key])
+
+
+def _world_of(env):
+    """The VMAS world under a TransformedEnv of a VmasEnv."""
+    return env.base_env._env.world
+
+
+def passage_waypoint_policy(env, action_key: NestedKey = ("agents", "action")):
+    """For VMAS's ``passage``: full force to below the wall's gap, then to above it, then to the agent's goal (the
+    gap read from the world: the one passage landmark that does not collide)."""
+    from tensordict.nn import TensorDictModule
+
+    world, high = _world_of(env), env.full_action_spec[action_key].space.high
+    gap = next(lm for lm in world.landmarks if lm.name.startswith("passage") and not lm.collide)
+
+    def act(p):
+        x, y = p[..., :1], p[..., 1:]
+        gx = gap.state.pos[:, :1].unsqueeze(-2).expand_as(x)  # [B, N, 1]: the gap's centre, on the wall y = 0
+        goal = torch.stack([a.goal.state.pos for a in world.agents], dim=-2)
+        # below the gap first (unless lined up with it or already in it), then through, then home
+        through = ((x - gx).abs() < 0.02) | (y > -0.15)
+        point = torch.cat([gx, torch.where(through, 0.25, -0.25).to(p.dtype)], dim=-1)
+        return _full_force(torch.where(y > 0.15, goal, point) - p, high)
+
+    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[action_key])
+
+
+def toward_scripted_policy(env, action_key: NestedKey = ("agents", "action")):
+    """Every agent at full force toward the world's (first) scripted agent, e.g. ``flocking``'s target."""
+    from tensordict.nn import TensorDictModule
+
+    world, high = _world_of(env), env.full_action_spec[action_key].space.high
+    target = next(a for a in world.agents if _scripted(a))
+
+    def act(p):
+        return _full_force(target.state.pos.unsqueeze(-2) - p, high)
+
+    return TensorDictModule(act, in_keys=[("agents", "position")], out_keys=[action_key])
+
+
+def zero_policy(env, action_key: NestedKey = ("agents", "action")):
+    """No action: what a shield must leave alone from a safe start."""
+    from tensordict.nn import TensorDictModule
+
+    return TensorDictModule(torch.zeros_like, in_keys=[("agents", "position")], out_keys=[action_key])
+
+
+class BesideLineScenario(BaseScenario):
+    """Two agents (r = 0.1) at rest at (∓0.15, 0.2), 0.1 from a Line from (−0.5, 0) to (0.5, 0): inside the
+    Line's circumscribed circle, clear of the segment itself; a safe start a shield must leave alone."""
+
+    def make_world(self, batch_dim: int, device: torch.device, **kwargs) -> "World":
+        _require_vmas()
+        ScenarioUtils.check_kwargs_consumed(kwargs)
+        world = World(batch_dim, device, dt=0.1)
+        for i in range(2):
+            world.add_agent(Agent(name=f"agent_{i}", shape=Sphere(0.1), u_range=1.0))
+        world.add_landmark(Landmark(name="line", shape=Line(length=1.0), collide=True, movable=False))
+        return world
+
+    def reset_world_at(self, env_index: Optional[int] = None) -> None:
+        dev = self.world.device
+        for i, agent in enumerate(self.world.agents):
+            agent.set_pos(torch.tensor([0.15 * (2 * i - 1), 0.2], device=dev), batch_index=env_index)
+            agent.set_vel(torch.zeros(2, device=dev), batch_index=env_index)
+        self.world.landmarks[0].set_pos(torch.zeros(2, device=dev), batch_index=env_index)
+        self.world.landmarks[0].set_rot(torch.zeros(1, device=dev), batch_index=env_index)
+
+    def observation(self, agent: "Agent") -> torch.Tensor:
+        return torch.cat([agent.state.pos, agent.state.vel], dim=-1)
+
+    def reward(self, agent: "Agent") -> torch.Tensor:
+        return torch.zeros(self.world.batch_dim, device=self.world.device)
 
 
 # ---------------------------------------------------------------------------------------------- the step

@@ -5,20 +5,21 @@ import pytest
 
 pytest.importorskip("vmas", reason="vmas is an optional extra (pip install 'safe_torchrl[vmas]')")
 
-import sys
-from pathlib import Path
-
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 from torchrl.envs.libs.vmas import VmasEnv
 
 from safe_torchrl.integrations.vmas import (
+    BesideLineScenario,
     ObstacleNavigationScenario,
     VmasShield,
     VmasState,
+    passage_waypoint_policy,
     toward_centre_policy,
     toward_nearest_policy,
+    toward_scripted_policy,
+    zero_policy,
 )
 from safe_torchrl.safety.discrete import StepModel
 
@@ -129,13 +130,8 @@ def test_vmas_own_scenarios_stay_out_of_contact_and_off_the_walls(name):
                 assert bool((p[..., axis].abs() < semidim).all())
 
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # the probe's scenes and policies
-from probe_vmas_shapes import zero_policy  # noqa: E402
-
-
 def _line_scene_env(exact_shapes: bool, num_envs: int = 4):
-    from probe_vmas_shapes import line_scenario
-    return TransformedEnv(VmasEnv(line_scenario(), num_envs=num_envs, seed=0, max_steps=30),
+    return TransformedEnv(VmasEnv(BesideLineScenario(), num_envs=num_envs, seed=0, max_steps=30),
                           VmasShield(exact_shapes=exact_shapes))
 
 
@@ -155,9 +151,8 @@ def test_the_shield_leaves_a_safe_start_beside_a_line_alone():
 
 def test_passage_is_crossable_behind_the_exact_shield_with_no_contact():
     """VMAS's passage (a wall of Boxes with one gap): a waypoint policy gets agents through behind the shield."""
-    from probe_vmas_shapes import passage_policy
     env = TransformedEnv(VmasEnv("passage", num_envs=4, seed=0, max_steps=200), VmasShield())
-    td = env.rollout(200, policy=passage_policy(env), break_when_any_done=False)
+    td = env.rollout(200, policy=passage_waypoint_policy(env), break_when_any_done=False)
     assert int(td["next", "agents", "contact"].sum()) == 0
     assert float((td["next", "agents", "shield", "slack"] > 0).float().mean()) == 0.0
     y = td["next", "agents", "position"][:, -1, :, 1]
@@ -205,12 +200,11 @@ def test_agents_of_different_radii_keep_their_own():
 def test_flocking_s_scripted_target_is_a_mover_the_agents_never_touch():
     """flocking's target moves by its script; declared bounds make it a mover: agents pushing at it at full force
     never touch it (unshielded they do), and without the bounds the shield refuses the world, saying what to pass."""
-    from probe_vmas_shapes import at_target_policy
     unshielded = TransformedEnv(VmasEnv("flocking", num_envs=4, seed=0, max_steps=60), VmasState())
-    td = unshielded.rollout(60, policy=at_target_policy(unshielded), break_when_any_done=False)
+    td = unshielded.rollout(60, policy=toward_scripted_policy(unshielded), break_when_any_done=False)
     assert int(td["next", "agents", "contact"].sum()) > 0
     env = TransformedEnv(VmasEnv("flocking", num_envs=4, seed=0, max_steps=60), VmasShield(mover_bounds=(0.45, 2.0)))
-    td = env.rollout(60, policy=at_target_policy(env), break_when_any_done=False)
+    td = env.rollout(60, policy=toward_scripted_policy(env), break_when_any_done=False)
     assert int(td["next", "agents", "contact"].sum()) == 0
     with pytest.raises(ValueError, match="mover_bounds"):
         TransformedEnv(VmasEnv("flocking", num_envs=2, seed=0), VmasShield()).reset()
