@@ -480,7 +480,7 @@ def discrete_rows(
         nrm, m_i, top = barrier.separation(position.unsqueeze(-2), reach.unsqueeze(-2), at)
         top = top + barrier.reach(at) / gamma  # a body that moves by up to ρ in the step: M + ρ/γ (bodies.Movers)
         base = (mine + margin + barrier.radius(at)) + torch.zeros_like(m_i)
-        inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (the bodies do not move)
+        inflation, tolerance = _guards(base, err.unsqueeze(-1), gamma)  # (the step rounds the drones' coordinates only)
         terms = (nrm, m_i, m_i - top - base - inflation)
         if max_obstacles is not None and max_obstacles < m_i.shape[-1]:
             keep = _keep(terms[2], max_obstacles, motion)

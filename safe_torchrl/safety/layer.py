@@ -453,8 +453,7 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"HOCBFSafetyLayer needs the keys {missing}, missing from the tensordict")
-        n_state = 1 + len(self._keys.state)
-        out = self.project(*(tensordict.get(k) for k in self.in_keys[:n_state]),
+        out = self.project(*(tensordict.get(k) for k in (self._keys.nominal_action, *self._keys.state)),
                            barrier_geometry=self.barrier_geometry(tensordict))
         tensordict.set(self._keys.action, out.pop("action"))
         for key, name in zip(self._keys.diagnostic_keys(), DIAGNOSTICS):
