@@ -46,6 +46,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_torchrl.envs import dynamics
+from safe_torchrl.envs.buildings import box_distance
 from safe_torchrl.envs.multi_drone_env import MultiDroneEnv
 from safe_torchrl.envs.scenario import DroneScenario
 from safe_torchrl.safety.layer import DIAGNOSTICS as _DIAGNOSTICS
@@ -357,6 +358,12 @@ def _trajectories(rollout: TensorDictBase, scenario: DroneScenario, success: lis
         "collision_obstacle": flag("collision_obstacle"),
         "success": np.asarray(success, dtype=bool),
     }
+    if scenario.buildings:  # h = dist(p, box)² − δ_b² per building, and the boxes (the same in every episode)
+        low, high = scenario.building_bounds(position.dtype, position.device)
+        h_building = box_distance(position, low, high).square() - scenario.building_safety_distance ** 2
+        out["h_building"] = a(h_building)
+        out["h_building_min"] = a(h_building.amin(-1))
+        out["buildings"] = np.stack([a(low), a(high)], 1)  # [K, 2, d]
     if nominal is not None:
         out["nominal_actions"] = a(nominal)
     source = _shield_source(rollout)
@@ -618,7 +625,9 @@ def evaluate(
         ``scenario.obstacle_safety_distance`` for the scenario's obstacles); ``h_team_min``,
         ``h_obstacle_min`` [E, T+1, N] (+inf without teammates/obstacles); ``target_distance``
         [E, T+1, N]; ``reached``, ``collision_team``, ``collision_obstacle`` [E, T, N] (bool);
-        ``success`` [E] (bool); and, with shield diagnostics, ``slack``, ``intervention`` [E, T, N].
+        ``success`` [E] (bool); with shield diagnostics, ``slack``, ``intervention`` [E, T, N]; and in a scene
+        with buildings ``h_building`` [E, T+1, N, K] (h = dist(p_i, box_k)² − δ_b²), ``h_building_min``
+        [E, T+1, N] and ``buildings`` [K, 2, d] (each box's low and high corners).
 
     Raises:
         TypeError: policy not callable, scenario not a DroneScenario, env not an EnvBase.
@@ -704,11 +713,16 @@ def barrier_gaps(trajectories: Dict[str, np.ndarray], scenario: DroneScenario) -
     """Each drone's distance (km) to every obstacle's and teammate's safety distance at the last step.
 
     From :func:`evaluate`'s recorded ``trajectories`` (h = ‖r‖² − δ², so the gap is √(h + δ²) − δ):
-    obstacles [E, N, M]; teammates [E, N, N], +inf on the diagonal.
+    obstacles [E, N, M] (then the buildings', [E, N, M + K], where the scene has some); teammates [E, N, N],
+    +inf on the diagonal.
     """
     delta_k = scenario.drone_radius + np.asarray(trajectories["radii"]) + scenario.barrier_margin  # [E, M]
     h_obs = np.asarray(trajectories["h_obstacle"])[:, -1]  # [E, N, M]
     gaps_obs = np.sqrt(np.maximum(h_obs + delta_k[:, None, :] ** 2, 0.0)) - delta_k[:, None, :]
+    if trajectories.get("h_building") is not None:  # buildings are obstacles here: [E, N, M + K]
+        delta_b = scenario.building_safety_distance
+        h_building = np.asarray(trajectories["h_building"])[:, -1]
+        gaps_obs = np.concatenate([gaps_obs, np.sqrt(np.maximum(h_building + delta_b**2, 0.0)) - delta_b], -1)
     delta_t = scenario.team_safety_distance
     h_team = np.asarray(trajectories["h_team"])[:, -1]  # [E, N, N], +inf on the diagonal
     gaps_team = np.sqrt(np.maximum(h_team + delta_t**2, 0.0)) - delta_t

@@ -296,7 +296,7 @@ def make_actor(
     if safety not in SAFETY_MODES:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {safety!r}")
     sc = scenario
-    _check_encoder(encoder)
+    _check_encoder(encoder, sc)
     chain = make_nominal_chain(sc, action, route_assist, target_hold, encoder)  # checks its arguments first
     if encoder == "swarm":
         enc = SwarmEncoder.from_scenario(sc).to(device)
@@ -349,9 +349,12 @@ def make_exploration_policy(
     return TensorDictSequential(*nominal, noise, last), noise
 
 
-def _check_encoder(encoder) -> None:
+def _check_encoder(encoder, scenario: "DroneScenario | None" = None) -> None:
     if encoder not in ENCODERS:
         raise ValueError(f"encoder must be one of {ENCODERS}, got {encoder!r}")
+    if encoder == "swarm" and scenario is not None and scenario.buildings:
+        raise ValueError("encoder='swarm' reads the disc obstacles and teammates from the state keys and does not "
+                         "see buildings; use encoder=None (the observation vector, which has them) in a scene with buildings")
 
 
 def make_critic(
@@ -367,7 +370,7 @@ def make_critic(
     drone's action enters in its own heading frame, like its observation. ``encoder="swarm"``: a
     :class:`~safe_torchrl.critics.SwarmCritic` (attention over the teammates when centralised)."""
     sc = scenario
-    _check_encoder(encoder)
+    _check_encoder(encoder, sc)
     if encoder == "swarm":
         return SwarmCritic.from_scenario(sc, centralized=centralized, hidden=hidden).to(device)
     heading = sc.heading_observation

@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle
+from matplotlib.patches import Circle, Rectangle
 
 __all__ = ["plot_curves", "plot_test_collisions", "plot_trajectories", "plot_drone_signals", "COLORS", "LABELS"]
 
@@ -108,6 +108,8 @@ def _draw_scene(ax, traj: dict, episode: int, three_d: bool) -> None:
         for c, r in zip(obstacles, radii):
             ax.plot_surface(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
                             c[2] + r * np.cos(v), color="k", alpha=0.25, linewidth=0)
+        for low, high in traj.get("buildings", ()):
+            ax.bar3d(*low, *(high - low), color="k", alpha=0.2, shade=False)
         for i in range(n):
             ax.plot(pos[:, i, 0], pos[:, i, 1], pos[:, i, 2], color=colors[i], lw=1.5)
             ax.scatter(*pos[0, i], color=colors[i], marker="o", s=20)
@@ -115,6 +117,8 @@ def _draw_scene(ax, traj: dict, episode: int, three_d: bool) -> None:
         return
     for c, r in zip(obstacles, radii):
         ax.add_patch(Circle(c, r, color="k", alpha=0.35))
+    for low, high in traj.get("buildings", ()):
+        ax.add_patch(Rectangle(low, *(high - low), color="k", alpha=0.35))
     for i in range(n):
         ax.plot(pos[:, i, 0], pos[:, i, 1], color=colors[i], lw=1.5, label=f"drone {i + 1}")
         ax.plot(*pos[0, i], "o", color=colors[i], ms=4)

@@ -13,7 +13,11 @@ dist  ‖t_k − p_i‖ / D for every target k     N               eq. 22 (dista
 bear  bearing to every target k, / π         N (2-D), 2N     eq. 22 (atan2; 3-D: azimuth,
                                              (3-D)           elevation / (π/2))
 obs   ‖o_k − p_i‖ / D for every obstacle k   M               eq. 23
+bld   ‖q_k − p_i‖ / D for every building k   K               (not in the paper)
 ====  =====================================  ==============  =========================
+
+q_k is the point of building k nearest to the drone (:mod:`safe_torchrl.envs.buildings`); scenes
+without buildings have no ``bld`` part.
 
 ``layout="route"`` (``observation="route"``, the default; not in the paper) is a different,
 rotation-equivariant layout: every vector is expressed in the drone's heading frame R_i
@@ -27,6 +31,7 @@ part  content                                                   size
 goal  ‖t_i − p_i‖ / D, min(‖t_i − p_i‖ / (10ζ), 1)               2
 own   R_i v_i / v_max, R_i (p_i − centre) / L                   2d
 obs   R_i (o_k − p_i) / L, ‖o_k − p_i‖ / D per obstacle         M(d+1)
+bld   R_i (q_k − p_i) / L, ‖q_k − p_i‖ / D per building         K(d+1)
 team  R_i (p_j − p_i) / L, ‖p_j − p_i‖ / D, R_i v_j / v_max,    (N−1)(3d+1)
       R_i (t_j − p_i) / L per teammate (rolled order)
 route R_i w_i                                                   d
@@ -34,19 +39,21 @@ route R_i w_i                                                   d
 
 w_i is the unit direction of a route round the cluster of safety discs that blocks the way to
 the target (:func:`safe_torchrl.envs.route.route_direction`: obstacles as discs of radius
-``route_radius``, teammates of ``route_team_radius``); e1 when nothing blocks.
+``route_radius``, teammates of ``route_team_radius``, towards the next corner of the way round the
+buildings ``route_graph``); e1 when nothing blocks.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence, Tuple
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from safe_torchrl.envs.buildings import box_offset
 from safe_torchrl.envs.dynamics import geometry, rolled
 from safe_torchrl.envs.frames import heading_frame, to_frame
 from safe_torchrl.envs.route import route_direction
@@ -66,13 +73,13 @@ def _check_layout(layout: str, route_radius) -> None:
         raise ValueError("route_radius is part of the route layout: pass layout='route'")
 
 
-def observation_size(n_drones: int, n_obstacles: int, dim: int, layout: str = "paper") -> int:
+def observation_size(n_drones: int, n_obstacles: int, dim: int, layout: str = "paper", n_buildings: int = 0) -> int:
     """Length of one drone's observation vector (see the module docstring for the layout)."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if layout == "route":
-        return 2 + 2 * dim + n_obstacles * (dim + 1) + (n_drones - 1) * (3 * dim + 1) + dim
-    return 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles
+        return 2 + 2 * dim + (n_obstacles + n_buildings) * (dim + 1) + (n_drones - 1) * (3 * dim + 1) + dim
+    return 2 * dim + dim * (n_drones - 1) + n_drones * dim + n_obstacles + n_buildings
 
 
 def encode_observation(
@@ -87,6 +94,8 @@ def encode_observation(
     target_tolerance: float = 0.01,
     route_radius: Optional[float] = None,
     route_team_radius: Optional[float] = None,
+    buildings: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+    route_graph=None,
 ) -> torch.Tensor:
     """Observation of every drone: [..., N, observation_size].
 
@@ -94,16 +103,20 @@ def encode_observation(
     ``geo`` is :func:`safe_torchrl.envs.dynamics.geometry` of the same state, when the caller
     already has it (the simulator does), to avoid computing the offsets twice. The route layout
     needs ``route_radius`` (the obstacle discs the route goes round) and takes
-    ``route_team_radius`` (teammate discs; None: teammates do not block the route).
+    ``route_team_radius`` (teammate discs; None: teammates do not block the route). ``buildings``:
+    (low, high) [K, d] boxes (:func:`~safe_torchrl.envs.buildings.building_bounds`), and for the route
+    layout ``route_graph``, their :class:`~safe_torchrl.envs.buildings.BuildingGraph`.
     """
     _check_layout(layout, route_radius)
     if geo is None:
         geo = geometry(position, target, obstacle_position)
+    building = None if buildings is None or not buildings[0].numel() else \
+        box_offset(position, *(x.to(position) for x in buildings))  # q_k − p_i [..., N, K, d]
     if layout == "route":
         frame = heading_frame(position, target)  # [..., N, d, d]
-        obs = _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance)
+        obs = _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance, building)
         route = route_direction(position, target, obstacle_position, route_radius, frame=frame,
-                                team_radius=route_team_radius)
+                                team_radius=route_team_radius, graph=route_graph)
         return torch.cat([obs, to_frame(frame, route)], dim=-1)
     n, d = position.shape[-2], position.shape[-1]
     batch = position.shape[:-2]
@@ -121,10 +134,12 @@ def encode_observation(
         horizontal = to_target[:2].square().sum(0).sqrt()
         parts.append(torch.atan2(to_target[2], horizontal) / (math.pi / 2))
     parts.append(geo["obstacle_distance"] / diag)
+    if building is not None:
+        parts.append(building.norm(dim=-1) / diag)
     return torch.cat(parts, dim=-1)
 
 
-def _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance):
+def _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance, building=None):
     n, d = position.shape[-2], position.shape[-1]
     batch = position.shape[:-2]
     diag = world_size * math.sqrt(d)
@@ -142,8 +157,11 @@ def _heading_observation(position, velocity, frame, geo, world_size, v_max, targ
         to_frame(frame, velocity) / v_max,
         to_frame(frame, position - 0.5 * world_size) / world_size,
         obstacles.reshape(*batch, n, obstacles.shape[-2] * (d + 1)),  # explicit sizes: M or N−1 may be 0
-        team.reshape(*batch, n, (n - 1) * (3 * d + 1)),
     ]
+    if building is not None:
+        near = torch.cat([to_frame(frame, building) / world_size, (building.norm(dim=-1) / diag).unsqueeze(-1)], -1)
+        parts.append(near.reshape(*batch, n, near.shape[-2] * (d + 1)))
+    parts.append(team.reshape(*batch, n, (n - 1) * (3 * d + 1)))
     return torch.cat(parts, dim=-1)
 
 
@@ -158,6 +176,8 @@ class DroneObservationEncoder(TensorDictModuleBase):
         layout: "paper" or "route" (see the module docstring).
         target_tolerance: ζ, the fine-resolution scale of the route layout's distance to the target.
         route_radius, route_team_radius: the route layout's obstacle and teammate disc radii.
+        buildings, route_graph: the scene's buildings and their ways round (see :func:`encode_observation`;
+            ``from_scenario`` takes the scenario's).
         in_keys: position, velocity, target, obstacle position keys.
         out_key: where the observation goes.
 
@@ -183,6 +203,8 @@ class DroneObservationEncoder(TensorDictModuleBase):
         target_tolerance: float = 0.01,
         route_radius: Optional[float] = None,
         route_team_radius: Optional[float] = None,
+        buildings: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+        route_graph=None,
         in_keys: Sequence[NestedKey] = (
             ("agents", "position"),
             ("agents", "velocity"),
@@ -197,11 +219,14 @@ class DroneObservationEncoder(TensorDictModuleBase):
         self.target_tolerance = float(target_tolerance)
         self.route_radius = None if route_radius is None else float(route_radius)
         self.route_team_radius = None if route_team_radius is None else float(route_team_radius)
+        self.buildings, self.route_graph = buildings, route_graph
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "DroneObservationEncoder":
+        kwargs.setdefault("buildings", scenario.building_bounds() if scenario.buildings else None)
+        kwargs.setdefault("route_graph", scenario.route_graph)
         return cls(scenario.world_size, scenario.v_max, scenario.observation, scenario.target_tolerance,
                    scenario.route_radius, scenario.route_team_radius, **kwargs)
 
@@ -209,6 +234,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         p, v, t, o = (tensordict.get(k) for k in self.in_keys)
         obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.layout,
                                  target_tolerance=self.target_tolerance, route_radius=self.route_radius,
-                                 route_team_radius=self.route_team_radius)
+                                 route_team_radius=self.route_team_radius, buildings=self.buildings,
+                                 route_graph=self.route_graph)
         tensordict.set(self.out_keys[0], obs)
         return tensordict

@@ -127,6 +127,7 @@ class MultiDroneParallelEnv(ParallelEnv):
             sc.world_size,
             safety_margin=sc.barrier_margin,
             title=f"step {int(sim.step_count[0])}",
+            buildings=None if sim.buildings is None else torch.stack(sim.buildings, 1).cpu().numpy(),
         )
 
     def close(self) -> None:

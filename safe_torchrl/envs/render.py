@@ -19,6 +19,7 @@ def render_scene(
     safety_margin: float = 0.0,
     title: Optional[str] = None,
     size_px: int = 480,
+    buildings: Optional[np.ndarray] = None,
 ) -> np.ndarray:
     """Render a 2-D or 3-D scene; returns an [H, W, 3] uint8 image.
 
@@ -26,6 +27,7 @@ def render_scene(
         trail: positions so far [T, N, d] (the last row is the current position).
         target: [N, d]; obstacle_position: [M, d]; obstacle_radius: [M].
         safety_margin: drawn as a dashed ring around each obstacle (the barrier's keep-out zone).
+        buildings: [K, 2, d] each building's low and high corners (None: none).
     """
     import matplotlib
 
@@ -41,6 +43,10 @@ def render_scene(
     colors = [f"C{i % 10}" for i in range(n)]
     if d == 2:
         ax = fig.add_subplot(1, 1, 1)
+        for low, high in (() if buildings is None else buildings):
+            from matplotlib.patches import Rectangle
+
+            ax.add_patch(Rectangle(low, *(high - low), color="0.55"))
         for k in range(len(obstacle_radius)):
             c = obstacle_position[k]
             ax.add_patch(_circle(c, obstacle_radius[k], color="0.55"))
@@ -59,6 +65,8 @@ def render_scene(
     else:
         ax = fig.add_subplot(1, 1, 1, projection="3d")
         u, v = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 8j]
+        for low, high in (() if buildings is None else buildings):
+            ax.bar3d(*low, *(high - low), color="0.55", alpha=0.3, shade=False)
         for k in range(len(obstacle_radius)):
             c, r = obstacle_position[k], obstacle_radius[k]
             ax.plot_surface(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v), c[2] + r * np.cos(v),

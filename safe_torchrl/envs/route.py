@@ -51,7 +51,8 @@ ROUTE_DISCS = 64
 
 def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_position: torch.Tensor,
                     radius: float, frame: "torch.Tensor | None" = None,
-                    team_radius: "float | None" = None, max_discs: "int | None" = None) -> torch.Tensor:
+                    team_radius: "float | None" = None, max_discs: "int | None" = None,
+                    graph=None) -> torch.Tensor:
     """Unit route direction [..., N, d] in world coordinates (module docstring).
 
     Args:
@@ -62,6 +63,9 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         team_radius: None (obstacles only), or each teammate is a disc of this radius too.
         max_discs: the route considers each drone's this many nearest discs (by surface distance; default
             :data:`ROUTE_DISCS`); a cluster that reaches beyond them is cut there.
+        graph: None, or a :class:`~safe_torchrl.envs.buildings.BuildingGraph` of the buildings: the route then
+            heads for the next corner of the shortest way round them instead of the target, and goes
+            round the discs on the way there.
 
     Examples:
         >>> import torch
@@ -93,6 +97,9 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         keep = surface.topk(k, dim=-1, largest=False).indices
         centre = centre.gather(-2, keep.unsqueeze(-1).expand(*keep.shape, centre.shape[-1]))
         size = size.gather(-1, keep)
+    if graph is not None:  # round the buildings: the next corner of the way stands in for the target
+        target = graph.waypoint(position, target)[0]
+        frame = heading_frame(position, target)
     return _route(position, target, centre, size, frame)
 
 

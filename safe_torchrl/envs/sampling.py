@@ -23,6 +23,7 @@ from typing import Callable, Dict, Optional
 
 import torch
 
+from safe_torchrl.envs.buildings import box_distance
 from safe_torchrl.envs.scenario import DroneScenario
 
 __all__ = ["sample_scene", "sampling_bytes", "SceneSamplingError"]
@@ -127,14 +128,17 @@ def _whole_scene_odds(scenario: DroneScenario, count: int, r_pair: Optional[floa
 
 def _draw_entities(scenario: DroneScenario, n_envs: int, count: int, edge: float, r_pair: Optional[float],
                    fixed: Optional[torch.Tensor], r_fixed: float, what: str, generator: torch.Generator,
-                   device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+                   device: torch.device, dtype: torch.dtype,
+                   near_building: Optional[Callable[[torch.Tensor], torch.Tensor]] = None) -> torch.Tensor:
     """Draw ``count`` points per env, uniform in [edge, L − edge]^d, then redraw only those in conflict:
     within ``r_fixed`` of a point of ``fixed`` [n_envs, L, d], or within ``r_pair`` of an earlier point
-    of their own stage (None: not checked)."""
+    of their own stage (None: not checked), or too near a building (``near_building``: points [..., K, d]
+    to [..., K] bool)."""
     d, span = scenario.dim, scenario.world_size - 2 * edge
     x = edge + span * torch.rand(n_envs, count, d, generator=generator, device=device, dtype=dtype)
     for _ in range(scenario.max_sampling_rounds):
-        bad = torch.zeros(n_envs, count, dtype=torch.bool, device=device)
+        bad = torch.zeros(n_envs, count, dtype=torch.bool, device=device) if near_building is None \
+            else near_building(x)
         if fixed is not None:
             bad |= _any_within(x, fixed, r_fixed)
         if r_pair is not None:
@@ -194,7 +198,10 @@ def sample_scene(
     Rules (distances between centres; δ are the scenario's safety distances):
       obstacles inside the world and not overlapping each other; drones and targets inside the
       world and farther than δ_o from every obstacle; targets farther than δ_t from each other;
-      under ``init="safe"`` drones farther than δ_t from each other too.
+      under ``init="safe"`` drones farther than δ_t from each other too. With buildings: obstacles
+      farther than their radius from every building, drones and targets farther than δ_b in every
+      coordinate; and a way round the buildings from every drone to its target
+      (:class:`~safe_torchrl.envs.buildings.BuildingGraph`), whole scenes drawn again until there is.
 
     Returns a dict with ``position``, ``velocity`` (zeros), ``target`` [n_envs, N, d],
     ``obstacle_position`` [n_envs, M, d] and ``obstacle_radius`` [n_envs, M].
@@ -204,24 +211,51 @@ def sample_scene(
     if obstacle_radius is None:
         obstacle_radius = torch.full((n_envs, sc.n_obstacles), sc.obstacle_radius, device=device, dtype=dtype)
 
-    def stage(what, count, edge, r_pair, r_fixed, fixed=None):
+    low, high = sc.building_bounds(dtype, device) if sc.buildings else (None, None)
+
+    def stage(n_envs, what, count, edge, r_pair, r_fixed, fixed=None, r_building=0.0, ord=2):
         """One stage, whole scenes where a whole proposal stands a chance, else entity by entity."""
         n_fixed = 0 if fixed is None else fixed.shape[-2]
+        near = None if low is None else lambda x: (box_distance(x, low, high, ord) <= r_building).any(-1)  # noqa: E731
         if _whole_scenes(sc, count, edge, r_pair, n_fixed, r_fixed, candidates):
             def valid(x: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
-                bad = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
+                bad = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device) if near is None \
+                    else near(x).any(-1)
                 if fixed is not None:
                     bad |= _any_within(x, fixed[envs, None], r_fixed).any(-1)
                 if r_pair is not None:
                     bad |= _any_within(x, x, r_pair, "distinct").any(-1)
                 return ~bad
             return _draw(sc, n_envs, count, edge, valid, what, **kw)
-        return _draw_entities(sc, n_envs, count, edge, r_pair, fixed, r_fixed, what, generator, device, dtype)
+        return _draw_entities(sc, n_envs, count, edge, r_pair, fixed, r_fixed, what, generator, device, dtype, near)
 
     obstacle_rules, drone_rules, target_rules = _stages(sc)
-    obstacles = stage(*obstacle_rules)
-    position = stage(*drone_rules, fixed=obstacles)
-    target = stage(*target_rules, fixed=obstacles)
+    clear = sc.building_safety_distance
+
+    def draw(n: int):
+        obstacles = stage(n, *obstacle_rules, r_building=sc.obstacle_radius)
+        # drones and targets outside the buildings grown by δ_b in every coordinate, where the way round starts
+        return obstacles, stage(n, *drone_rules, fixed=obstacles, r_building=clear, ord=math.inf), \
+            stage(n, *target_rules, fixed=obstacles, r_building=clear, ord=math.inf)
+
+    total = n_envs
+    obstacles, position, target = draw(total)
+    if low is not None:  # redraw the scenes where the buildings cut some drone off its target
+        graph = sc.building_graph()
+        todo = torch.arange(total, device=device)
+        for _ in range(sc.max_sampling_rounds):
+            ok = torch.isfinite(graph.waypoint(position[todo], target[todo])[1]).all(-1)
+            todo = todo[~ok]
+            if todo.numel() == 0:
+                break
+            again = draw(todo.numel())
+            for out, new in zip((obstacles, position, target), again):
+                out[todo] = new
+        else:
+            raise SceneSamplingError(
+                f"could not draw, for {todo.numel()} of {total} environments in {sc.max_sampling_rounds} rounds, a scene "
+                f"where every drone can reach its target: the buildings cut the world apart (buildings={sc.buildings}); "
+                "widen the streets between them or lower the radii")
     return {
         "position": position,
         "velocity": torch.zeros_like(position),

@@ -66,6 +66,11 @@ class DroneScenario:
             :mod:`safe_torchrl.envs.route`) or "paper" (eq. 20–24).
         max_sampling_rounds: bound on rejection-sampling rounds before an impossible scene
             raises instead of hanging.
+        buildings: axis-aligned boxes fixed in the world, the same in every scene
+            (:mod:`safe_torchrl.envs.buildings`): each (low_1, …, low_d, high_1, …, high_d), km, inside
+            [0, world_size]^d. Starts and targets keep ``building_safety_distance`` from them, disc
+            obstacles stay off them, and every drone's target is reachable from its start; a drone
+            touching one counts as an obstacle collision. Default: none.
 
     Raises:
         ValueError: a field out of its range, naming it, its rule and its value: the counts
@@ -82,7 +87,8 @@ class DroneScenario:
             from them: 0.5·dt², u_max·dt, 0.5·u_max·dt², v_max·dt, v_max/u_max, the
             stopping distance v_max²/u_max, dim·world_size², the world's volume per drone, δ_t² and
             δ_o², and (from 0) the largest return max_steps·(β1·diagonal + β2 + β3 + β4·|bonus| + β5);
-            such a refusal names every field the quantity comes from.
+            such a refusal names every field the quantity comes from. Each building is 2·dim finite
+            numbers with 0 ≤ low < high ≤ world_size per coordinate.
 
     Examples:
         >>> sc = DroneScenario(n_drones=4, dim=3)
@@ -111,6 +117,7 @@ class DroneScenario:
     team_bonus: float = 5.0
     observation: str = "route"
     max_sampling_rounds: int = 200
+    buildings: Tuple[Tuple[float, ...], ...] = ()
 
     def __post_init__(self) -> None:
         # Frozen dataclasses still accept lists from hydra/omegaconf: normalise to a tuple (anything
@@ -121,6 +128,12 @@ class DroneScenario:
             weights = None
         if weights is not None and all(_is_number(w) for w in weights):
             object.__setattr__(self, "reward_weights", tuple(float(w) for w in weights))
+        try:
+            boxes = tuple(tuple(b) for b in self.buildings)
+        except TypeError:
+            boxes = None
+        if boxes is not None and all(_is_number(x) for b in boxes for x in b):
+            object.__setattr__(self, "buildings", tuple(tuple(float(x) for x in b) for b in boxes))
         self._validate()
 
     # ------------------------------------------------------------------ validation
@@ -155,6 +168,15 @@ class DroneScenario:
         need(all(w <= _F32.max for w in weights), "reward_weights", f"five weights in [0, {_F32.max:.3g}] (float32)")
         need(_is_finite(self.team_bonus), "team_bonus", "a finite number")
         need(abs(self.team_bonus) <= _F32.max, "team_bonus", f"in [-{_F32.max:.3g}, {_F32.max:.3g}] (float32)")
+        boxes = self.buildings
+        need(isinstance(boxes, tuple) and all(isinstance(b, tuple) and len(b) == 2 * self.dim
+                                              and all(_is_finite(x) for x in b) for b in boxes),
+             "buildings", f"a sequence of boxes, each {2 * self.dim} finite numbers (low_1..low_{self.dim}, "
+             f"high_1..high_{self.dim})")
+        for b in boxes:
+            need(all(0 <= b[j] < b[j + self.dim] <= self.world_size for j in range(self.dim)), "buildings",
+                 f"boxes with 0 <= low < high <= world_size ({self.world_size}) per coordinate, e.g. {b} is not")
+        need(len(boxes) <= _MAX_COUNT, "buildings", f"at most {_MAX_COUNT} boxes")
         self._check_derived()
         need(self.obstacle_safety_distance < self.world_size / 2, "obstacle_radius",
              f"small enough that an obstacle's safety disc fits in the world (< {self.world_size / 2})")
@@ -204,14 +226,17 @@ class DroneScenario:
         """
         ball = math.pi if self.dim == 2 else 4.0 / 3.0 * math.pi
         vol = lambda r: ball * r**self.dim  # noqa: E731
-        need = self.n_obstacles * vol(self.obstacle_safety_distance) + self.n_drones * vol(
-            self.team_safety_distance / 2
-        )
+        drones = self.n_drones * vol(self.team_safety_distance / 2)
+        need = self.n_obstacles * vol(self.obstacle_safety_distance) + drones
+        if self.buildings:  # the obstacles' safety discs may overlap buildings; their bodies, the drones' discs may not
+            built = sum(math.prod(b[j + self.dim] - b[j] for j in range(self.dim)) for b in self.buildings)
+            need = max(need, built + self.n_obstacles * vol(self.obstacle_radius) + drones)
         have = self.world_size**self.dim
         if need >= have:
             raise ValueError(
-                f"DroneScenario cannot be sampled: {self.n_drones} drones and {self.n_obstacles} obstacles "
-                f"need {need:.3g} km^{self.dim} of safety volume but the world has {have:.3g}; "
+                f"DroneScenario cannot be sampled: {self.n_drones} drones, {self.n_obstacles} obstacles"
+                + (f" and {len(self.buildings)} buildings" if self.buildings else "")
+                + f" need {need:.3g} km^{self.dim} of safety volume but the world has {have:.3g}; "
                 "lower n_drones/n_obstacles/radii or raise world_size"
             )
 
@@ -237,13 +262,42 @@ class DroneScenario:
         return self.obstacle_contact_distance + self.barrier_margin
 
     @property
+    def building_safety_distance(self) -> float:
+        """δ_b: the distance a drone's centre keeps from a building's surface (its radius plus the margin)."""
+        return self.drone_radius + self.barrier_margin
+
+    @property
+    def n_buildings(self) -> int:
+        return len(self.buildings)
+
+    def building_bounds(self, dtype=torch.float32, device="cpu") -> "Tuple[torch.Tensor, torch.Tensor]":
+        """(low [K, d], high [K, d]) of the buildings."""
+        from safe_torchrl.envs.buildings import building_bounds
+
+        return building_bounds(self.buildings, self.dim, dtype, device)
+
+    def building_graph(self):
+        """The :class:`~safe_torchrl.envs.buildings.BuildingGraph` of the buildings at δ_b (the ways round them
+        that the route and the sampler use); None without buildings."""
+        if not self.buildings:
+            return None
+        from safe_torchrl.envs.buildings import building_graph
+
+        return building_graph(self.buildings, self.dim, self.building_safety_distance)
+
+    @property
+    def route_graph(self):
+        """:meth:`building_graph` where the observation has a route (``observation="route"``), else None."""
+        return self.building_graph() if self.observation == "route" else None
+
+    @property
     def world_diagonal(self) -> float:
         return self.world_size * math.sqrt(self.dim)
 
     @property
     def observation_size(self) -> int:
         """Length of one drone's observation; see :mod:`safe_torchrl.envs.observation`."""
-        return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation)
+        return observation_size(self.n_drones, self.n_obstacles, self.dim, self.observation, self.n_buildings)
 
     @property
     def heading_observation(self) -> bool:

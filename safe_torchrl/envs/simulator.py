@@ -14,6 +14,7 @@ from typing import Dict, Optional
 import torch
 
 from safe_torchrl.envs import dynamics
+from safe_torchrl.envs.buildings import box_distance
 from safe_torchrl.envs.observation import encode_observation
 from safe_torchrl.envs.route import ROUTE_DISCS
 from safe_torchrl.envs.sampling import sample_scene, sampling_bytes
@@ -100,7 +101,8 @@ class DroneSimulator:
     """Batched state and physics of ``num_envs`` independent scenes.
 
     Attributes (all [num_envs, ...]): ``position``, ``velocity``, ``target`` [B, N, d];
-    ``obstacle_position`` [B, M, d]; ``obstacle_radius`` [B, M]; ``step_count`` [B].
+    ``obstacle_position`` [B, M, d]; ``obstacle_radius`` [B, M]; ``step_count`` [B]; and the scene's fixed
+    ``buildings`` (low, high) [K, d] (None without).
 
     A scene whose :func:`estimate_reset_bytes` with this ``num_envs`` exceeds ``memory_limit_bytes``
     (None: ``$SAFE_TORCHRL_MAX_BYTES``, else 8 GiB; ``math.inf``: no bound) is refused with
@@ -132,6 +134,8 @@ class DroneSimulator:
         self.obstacle_position = torch.zeros(b, sc.n_obstacles, sc.dim, device=self.device, dtype=dtype)
         self.obstacle_radius = torch.zeros(b, sc.n_obstacles, device=self.device, dtype=dtype)
         self.step_count = torch.zeros(b, dtype=torch.long, device=self.device)
+        #: the buildings' (low, high) [K, d] (None without)
+        self.buildings = sc.building_bounds(dtype, self.device) if sc.buildings else None
 
     def seed(self, seed: Optional[int]) -> int:
         if seed is None:
@@ -192,11 +196,14 @@ class DroneSimulator:
         sc = self.scenario
         geo = dynamics.geometry(self.position, self.target, self.obstacle_position)
         team, obstacle = dynamics.contacts(geo, self.obstacle_radius, sc.drone_radius)
+        if self.buildings is not None:  # touching a building is an obstacle contact
+            obstacle = obstacle | (box_distance(self.position, *self.buildings) < sc.drone_radius).any(-1)
         reward, at_target = dynamics.reward(sc, geo["target_distance"][..., 0], team, obstacle)
         observation = encode_observation(
             self.position, self.velocity, self.target, self.obstacle_position,
             sc.world_size, sc.v_max, sc.observation, geo=geo, target_tolerance=sc.target_tolerance,
             route_radius=sc.route_radius, route_team_radius=sc.route_team_radius,
+            buildings=self.buildings, route_graph=sc.route_graph,
         )
         return {
             "reward": reward,

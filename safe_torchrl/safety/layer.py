@@ -21,7 +21,7 @@ from safe_torchrl.safety._validation import (
     _is_finite,
     _require,
 )
-from safe_torchrl.safety.bodies import Barrier
+from safe_torchrl.safety.bodies import Barrier, Boxes
 from safe_torchrl.safety.discrete import StepModel, decay_from_pole, discrete_rows
 # (_check_key stays importable from here, where it used to live)
 from safe_torchrl.safety.keys import (DIAGNOSTICS, STATE, UNSET, ShieldKeys, _check_key,  # noqa: F401
@@ -347,12 +347,18 @@ class HOCBFSafetyLayer(TensorDictModuleBase):
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "HOCBFSafetyLayer":
-        """A layer with the scene's radii, margin, bounds and period; any other argument by keyword."""
+        """A layer with the scene's radii, margin, bounds and period; any other argument by keyword.
+
+        A scene's buildings join the ``barriers`` as exact :class:`~safe_torchrl.safety.bodies.Boxes`
+        (after any given), so they need ``rows="discrete"`` (the default)."""
         base = dict(
             drone_radius=scenario.drone_radius, margin=scenario.barrier_margin,
             u_max=scenario.u_max, v_max=scenario.v_max, dt=scenario.dt,
         )
         base.update(kwargs)
+        if getattr(scenario, "buildings", ()):
+            low, high = scenario.building_bounds(torch.float64)
+            base["barriers"] = (*base.get("barriers", ()), Boxes(centre=(low + high) / 2, half_size=(high - low) / 2))
         return cls(**base)
 
     # ------------------------------------------------------------------ math

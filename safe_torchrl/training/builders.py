@@ -160,7 +160,7 @@ def load_policy(path, device: str = "cpu", assist="as_trained", shield=None, env
     scenario = make_scenario(cfg)
     if env:
         agnostic = cfg.model.get("encoder", None) == "swarm"  # its networks read any N and M
-        sized = [f"{k}={getattr(trained, k)!r}" for k in ("n_drones", "n_obstacles", "dim", "observation")
+        sized = [f"{k}={getattr(trained, k)!r}" for k in ("n_drones", "n_obstacles", "n_buildings", "dim", "observation")
                  if getattr(trained, k) != getattr(scenario, k) and not (agnostic and k in ("n_drones", "n_obstacles"))]
         if sized:
             what = ("dimension or observation" if agnostic else
