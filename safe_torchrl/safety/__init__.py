@@ -1,7 +1,7 @@
 """The HOCBF safety layer: exact differentiable QP, barrier rows (discrete- and continuous-time), TensorDict module, transform."""
 
 from safe_torchrl.safety.qp import QPSolution, kkt_residual, solve_qp, solve_qp_full
-from safe_torchrl.safety.bodies import Barrier, Boxes, ConvexBarrier, HalfSpaces, Movers, Polygons, Segments
+from safe_torchrl.safety.bodies import Barrier, Boxes, ConvexBarrier, Discs, HalfSpaces, Movers, Polygons, Segments
 from safe_torchrl.safety.barriers import continuous_margin_needed, gains_from_poles, hocbf_rows, row_count
 from safe_torchrl.safety.discrete import StepModel, discrete_rows, stopping_barriers
 from safe_torchrl.safety.keys import ShieldKeys

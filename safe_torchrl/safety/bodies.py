@@ -22,7 +22,7 @@ shield's diagnostics say so.
 **Recursive feasibility** is the obstacle case's too: braking keeps S(x⁺) ⊆ S(x), so m cannot
 decrease and every row holds at once with the same action.
 
-Kinds: :class:`HalfSpaces` (world bounds, floor, ceiling, no-fly half-planes), :class:`Boxes`
+Kinds: :class:`Discs` (discs and spheres beside the scene's own obstacles), :class:`HalfSpaces` (world bounds, floor, ceiling, no-fly half-planes), :class:`Boxes`
 (axis-aligned or rotated rectangles and boxes), :class:`Polygons` (convex, 2-D), :class:`Segments`
 (VMAS ``Line``, capsules with a radius), :class:`Movers` (discs that move by themselves, under
 declared speed and acceleration bounds); a user adds a kind by subclassing :class:`ConvexBarrier`
@@ -47,7 +47,7 @@ from safe_torchrl.safety.barriers import _dot
 from safe_torchrl.safety.discrete import _lowest, _point_segment, _segment_segment, _unit
 from safe_torchrl.safety.keys import _is_key
 
-__all__ = ["Barrier", "ConvexBarrier", "HalfSpaces", "Boxes", "Polygons", "Segments", "Movers"]
+__all__ = ["Barrier", "ConvexBarrier", "Discs", "HalfSpaces", "Boxes", "Polygons", "Segments", "Movers"]
 
 Geometry = Union[torch.Tensor, NestedKey, float, Sequence]
 
@@ -184,6 +184,52 @@ class ConvexBarrier(Barrier):
         q_s, q_b = self.closest(start, reach, geometry)
         n = _unit(q_s - q_b, start - self.centre(geometry))
         return n, _lowest(n, start, reach), self.support(n, geometry)
+
+
+class Discs(ConvexBarrier):
+    """Discs (2-D) or spheres (3-D) of their own radii: more of what the scene's obstacles are, given as a barrier.
+
+    The closest point of a segment to a centre is exact, and the support is nᵀc; the radius joins the
+    safety distance. The rows are the built-in obstacle rows' (a test checks that the two agree), so
+    this is how to add discs beside the scene's own: fixed ones (a no-fly cylinder), or keyed ones
+    read per scene.
+
+    Args:
+        centre: [K, d] or a key. radius: ≥ 0 (0 default), a number, [K] or a key.
+
+    Examples:
+        >>> import torch
+        >>> zone = Discs(centre=[[1.0, 0.0]], radius=0.2)
+        >>> geo = zone.at_bodies(zone.geometry(), torch.float64, "cpu")
+        >>> n, m, M = zone.separation(torch.zeros(1, 1, 1, 2, dtype=torch.float64),
+        ...                           torch.tensor([[[[0.5, 0.0]]]], dtype=torch.float64), geo)
+        >>> round(float(m - M), 12)  # the segment ends 0.5 short of the centre (the radius is the safety distance's)
+        0.5
+    """
+
+    fields = {"centre": 1, "radius": 0}
+    radius_field = "radius"
+
+    def __init__(self, centre: Geometry, radius: Geometry = 0.0) -> None:
+        super().__init__(centre=centre, radius=radius)
+
+    def _check_fixed(self, fixed):
+        if "radius" in fixed and not bool((fixed["radius"] >= 0).all()):
+            raise ValueError("Discs: every radius must be >= 0")
+
+    def centre(self, geometry):
+        return geometry["centre"]
+
+    def closest(self, start, reach, geometry):
+        c = geometry["centre"]
+        start, reach, c = torch.broadcast_tensors(start, reach, c)
+        return _point_segment(start, reach, c), c
+
+    def support(self, n, geometry):
+        return _dot(n, geometry["centre"])
+
+    def distance(self, point, geometry):
+        return (point.unsqueeze(-2) - geometry["centre"]).norm(dim=-1) - geometry["radius"]
 
 
 class HalfSpaces(Barrier):

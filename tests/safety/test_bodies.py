@@ -13,7 +13,7 @@ import torch
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
 from safe_torchrl.safety import HOCBFSafetyLayer, HOCBFSafetyTransform
-from safe_torchrl.safety.bodies import Barrier, Boxes, ConvexBarrier, HalfSpaces, Polygons, Segments
+from safe_torchrl.safety.bodies import Barrier, Boxes, ConvexBarrier, Discs, HalfSpaces, Polygons, Segments
 
 F64 = torch.float64
 
@@ -88,6 +88,7 @@ def _kinds(d, g, k=5):
                                   lambda q: _distance_to_box(q, c, h, R) - radius),
         "capsules": (Segments(a, b, radius=radius), lambda q: _point_segment_distance(q, a, b) - radius),
         "half-spaces": (HalfSpaces(normal, offset), lambda q: (q * normal).sum(-1) - offset),
+        "discs": (Discs(c, radius=0.1 + radius), lambda q: (q - c).norm(dim=-1) - 0.1 - radius),
     }
     if d == 2:
         v = _convex_polygons(k, g)
@@ -170,6 +171,24 @@ def test_no_sampled_position_comes_within_the_safety_distance(d, dt):
     assert slack == 0.0  # from safe starts a safe action always exists
     assert worst >= -1e-9, f"a sampled position came {-worst:.3g} km inside a body's safety distance"
     assert worst < 0.02  # the drones were pressed against the bodies: the rows were exercised
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_discs_as_a_barrier_give_the_built_in_obstacle_rows(d):
+    """The scene's obstacles passed as a keyed Discs barrier instead: the same safe actions."""
+    sc = DroneScenario(dim=d, n_drones=4, n_obstacles=5)
+    td = MultiDroneEnv(sc, num_envs=64, seed=d).reset()
+    g = torch.Generator().manual_seed(d)
+    p, v = td["agents", "position"].double(), (sc.v_max / 2) * (2 * torch.rand(64, 4, d, generator=g, dtype=F64) - 1)
+    o, r = td["obstacles", "position"].double(), td["obstacles", "radius"].double()
+    nominal = sc.u_max * (2 * torch.rand(64, 4, d, generator=g, dtype=F64) - 1)
+    built_in = HOCBFSafetyLayer.from_scenario(sc, escape_distance=None).project(nominal, p, v, o, r)
+    as_barrier = HOCBFSafetyLayer.from_scenario(sc, escape_distance=None,
+                                                barriers=[Discs(("obstacles", "position"), radius=("obstacles", "radius"))])
+    none = o[:, :0], r[:, :0]
+    out = as_barrier.project(nominal, p, v, *none, barrier_geometry=[{"centre": o, "radius": r}])
+    assert float((built_in["intervention"] > 1e-6).double().mean()) > 0.05  # the rows bind somewhere
+    torch.testing.assert_close(out["action"], built_in["action"], atol=1e-9, rtol=0)
 
 
 def test_a_keyed_barrier_reads_its_geometry_per_scene_through_the_transform():
