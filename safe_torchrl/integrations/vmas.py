@@ -116,7 +116,7 @@ from safe_torchrl.safety.keys import DIAGNOSTICS as _DIAGNOSTICS
 from safe_torchrl.safety.keys import STATE, UNSET, ShieldKeys, _as_tuple, _resolve_keys, key_view
 from safe_torchrl.safety.layer import HOCBFSafetyLayer
 from safe_torchrl.safety.transform import _refuse_in_env
-from safe_torchrl.safety.transform import ShieldOutputs, quiet_diagnostics
+from safe_torchrl.safety.transform import HOCBFSafetyTransform, quiet_diagnostics
 
 try:  # vmas is an optional extra: the module imports without it, its classes then say so
     from vmas.simulator import core as _vmas_core
@@ -476,7 +476,77 @@ _VMAS_KEY_ARGS = {field: f"{field}_key" for field in ("action", "safe_action", *
                                                        "clearance")}
 
 
-class VmasState(Transform):
+class _VmasWorld:
+    """What both VMAS transforms read from the world under their env: the group's agents' state, the
+    obstacles, contacts and clearance, written under the keys of a :class:`VmasKeys` (``self._keys``),
+    and their specs. The host class has ``group`` and ``_keys`` and is a TorchRL ``Transform``."""
+
+    @property
+    def state_keys(self) -> list:
+        """Position, velocity, obstacle position and radius keys, as tuples."""
+        return [_as_tuple(k) for k in self._keys.state]
+
+    contact_key, clearance_key = key_view("contact", as_tuple=True), key_view("clearance", as_tuple=True)
+
+    @property
+    def vmas_env(self):
+        """The ``vmas`` Environment under this transform's TorchRL env."""
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError(f"{type(self).__name__} must be appended to a TransformedEnv around a VmasEnv/VmasWrapper")
+        base = parent.base_env
+        env = getattr(base, "_env", None)
+        if env is None or not hasattr(env, "world"):
+            raise TypeError(f"{type(self).__name__} needs a torchrl VmasEnv/VmasWrapper underneath, got {type(base).__name__}")
+        self._check_world(env.world)
+        group_map = getattr(base, "group_map", {})
+        names = [a.name for a in _policy_agents(env.world)]
+        if self.group not in group_map or list(group_map[self.group]) != names:
+            raise ValueError(f"{type(self).__name__} needs every agent without an action_script in group "
+                             f"{self.group!r}, in world order ({names}); got group_map={group_map} "
+                             "(pass group_map=MarlGroupMapType.ALL_IN_ONE_GROUP)")
+        return env
+
+    def _check_world(self, world) -> None:
+        """What the world must have, beyond a VmasEnv underneath (nothing here: VmasState only counts,
+        and counts scripted agents as bodies like any agent; :class:`VmasShield` refuses them)."""
+
+    @property
+    def world(self):
+        return self.vmas_env.world
+
+    def _write_state(self, out: TensorDictBase) -> TensorDictBase:
+        world = self.world
+        s = world_state(world)
+        gap = clearance(world, s).unsqueeze(-1)  # every agent's, scripted ones among the bodies
+        position, velocity = s["position"], s["velocity"]
+        if bool(s["scripted"].any()):  # the group holds the policy's agents only (VMAS's env.agents)
+            rows = (~s["scripted"]).nonzero().squeeze(-1)
+            position, velocity, gap = (x.index_select(-2, rows) for x in (position, velocity, gap))
+        values = [position, velocity, s["obstacle_position"], s["obstacle_radius"]]
+        for key, value in zip(self.state_keys, values):
+            out.set(key, value.to(out.device) if out.device is not None else value)
+        out.set(self.clearance_key, gap)
+        out.set(self.contact_key, gap < 0)
+        return out
+
+    def _state_specs(self, observation_spec: Composite) -> Composite:
+        world = self.world
+        b, n, m = world.batch_dim, len(_policy_agents(world)), len(_obstacles(world))
+        dev = observation_spec.device
+        for key in self.state_keys[2:]:  # the obstacles' group, e.g. "obstacles", batched like the env
+            if len(key) > 1 and observation_spec.get(key[:-1], None) is None:
+                observation_spec[key[:-1]] = Composite(shape=(b,), device=dev)
+        observation_spec[self.state_keys[0]] = Unbounded((b, n, 2), device=dev)
+        observation_spec[self.state_keys[1]] = Unbounded((b, n, 2), device=dev)
+        observation_spec[self.state_keys[2]] = Unbounded((b, m, 2), device=dev)
+        observation_spec[self.state_keys[3]] = Unbounded((b, m), device=dev)
+        observation_spec[self.contact_key] = Categorical(2, shape=(b, n, 1), dtype=torch.bool, device=dev)
+        observation_spec[self.clearance_key] = Unbounded((b, n, 1), device=dev)
+        return observation_spec
+
+
+class VmasState(_VmasWorld, Transform):
     """Writes the VMAS world's state (and contacts) into the tensordict; changes no action.
 
     Append it to a ``VmasEnv``/``VmasWrapper`` (one group holding the agents that have no
@@ -579,57 +649,6 @@ class VmasState(Transform):
     def _derive_keys(self) -> None:
         """Rebuilds what derives from the keys (nothing here but the views below)."""
 
-    # Read-only views of :attr:`tensor_keys` under the constructor's names, as tuples (one source of truth).
-    @property
-    def state_keys(self) -> list:
-        """Position, velocity, obstacle position and radius keys, as tuples."""
-        return [_as_tuple(k) for k in self._keys.state]
-
-    contact_key, clearance_key = key_view("contact", as_tuple=True), key_view("clearance", as_tuple=True)
-
-    # ------------------------------------------------------------------ the VMAS side
-    @property
-    def vmas_env(self):
-        """The ``vmas`` Environment under this transform's TorchRL env."""
-        parent = self.parent
-        if parent is None:
-            raise RuntimeError(f"{type(self).__name__} must be appended to a TransformedEnv around a VmasEnv/VmasWrapper")
-        base = parent.base_env
-        env = getattr(base, "_env", None)
-        if env is None or not hasattr(env, "world"):
-            raise TypeError(f"{type(self).__name__} needs a torchrl VmasEnv/VmasWrapper underneath, got {type(base).__name__}")
-        self._check_world(env.world)
-        group_map = getattr(base, "group_map", {})
-        names = [a.name for a in _policy_agents(env.world)]
-        if self.group not in group_map or list(group_map[self.group]) != names:
-            raise ValueError(f"{type(self).__name__} needs every agent without an action_script in group "
-                             f"{self.group!r}, in world order ({names}); got group_map={group_map} "
-                             "(pass group_map=MarlGroupMapType.ALL_IN_ONE_GROUP)")
-        return env
-
-    def _check_world(self, world) -> None:
-        """What the world must have, beyond a VmasEnv underneath (nothing here: VmasState only counts,
-        and counts scripted agents as bodies like any agent; :class:`VmasShield` refuses them)."""
-
-    @property
-    def world(self):
-        return self.vmas_env.world
-
-    def _write_state(self, out: TensorDictBase) -> TensorDictBase:
-        world = self.world
-        s = world_state(world)
-        gap = clearance(world, s).unsqueeze(-1)  # every agent's, scripted ones among the bodies
-        position, velocity = s["position"], s["velocity"]
-        if bool(s["scripted"].any()):  # the group holds the policy's agents only (VMAS's env.agents)
-            rows = (~s["scripted"]).nonzero().squeeze(-1)
-            position, velocity, gap = (x.index_select(-2, rows) for x in (position, velocity, gap))
-        values = [position, velocity, s["obstacle_position"], s["obstacle_radius"]]
-        for key, value in zip(self.state_keys, values):
-            out.set(key, value.to(out.device) if out.device is not None else value)
-        out.set(self.clearance_key, gap)
-        out.set(self.contact_key, gap < 0)
-        return out
-
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._write_state(tensordict_reset)
 
@@ -638,19 +657,7 @@ class VmasState(Transform):
 
     # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        world = self.world
-        b, n, m = world.batch_dim, len(_policy_agents(world)), len(_obstacles(world))
-        dev = observation_spec.device
-        for key in self.state_keys[2:]:  # the obstacles' group, e.g. "obstacles", batched like the env
-            if len(key) > 1 and observation_spec.get(key[:-1], None) is None:
-                observation_spec[key[:-1]] = Composite(shape=(b,), device=dev)
-        observation_spec[self.state_keys[0]] = Unbounded((b, n, 2), device=dev)
-        observation_spec[self.state_keys[1]] = Unbounded((b, n, 2), device=dev)
-        observation_spec[self.state_keys[2]] = Unbounded((b, m, 2), device=dev)
-        observation_spec[self.state_keys[3]] = Unbounded((b, m), device=dev)
-        observation_spec[self.contact_key] = Categorical(2, shape=(b, n, 1), dtype=torch.bool, device=dev)
-        observation_spec[self.clearance_key] = Unbounded((b, n, 1), device=dev)
-        return observation_spec
+        return self._state_specs(observation_spec)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(group={self.group!r})"
@@ -881,8 +888,13 @@ class _LandmarkShapes:
         return out
 
 
-class VmasShield(ShieldOutputs, VmasState):
+class VmasShield(_VmasWorld, HOCBFSafetyTransform):
     """Shields a VMAS env: every holonomic agent's force is projected onto the HOCBF-safe set.
+
+    An :class:`~safe_torchrl.safety.HOCBFSafetyTransform` whose layer is built from the VMAS world on
+    first use, and which reads the world's state as :class:`VmasState` does (it writes the same keys).
+    The transform's data path, outputs, specs and intervention penalty are HOCBFSafetyTransform's; what
+    is VMAS's own is the world → layer step and the force ↔ acceleration map of :meth:`_shield`.
 
     On the inverse path (policy → VMAS) it reads the state keys written by :class:`VmasState`
     at the previous reset/step, maps the action to an acceleration ``a = x·μ/m`` per agent and
@@ -915,6 +927,8 @@ class VmasShield(ShieldOutputs, VmasState):
         mover_bounds: None (scripted agents are refused), or (max_speed, max_acceleration) that every
             scripted agent keeps (m/s, m/s²): each becomes a :class:`~safe_torchrl.safety.bodies.Movers`
             disc, kept clear of every position it can reach in a step (rows="discrete").
+        intervention_penalty, reward_key: HOCBFSafetyTransform's intervention penalty (λ ≥ 0; 0, the
+            default: none) on the group's reward (``("agents", "reward")``), in VMAS's units (m/s²).
         action_key, safe_action_key, diagnostics_key: where the action, the executed action and
             the diagnostics live (``keys.action``, ``keys.safe_action``, ``keys.diagnostics``; the
             state, contact and clearance keys as in :class:`VmasState`).
@@ -973,11 +987,15 @@ class VmasShield(ShieldOutputs, VmasState):
         obstacle_radius_key: NestedKey = UNSET,
         contact_key: NestedKey = UNSET,
         clearance_key: NestedKey = UNSET,
+        intervention_penalty: float = 0.0,
+        reward_key: NestedKey = UNSET,
         keys: Optional[ShieldKeys] = None,
         **layer_kwargs,
     ) -> None:
         _require_vmas()
         owner = type(self).__name__
+        _require(isinstance(group, str) and bool(group), owner, "group", "a non-empty str (the agents' group)", group)
+        _check_positive(owner, "intervention_penalty", intervention_penalty, strict=False)
         _check_positive(owner, "margin", margin, strict=False)
         poles = _check_poles(owner, poles)
         for name, value in dict(u_max=u_max, v_max=v_max, drone_radius=drone_radius).items():
@@ -998,13 +1016,17 @@ class VmasShield(ShieldOutputs, VmasState):
                 raise ValueError(f"{owner}: {name} is read from the VMAS world, got {layer_kwargs[name]!r}")
         given = dict(action=action_key, safe_action=safe_action_key, diagnostics=diagnostics_key,
                      position=position_key, velocity=velocity_key, obstacle_position=obstacle_position_key,
-                     obstacle_radius=obstacle_radius_key, contact=contact_key, clearance=clearance_key)
-        keys = _resolve_keys(owner, keys, given, _VMAS_KEY_ARGS, cls=VmasKeys)
+                     obstacle_radius=obstacle_radius_key, contact=contact_key, clearance=clearance_key, reward=reward_key)
+        keys = _resolve_keys(owner, keys, given, {**_VMAS_KEY_ARGS, "reward": "reward_key"}, cls=VmasKeys)
         if "out_action_key" in layer_kwargs:
             raise ValueError(f"{owner}: out_action_key cannot be set (the executed action goes back under action_key), "
                              f"got {layer_kwargs['out_action_key']!r}")
-        keys._check_safe_action(owner, names=_VMAS_KEY_ARGS)
-        super().__init__(group, keys=keys)
+        keys._check_safe_action(owner, penalty=intervention_penalty > 0, names=_VMAS_KEY_ARGS)
+        # HOCBFSafetyTransform's state, less its layer: the world gives that on first use (``layer``)
+        Transform.__init__(self, in_keys=[], out_keys=[])
+        self.group = group
+        self.intervention_penalty = float(intervention_penalty)
+        self._layer: Optional[HOCBFSafetyLayer] = None
         # The layer's own rules for layer_kwargs, now: a layer with the overrides or stand-ins for
         # what the world will give (only these four are read from it, each checked again then).
         HOCBFSafetyLayer(drone_radius=1.0 if drone_radius is None else drone_radius, margin=margin,
@@ -1016,16 +1038,18 @@ class VmasShield(ShieldOutputs, VmasState):
                              exact_shapes=exact_shapes and rows == "discrete", mover_bounds=mover_bounds)
         self._shapes: Optional[_LandmarkShapes] = None
         self._movers: list = []
-        self._layer: Optional[HOCBFSafetyLayer] = None
         self._scale: Optional[torch.Tensor] = None  # [N, 2]: a = x · scale
         self._x_max: Optional[torch.Tensor] = None  # [N, 2]: |x| ≤ x_max
         self._colliding: Optional[torch.Tensor] = None  # indices of the agents that collide (None: all)
+        self._adopt(keys)
 
     # ------------------------------------------------------------------ keys
-    _ACCEPTED_KEYS = ("action", "safe_action", *STATE, "diagnostics", "contact", "clearance")
+    _ACCEPTED_KEYS = ("action", "safe_action", *STATE, "diagnostics", "contact", "clearance", "reward")
 
-    def _check_keys(self, keys: VmasKeys) -> None:
-        keys._check_safe_action(type(self).__name__)
+    @classmethod
+    def from_scenario(cls, *args, **kwargs):
+        raise TypeError("VmasShield reads its scene from the VMAS world: build it as VmasShield(...) and append it to "
+                        "the VmasEnv (from_scenario is for a DroneScenario, HOCBFSafetyTransform.from_scenario)")
 
     def _check_world(self, world) -> None:
         """Refuses scripted agents unless their bounds are declared (``mover_bounds``): no row bounds a script."""
@@ -1038,12 +1062,14 @@ class VmasShield(ShieldOutputs, VmasState):
                 "that the policy (and the shield) drives them, or make them static landmarks (collide=True, "
                 "movable=False), which the shield treats as obstacles (VmasState alone counts contacts in such a world)")
 
-    def _derive_keys(self) -> None:
-        keys = self._keys
+    def _adopt(self, keys: VmasKeys) -> None:
+        """HOCBFSafetyTransform's, except that the layer is not touched: it reads its keys when it is built, so a
+        rename builds it again on first use; the state comes from the world when the tensordict lacks it."""
+        self._keys = keys
         self.in_keys_inv = [keys.action]
         self.out_keys_inv = [keys.action]
         self._diag_keys = keys.diagnostic_keys()
-        # the layer reads its keys when it is built: a rename builds it again, on first use
+        self._intervention_key = self._diag_keys[_DIAGNOSTICS.index("intervention")]
         self._layer = None
 
     action_key, safe_action_key = key_view("action", as_tuple=True), key_view("safe_action", as_tuple=True)
@@ -1140,7 +1166,9 @@ class VmasShield(ShieldOutputs, VmasState):
             values = [s["position"], s["velocity"], s["obstacle_position"], s["obstacle_radius"]]
         return values
 
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _shield(self, tensordict: TensorDictBase) -> dict:
+        """The projection of the group's force (HOCBFSafetyTransform's data path calls it): force → acceleration
+        a = x·μ/m, the layer, and back, clipped into ±u_range; dims past the first two pass through."""
         layer = self.layer
         action = tensordict.get(self.action_key)
         if action is None:
@@ -1170,10 +1198,10 @@ class VmasShield(ShieldOutputs, VmasState):
                 out[name] = out[name].index_copy(-2, idx, value.to(out[name].dtype))
         safe_xy = (out.pop("action") / scale).clamp(-x_max, x_max)
         out["action"] = torch.cat([safe_xy, action[..., 2:]], dim=-1) if action.shape[-1] > 2 else safe_xy
-        return self._write_outputs(tensordict, out)  # (the policy's own action stays in the caller's data)
+        return out
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._write_state(self._carry_outputs(tensordict, next_tensordict))
+        return self._write_state(super()._step(tensordict, next_tensordict))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         tensordict_reset = self._write_state(tensordict_reset)
@@ -1182,7 +1210,7 @@ class VmasShield(ShieldOutputs, VmasState):
                                    position.dtype, position.device)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        observation_spec = super().transform_observation_spec(observation_spec)
+        observation_spec = self._state_specs(observation_spec)
         return self._output_specs(observation_spec, self.parent.full_action_spec[self.action_key].shape,
                                   torch.float32, observation_spec.device)
 

@@ -95,6 +95,26 @@ def test_shield_keeps_zero_contacts_from_safe_starts(policy):
     assert int(bare["next", "agents", "contact"].sum()) > 0, "without the shield the same run must have contacts"
 
 
+def test_the_vmas_shield_is_an_hocbf_transform_with_its_intervention_penalty():
+    """VmasShield is an HOCBFSafetyTransform (its data path and penalty are the transform's): the same scenes and
+    actions with λ = 1 lower each agent's reward by exactly λ·intervention²/u_max², and by 0 where it did not act."""
+    from safe_torchrl.safety import HOCBFSafetyTransform
+
+    def run(penalty):
+        env = obstacle_env(VmasShield(intervention_penalty=penalty), num_envs=8, seed=3)
+        return env, rollout(env, "nearest", 40)
+
+    assert isinstance(VmasShield(), HOCBFSafetyTransform)
+    (env, plain), (_, taught) = run(0.0), run(1.0)
+    u_max = env.transform.layer.row_kwargs["u_max"]
+    term = plain["next", "agents", "shield", "intervention"].square() / u_max**2
+    reward = ("next", "agents", "reward")
+    torch.testing.assert_close(taught[reward], plain[reward] - term, atol=1e-6, rtol=0)
+    assert bool((term > 0).any())
+    with pytest.raises(TypeError, match="reads its scene from the VMAS world"):
+        VmasShield.from_scenario(None)
+
+
 def test_vmas_navigation_scenario_is_shielded_too():
     make = lambda t: TransformedEnv(VmasEnv("navigation", num_envs=32, seed=1, n_agents=4), t)  # noqa: E731
     td = rollout(make(VmasShield()), "nearest", 200)
