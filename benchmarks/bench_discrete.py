@@ -4,7 +4,7 @@
     python benchmarks/bench_discrete.py --quick    # 8 scenes per cell, continuous rows only on one period
     python benchmarks/bench_discrete.py --out benchmarks/results/bench_discrete.json   # the committed reference
     python benchmarks/bench_discrete.py --large 300 --out benchmarks/results/bench_discrete_large.json
-    python benchmarks/bench_discrete.py --bodies 64 --out benchmarks/results/bench_discrete_bodies.json
+    python benchmarks/bench_discrete.py --bodies 128 --out benchmarks/results/bench_discrete_bodies.json
 
 ``--large K``: instead, K random configurations in large worlds at margin 0 (20-1,000 km, drones of
 0.5-10 m, speeds that cross a good part of the world in an episode, each with one of the three
@@ -19,7 +19,15 @@ radii, dt up to 2 s, margin 0, each with one nominal (random at twice the box, f
 drone's target across the world, or at the nearest body). The state is the env's float32 step
 (``integrate``); the starts are safe, at rest. Contacts are counted from each body's exact point
 distance (``Barrier.distance``): a sampled centre nearer a body than its drone's radius, or two
-drones nearer than the sum of their radii.
+drones nearer than the sum of their radii. Half the configurations add three movers (``Movers``:
+discs of 0.05-0.15 km that nothing shields), drawn from a generator of their own (so the other
+configurations are those of a run without movers), each moving at its declared bounds (speed
+0.2-0.6 × v_max, acceleration 0.2-0.6 × u_max: slower than the drones): either random (full acceleration in a random
+direction) or adversarial (full acceleration at the nearest drone), the speed clamped at its
+bound, every step's displacement within the bound ρ the rows assume. Contacts with a mover are
+counted at the sampled positions of both. Beside every contact-step, the ones no shield involved
+had given up on: a drone's contact with a body where its shield never needed slack (nor failed to
+certify) before, or two such drones' contact with each other.
 
 Margin 0 (the paper has none), from the env's safe starts, with nominal actions random (2× the
 box) or adversarial (5× thrust at the nearest obstacle / at the swarm's centre). The grid:
@@ -50,7 +58,8 @@ from tqdm import tqdm
 
 from safe_torchrl.envs import DroneScenario, MultiDroneEnv
 from safe_torchrl.envs.dynamics import integrate
-from safe_torchrl.safety import Boxes, HalfSpaces, HOCBFSafetyLayer, HOCBFSafetyTransform, Polygons, Segments, discrete
+from safe_torchrl.safety import (Boxes, HalfSpaces, HOCBFSafetyLayer, HOCBFSafetyTransform, Movers, Polygons, Segments,
+                                 discrete)
 from safe_torchrl.testing.invariance import POLICIES
 
 DTS = (0.25, 0.5, 1.0, 2.0)
@@ -187,18 +196,58 @@ def _draw_bodies(g: torch.Generator, d: int) -> list:
     return kinds
 
 
-def _body_gaps(position, kinds, geometries, radii):
-    """[B, N]: each drone's smallest distance to a body less its own radius, and to a teammate less r_i + r_j."""
+def _body_gaps(position, kinds, geometries, radii, pairs=False):
+    """[B, N]: each drone's smallest distance to a body less its own radius, and to a teammate less r_i + r_j
+    (``pairs``: the two apart, the bodies' [B, N] and the teammates' [B, N, N], +1e9 on the diagonal)."""
     p = position.to(torch.float64)
     gap = torch.stack([b.distance(p, geo).amin(-1) for b, geo in zip(kinds, geometries)]).amin(0) - radii
     team = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) - (radii.unsqueeze(-1) + radii)
     team = team + 1e9 * torch.eye(p.shape[-2], dtype=p.dtype)
-    return torch.minimum(gap, team.amin(-1))
+    return (gap, team) if pairs else torch.minimum(gap, team.amin(-1))
+
+
+def _clear_starts(envs, d, radii, kinds, geometries, g, others=None):
+    """[envs, K, d] positions in the 3 km world, one body of radius radii[j] at a time, each clear of every
+    body (``kinds``) and of the earlier ones; with ``others`` (positions [envs, L, d], radii [L]) of those instead."""
+    out = torch.empty(envs, len(radii), d, dtype=torch.float64)
+    for i in range(len(radii)):
+        todo = torch.ones(envs, dtype=torch.bool)
+        for _ in range(2000):
+            cand = 3 * torch.rand(envs, 1, d, generator=g, dtype=torch.float64)
+            near = torch.stack([b.distance(cand, geo).amin(-1) for b, geo in zip(kinds, geometries)]).amin(0)[:, 0]
+            ok = near > radii[i] * 1.001 + 1e-6
+            fixed, fixed_radii = others if others is not None else (out[:, :i], radii[:i])
+            if fixed.shape[1]:
+                ok &= ((cand - fixed).norm(dim=-1) > (fixed_radii + radii[i]) * 1.001 + 1e-6).all(-1)
+            take = ok & todo
+            out[take, i] = cand[take, 0]
+            todo &= ~take
+            if not bool(todo.any()):
+                break
+        assert not bool(todo.any()), "could not draw a safe start"
+    return out
+
+
+def _move(centre, velocity, drones, speed, accel, dt, mode, g):
+    """One step of the movers at their bounds: random or at the nearest drone; (centre, velocity) [B, K, d]."""
+    if mode == "adversarial":
+        near = (drones.unsqueeze(-3) - centre.unsqueeze(-2)).norm(dim=-1).argmin(-1)  # [B, K]
+        aim = drones.gather(-2, near.unsqueeze(-1).expand(*near.shape, drones.shape[-1])) - centre
+    else:
+        aim = torch.randn(centre.shape, generator=g, dtype=centre.dtype)
+    a = accel * aim / aim.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    step = velocity * dt + 0.5 * a * dt * dt
+    bound = (velocity.norm(dim=-1, keepdim=True) * dt + 0.5 * accel * dt * dt).clamp(max=speed * dt)
+    step = step * (bound / step.norm(dim=-1, keepdim=True).clamp_min(1e-12)).clamp(max=1.0)
+    velocity = velocity + a * dt
+    velocity = velocity * (speed / velocity.norm(dim=-1, keepdim=True).clamp_min(speed))
+    return centre + step, velocity
 
 
 def bodies(configs: int, envs: int, steps: int, seed: int, out: str) -> None:
     """The ``--bodies`` grid (module docstring)."""
     g = torch.Generator().manual_seed(seed)
+    g_movers = torch.Generator().manual_seed(seed + 1)  # movers from their own stream: the rest draws as without them
     pick = lambda options: options[int(torch.randint(len(options), (), generator=g))]  # noqa: E731
     rows, start_all = [], time.perf_counter()
     for k in tqdm(range(configs), desc="configurations"):
@@ -210,28 +259,28 @@ def bodies(configs: int, envs: int, steps: int, seed: int, out: str) -> None:
         radii = (0.02 + 0.08 * torch.rand(n, generator=g, dtype=torch.float64)) if mixed \
             else torch.full((n,), sc.drone_radius, dtype=torch.float64)
         kinds = _draw_bodies(g, d)
-        layer = HOCBFSafetyLayer.from_scenario(sc, drone_radius=radii if mixed else sc.drone_radius, barriers=kinds,
+        rand_m = lambda *shape: torch.rand(*shape, generator=g_movers, dtype=torch.float64)  # noqa: E731
+        movers = None
+        if float(rand_m(())) < 0.5:
+            movers = dict(radius=0.05 + 0.1 * rand_m(3), speed=float(sc.v_max * (0.2 + 0.4 * rand_m(()))),
+                          accel=float(u_max * (0.2 + 0.4 * rand_m(()))),
+                          mode="adversarial" if float(rand_m(())) < 0.5 else "random")
+            mover = Movers(("movers", "position"), radius=movers["radius"], max_speed=movers["speed"], dt=dt,
+                           velocity=("movers", "velocity"), max_acceleration=movers["accel"])
+        layer = HOCBFSafetyLayer.from_scenario(sc, drone_radius=radii if mixed else sc.drone_radius,
+                                               barriers=kinds + ([mover] if movers else []),
                                                poles=(pole, pole), escape_distance=None, differentiable=False)
         geometries = [b.at_bodies(b.geometry(), torch.float64, "cpu") for b in kinds]
         # safe starts at rest: each drone drawn until it is clear of every body and of the drones before it
-        p = torch.empty(envs, n, d, dtype=torch.float64)
-        for i in range(n):
-            todo = torch.ones(envs, dtype=torch.bool)
-            for _ in range(2000):
-                cand = 3 * torch.rand(envs, 1, d, generator=g, dtype=torch.float64)
-                near = torch.stack([b.distance(cand, geo).amin(-1) for b, geo in zip(kinds, geometries)]).amin(0)[:, 0]
-                ok = near > radii[i] * 1.001 + 1e-6
-                if i:
-                    ok &= ((cand - p[:, :i]).norm(dim=-1) > (radii[:i] + radii[i]) * 1.001 + 1e-6).all(-1)
-                take = ok & todo
-                p[take, i] = cand[take, 0]
-                todo &= ~take
-                if not bool(todo.any()):
-                    break
-            assert not bool(todo.any()), "could not draw a safe start"
+        p = _clear_starts(envs, d, radii, kinds, geometries, g)
+        if movers:  # at rest, each clear of every body and drone (h ≥ 0 for its rows: it starts still)
+            c = _clear_starts(envs, d, movers["radius"], kinds, geometries, g_movers, others=(p, radii))
+            movers["centre"], movers["velocity"] = c, torch.zeros_like(c)
         position, velocity = p.to(torch.float32), torch.zeros(envs, n, d)
         target = 3 * torch.rand(envs, n, d, generator=g)
-        counts = dict(agent_steps=0, contact_steps=0, contact_steps_healthy=0, slack_steps=0, qp_not_ok=0)
+        counts = dict(agent_steps=0, contact_steps=0, contact_steps_healthy=0, contact_steps_never_slack=0, slack_steps=0,
+                      qp_not_ok=0)
+        slacked = torch.zeros(envs, n, dtype=torch.bool)  # a drone whose shield has needed slack at some step
         smallest = float("inf")
         with torch.no_grad():
             for _ in range(steps):
@@ -242,34 +291,62 @@ def bodies(configs: int, envs: int, steps: int, seed: int, out: str) -> None:
                     way = aim - position
                     u = 5 * u_max * way / way.norm(dim=-1, keepdim=True).clamp_min(1e-9)
                 empty = position.new_zeros(envs, 0, d), position.new_zeros(envs, 0)
-                shielded = layer.project(u, position, velocity, *empty)
+                geometry = None
+                if movers:
+                    geometry = [b.geometry() for b in kinds] + [{"centre": movers["centre"], "radius": movers["radius"],
+                                                     "velocity": movers["velocity"]}]
+                shielded = layer.project(u, position, velocity, *empty, barrier_geometry=geometry)
+                if movers:  # the movers move within the same step, after the drones chose
+                    movers["centre"], movers["velocity"] = _move(movers["centre"], movers["velocity"],
+                                                                 position.to(torch.float64), movers["speed"],
+                                                                 movers["accel"], dt, movers["mode"], g_movers)
                 position, velocity = integrate(position, velocity, shielded["action"], dt, sc.v_max)
-                gap = _body_gaps(position, kinds, geometries, radii)
+                body, team = _body_gaps(position, kinds, geometries, radii, pairs=True)
+                if movers:
+                    to_mover = (position.to(torch.float64).unsqueeze(-2) - movers["centre"].unsqueeze(-3)).norm(dim=-1)
+                    body = torch.minimum(body, (to_mover - movers["radius"] - radii.unsqueeze(-1)).amin(-1))
+                gap = torch.minimum(body, team.amin(-1))
                 contact = gap < 0
                 slack = shielded["slack"].squeeze(-1) > 0
                 healthy = ~slack & shielded["qp_ok"].squeeze(-1)
                 counts["agent_steps"] += contact.numel()
                 counts["contact_steps"] += int(contact.sum())
                 counts["contact_steps_healthy"] += int((contact & healthy).sum())
+                slacked |= slack | ~shielded["qp_ok"].squeeze(-1)
+                # a contact that no shield involved ever gave up on: a body's with a drone never slack, or two such drones'
+                certified = ((body < 0) | ((team < 0) & ~slacked.unsqueeze(-2)).any(-1)) & ~slacked
+                counts["contact_steps_never_slack"] += int(certified.sum())
                 counts["slack_steps"] += int(slack.sum())
                 counts["qp_not_ok"] += int((~shielded["qp_ok"]).sum())
                 smallest = min(smallest, float(gap.min()))
         rows.append({"config": k, "dim": d, "n_drones": n, "dt": dt, "poles": pole, "u_max": u_max, "nominal": nominal,
-                     "mixed_radii": mixed, "kinds": [type(b).__name__ for b in kinds], **counts,
+                     "mixed_radii": mixed, "kinds": [type(b).__name__ for b in kinds] + (["Movers"] if movers else []),
+                     "movers": None if not movers else {k: movers[k] for k in ("speed", "accel", "mode")}, **counts,
                      "min_clearance": smallest})
     total = {key: sum(r[key] for r in rows) for key in
-             ("agent_steps", "contact_steps", "contact_steps_healthy", "slack_steps", "qp_not_ok")}
-    print("\n| kind | configurations | agent-steps | contact-steps | of them healthy | slack share | smallest clearance (m) |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+             ("agent_steps", "contact_steps", "contact_steps_healthy", "contact_steps_never_slack", "slack_steps",
+              "qp_not_ok")}
+    print("\n| configurations with | configurations | agent-steps | contact-steps | of them healthy | "
+          "of them on certified paths | slack share | smallest clearance (m) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     summary = {}
-    for kind in ("Boxes", "Polygons", "Segments", "HalfSpaces", "mixed radii", "all"):
-        sel = [r for r in rows if kind == "all" or kind in r["kinds"] or (kind == "mixed radii" and r["mixed_radii"])]
+    static = lambda r: r["movers"] is None  # noqa: E731
+    groups = {**{kind: (lambda r, kind=kind: static(r) and kind in r["kinds"])
+                 for kind in ("Boxes", "Polygons", "Segments", "HalfSpaces")},
+              "mixed radii": lambda r: static(r) and r["mixed_radii"],
+              "all without movers": static,
+              "Movers, random": lambda r: not static(r) and r["movers"]["mode"] == "random",
+              "Movers, adversarial": lambda r: not static(r) and r["movers"]["mode"] == "adversarial",
+              "all": lambda r: True}
+    for kind, member in groups.items():
+        sel = [r for r in rows if member(r)]
         if not sel:
             continue
         s = summary[kind] = {"configurations": len(sel), **{key: sum(r[key] for r in sel) for key in total},
                              "min_clearance": min(r["min_clearance"] for r in sel)}
         print(f"| {kind} | {s['configurations']} | {s['agent_steps']:,} | {s['contact_steps']:,} | "
-              f"{s['contact_steps_healthy']:,} | {s['slack_steps'] / s['agent_steps']:.2e} | {s['min_clearance'] * 1e3:+.2f} |")
+              f"{s['contact_steps_healthy']:,} | {s['contact_steps_never_slack']:,} | "
+              f"{s['slack_steps'] / s['agent_steps']:.2e} | {s['min_clearance'] * 1e3:+.2f} |")
     result = {"benchmark": "bench_discrete --bodies", "configurations": configs, "envs": envs, "steps": steps,
               "seed": seed, "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
               "seconds": time.perf_counter() - start_all, "summary": summary, "rows": rows}
