@@ -245,8 +245,8 @@ def test_swarm_encoder_refuses_buildings():
 
 
 def test_the_citys_narrow_street_is_open_to_exact_boxes_and_closed_to_their_circles():
-    """The city's 0.36 km street (recipes/experiment/city.yaml): a drone flown straight through it behind the
-    exact boxes gets through; behind the boxes' circumscribed circles it stops at the street's mouth."""
+    """The city's 0.36 km avenue (recipes/experiment/city.yaml): a drone flown straight through a block of it
+    behind the exact boxes gets through; behind the boxes' circumscribed circles it stops at the mouth."""
     from omegaconf import OmegaConf
 
     from safe_torchrl.envs.dynamics import integrate
@@ -255,13 +255,16 @@ def test_the_citys_narrow_street_is_open_to_exact_boxes_and_closed_to_their_circ
     cfg = OmegaConf.load(__file__.rsplit("/tests/", 1)[0] + "/recipes/experiment/city.yaml")
     sc = DroneScenario(**OmegaConf.to_container(cfg.env))
     low, high = sc.building_bounds(torch.float64)
-    west, east = int(((high[:, 0] - 2.2).abs() < 1e-9).nonzero()[0]), int(((low[:, 0] - 2.56).abs() < 1e-9).nonzero()[0])
-    assert float(low[east, 0] - high[west, 0]) == pytest.approx(0.36) and float(high[west, 1]) == pytest.approx(0.9)
+    # the narrow street: two buildings side by side in x, 0.36 km apart
+    gap = low[:, None, 0] - high[None, :, 0]  # [east, west]
+    same_row = (low[:, None, 1] - low[None, :, 1]).abs() < 1e-9
+    _, west = [int(i) for i in ((gap - 0.36).abs().lt(1e-9) & same_row).nonzero()[0]]
     centre, half = (low + high) / 2, (high - low) / 2
+    x, y0, y1 = float(high[west, 0] + 0.18), float(low[west, 1] - 0.35), float(high[west, 1] + 0.35)
     circles = Discs(centre, radius=half.norm(dim=-1))
     plain = sc.replace(buildings=())
     controller = GoToTargetController.from_scenario(sc)
-    start, target = torch.tensor([[[2.38, 0.05]]], dtype=torch.float64), torch.tensor([[[2.38, 1.25]]], dtype=torch.float64)
+    start, target = torch.tensor([[[x, y0]]], dtype=torch.float64), torch.tensor([[[x, y1]]], dtype=torch.float64)
     reached = {}
     for name, layer in (("boxes", HOCBFSafetyLayer.from_scenario(sc)),
                         ("circles", HOCBFSafetyLayer.from_scenario(plain, barriers=[circles]))):
@@ -273,3 +276,21 @@ def test_the_citys_narrow_street_is_open_to_exact_boxes_and_closed_to_their_circ
             assert float(box_distance(p[0], low, high).min()) >= sc.drone_radius
         reached[name] = float((p - target).norm())
     assert reached["boxes"] < 0.05 and reached["circles"] > 0.5
+
+
+def test_three_d_buildings_sample_route_and_shield():
+    """3-D boxes: starts and targets clear of them with a way round, the route heads for a corner when one
+    blocks the way, and random pushes behind the shield never touch one."""
+    sc = DroneScenario(dim=3, n_drones=3, n_obstacles=1, world_size=3.0, max_steps=60,
+                       buildings=[[1.0, 0.0, 0.0, 1.6, 3.0, 2.2], [2.2, 0.5, 0.0, 2.6, 1.5, 1.0]])
+    scene = sample_scene(sc, 64, torch.Generator().manual_seed(4))
+    low, high = sc.building_bounds()
+    assert bool((box_distance(scene["position"], low, high, math.inf) > sc.building_safety_distance).all())
+    way, length = sc.building_graph().waypoint(scene["position"], scene["target"])
+    assert bool(torch.isfinite(length).all())
+    blocked = ~segment_clear(scene["position"], scene["target"], low, high, sc.building_safety_distance)
+    assert bool(blocked.any()) and not torch.equal(way[blocked], scene["target"][blocked])
+    env = MultiDroneEnv(sc, num_envs=16, seed=4).append_transform(HOCBFSafetyTransform.from_scenario(sc))
+    torch.manual_seed(4)
+    info = env.rollout(60)["next", "agents", "info"]
+    assert not bool(info["collision_obstacle"].any()) and not bool(info["collision_team"].any())
