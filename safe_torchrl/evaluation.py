@@ -684,7 +684,8 @@ def evaluate(
         for m in modules:
             m.train(False)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = env.rollout(scenario.max_steps, policy, break_when_any_done=False)
+            rollout = env.rollout(scenario.max_steps, policy, callback=_forget_observations, break_when_any_done=False)
+        rollout = rollout.exclude(*_OBSERVATIONS)
     finally:
         for m, mode in zip(modules, modes):
             m.training = mode
@@ -707,6 +708,20 @@ def evaluate(
     if record:
         metrics["trajectories"] = _trajectories(rollout, scenario, metrics["per_episode"]["success"], motion)
     return metrics
+
+
+#: The policy's input, never a metric: [B, N, obs] with obs growing as N (route layout), so a swarm episode's worth
+#: of them (1,024 drones × 1,960 steps: about 150 GB) would not fit in memory. evaluate keeps none past its step.
+_OBSERVATIONS = (("agents", "observation"), ("next", "agents", "observation"))
+
+
+def _forget_observations(env, tensordict: TensorDictBase) -> None:
+    """``env.rollout``'s callback: the step just stored keeps everything but its observations. New sub-tensordicts
+    replace the stored ones (the next step's input shares them, and still needs its observation)."""
+    for group in (("agents",), ("next", "agents")):
+        sub = tensordict.get(group, None)
+        if sub is not None and "observation" in sub.keys():
+            tensordict.set(group, sub.exclude("observation"))
 
 
 def barrier_gaps(trajectories: Dict[str, np.ndarray], scenario: DroneScenario) -> Tuple[np.ndarray, np.ndarray]:

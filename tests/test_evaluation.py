@@ -344,3 +344,36 @@ def test_evaluate_efficiency_uses_the_executed_safe_action():
     rate = np.linalg.norm(np.diff(traj["actions"].astype(np.float64), axis=1), axis=-1).mean()
     assert t["action_rate_mean"] == pytest.approx(rate, rel=1e-9)
     assert t["arrival_share"] == 0.0 and t["completion_step_mean"] is None and t["path_ratio_mean"] is None
+
+
+def test_evaluate_keeps_no_observation_past_its_step(monkeypatch):
+    """The observation grows as N per drone, so evaluate's rollout keeps none past the step that used it
+    (memory stays bounded at swarm sizes), while the policy still reads it at every step; the metrics
+    are those of the plain rollout, bit for bit."""
+    import safe_torchrl.evaluation as ev
+
+    sc = DroneScenario(n_drones=3, max_steps=12)
+    seen = []
+
+    def act(obs):
+        seen.append(obs.shape)
+        return torch.zeros(*obs.shape[:-1], 2)
+
+    policy = TensorDictModule(act, in_keys=[("agents", "observation")], out_keys=[("agents", "action")])
+    kept = {}
+    rollout_of = MultiDroneEnv.rollout
+
+    def spy(self, *args, **kwargs):
+        out = rollout_of(self, *args, **kwargs)
+        kept["steps"] = [("observation" in td["agents"].keys(), "observation" in td["next", "agents"].keys())
+                         for td in out.unbind(1)]
+        return out
+
+    monkeypatch.setattr(MultiDroneEnv, "rollout", spy)
+    bounded = ev.evaluate(policy, sc, episodes=4, seed=0)
+    assert len(seen) == 12  # the policy read its observation at every step
+    assert kept["steps"][:-1] == [(False, False)] * 11  # only the last step still holds one
+    monkeypatch.setattr(ev, "_forget_observations", lambda env, td: None)
+    monkeypatch.setattr(ev, "_OBSERVATIONS", ())
+    plain = ev.evaluate(policy, sc, episodes=4, seed=0)
+    assert {k: v for k, v in bounded.items() if k != "per_episode"} == {k: v for k, v in plain.items() if k != "per_episode"}
