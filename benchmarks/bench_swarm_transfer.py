@@ -70,6 +70,12 @@ def policies_at(path, env: dict) -> tuple:
                       "greedy + shield": shielded(GoToTargetController.from_scenario(scenario))}
 
 
+#: ``--policies`` names of :func:`policies_at`'s policies
+SHORT = {"learned": "learned (as trained)", "alone": "learned actor alone", "follower": "route follower + shield",
+         "greedy": "greedy + shield"}
+SHORT_OF = {long: short for short, long in SHORT.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=str(ROOT / "results" / "scene_large" / "policy.pt"))
@@ -78,6 +84,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--out", default=str(OUT / "bench_swarm_transfer.json"))
     ap.add_argument("--append", action="store_true", help="add to the report in --out (same checkpoint)")
+    ap.add_argument("--policies", nargs="+", choices=sorted(SHORT), default=sorted(SHORT),
+                    help="which to evaluate (default all): at 1,024 drones one episode of one policy takes minutes")
     args = ap.parse_args()
 
     _, trained, _, _ = load_policy(args.checkpoint)
@@ -89,11 +97,13 @@ def main() -> None:
         if previous.get("checkpoint") != label:
             raise SystemExit(f"{out_path} reports {previous.get('checkpoint')!r}, not {label!r}: drop --append")
         rows = [r for r in previous["rows"] if r["n_drones"] not in args.sizes]
-    bar = tqdm(total=4 * len(args.sizes), unit="eval", desc="swarm transfer")
+    bar = tqdm(total=len(args.policies) * len(args.sizes), unit="eval", desc="swarm transfer")
     for n in args.sizes:
         env = scaled_scene(trained, n)
         scenario, policies = policies_at(args.checkpoint, env)
         for name, policy in policies.items():
+            if SHORT_OF[name] not in args.policies:
+                continue
             t0 = time.perf_counter()
             m = evaluate(policy, scenario, episodes=args.episodes, seed=args.seed)
             rows.append({"n_drones": n, **env, "policy": name, "episodes": args.episodes, "seed": args.seed,
