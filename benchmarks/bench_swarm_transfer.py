@@ -105,7 +105,7 @@ def main() -> None:
             if SHORT_OF[name] not in args.policies:
                 continue
             t0 = time.perf_counter()
-            m = evaluate(policy, scenario, episodes=args.episodes, seed=args.seed)
+            m = evaluate(policy, scenario, episodes=args.episodes, seed=args.seed, progress=n >= 128)
             rows.append({"n_drones": n, **env, "policy": name, "episodes": args.episodes, "seed": args.seed,
                          **{k: m[k] for k in KEPT}, "eval_s": round(time.perf_counter() - t0, 1)})
             bar.update()

@@ -40,6 +40,7 @@ from statistics import NormalDist
 from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
+from tqdm import tqdm
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
@@ -583,6 +584,7 @@ def evaluate(
     record: bool = False,
     env: Optional[EnvBase] = None,
     env_transform: Optional[Callable[[EnvBase], EnvBase]] = None,
+    progress: bool = False,
 ) -> dict:
     """Run ``episodes`` deterministic episodes in one batched env and return :func:`episode_metrics`.
 
@@ -591,7 +593,7 @@ def evaluate(
     type set to ``DETERMINISTIC`` and any ``nn.Module`` policy temporarily in ``eval()`` mode
     (its train/eval flags are restored afterwards). The same seed gives the same scenes, so two
     calls with the same deterministic policy and seed return identical metrics. No progress bar
-    is printed (this runs inside training loops that have their own).
+    is printed unless ``progress`` (this runs inside training loops that have their own).
 
     Args:
         policy: a callable that reads the rollout's tensordict and writes ``("agents", "action")``
@@ -605,6 +607,7 @@ def evaluate(
             ``HOCBFSafetyTransform`` appended; its batch size must be ``[episodes]``.
         env_transform: a callable applied to the default env (``lambda env:
             env.append_transform(HOCBFSafetyTransform.from_scenario(sc))``); not with ``env``.
+        progress: a tqdm bar over the episode's steps (for long ones: a 1,024-drone episode takes minutes).
 
     Returns:
         The dict of :func:`episode_metrics`, plus the summary of :func:`efficiency_metrics` on the
@@ -683,8 +686,18 @@ def evaluate(
     try:
         for m in modules:
             m.train(False)
+        bar = tqdm(total=scenario.max_steps, unit="step", desc="evaluate", leave=False) if progress else None
+
+        def after_step(env, tensordict):  # (not called after the last step)
+            _forget_observations(env, tensordict)
+            if bar is not None:
+                bar.update()
+
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = env.rollout(scenario.max_steps, policy, callback=_forget_observations, break_when_any_done=False)
+            rollout = env.rollout(scenario.max_steps, policy, callback=after_step, break_when_any_done=False)
+        if bar is not None:
+            bar.update()
+            bar.close()
         rollout = rollout.exclude(*_OBSERVATIONS)
     finally:
         for m, mode in zip(modules, modes):

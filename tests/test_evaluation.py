@@ -377,3 +377,28 @@ def test_evaluate_keeps_no_observation_past_its_step(monkeypatch):
     monkeypatch.setattr(ev, "_OBSERVATIONS", ())
     plain = ev.evaluate(policy, sc, episodes=4, seed=0)
     assert {k: v for k, v in bounded.items() if k != "per_episode"} == {k: v for k, v in plain.items() if k != "per_episode"}
+
+
+def test_evaluate_progress_bar_counts_every_step_and_changes_nothing(monkeypatch):
+    import safe_torchrl.evaluation as ev
+
+    bars = []
+
+    class Recording(ev.tqdm):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs, disable=True)
+            self.steps = 0
+            bars.append(self)
+
+        def update(self, n=1):
+            self.steps += n
+
+    monkeypatch.setattr(ev, "tqdm", Recording)
+    sc = DroneScenario(n_drones=2, n_obstacles=0, max_steps=6)
+    still = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 2),
+                             in_keys=[("agents", "observation")], out_keys=[("agents", "action")])
+    quiet = evaluate(still, sc, episodes=3, seed=1)
+    assert bars == []
+    loud = evaluate(still, sc, episodes=3, seed=1, progress=True)
+    assert [(b.total, b.steps) for b in bars] == [(6, 6)]  # every step, the last included
+    assert {k: v for k, v in quiet.items() if k != "per_episode"} == {k: v for k, v in loud.items() if k != "per_episode"}
