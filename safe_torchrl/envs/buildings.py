@@ -29,7 +29,7 @@ from typing import Dict, Sequence, Tuple
 
 import torch
 
-__all__ = ["building_bounds", "box_offset", "box_distance", "segment_clear", "BuildingGraph", "building_graph", "reachable"]
+__all__ = ["building_bounds", "box_offset", "box_distance", "segment_clear", "BuildingGraph", "building_graph"]
 
 
 def building_bounds(buildings: Sequence[Sequence[float]], dim: int, dtype=torch.float32,
@@ -99,7 +99,6 @@ class BuildingGraph:
             table = torch.minimum(table, table[:, k:k + 1] + table[k:k + 1, :])
         #: [V, V] shortest corner-to-corner lengths (inf: not connected)
         self.table = table
-
         self._copies: Dict[tuple, tuple] = {}
 
     def _tensors(self, dtype, device) -> tuple:
@@ -143,9 +142,8 @@ class BuildingGraph:
         length, first = via.min(-1)
         straight = (target - position).norm(dim=-1)
         length = torch.where(direct, straight, length)
-        corner = node[first] if node.shape[0] else target
         use = (~direct & torch.isfinite(length)).unsqueeze(-1)
-        return torch.where(use, corner, target), length
+        return torch.where(use, node[first], target), length
 
 
 @functools.lru_cache(maxsize=32)

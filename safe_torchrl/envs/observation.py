@@ -101,7 +101,8 @@ def encode_observation(
 
     Inputs: positions, velocities and targets [..., N, d], obstacle centres [..., M, d].
     ``geo`` is :func:`safe_torchrl.envs.dynamics.geometry` of the same state, when the caller
-    already has it (the simulator does), to avoid computing the offsets twice. The route layout
+    already has it (the simulator does, with the buildings' ``building_offset`` of
+    :func:`~safe_torchrl.envs.buildings.box_offset` where there are some), to avoid computing the offsets twice. The route layout
     needs ``route_radius`` (the obstacle discs the route goes round) and takes
     ``route_team_radius`` (teammate discs; None: teammates do not block the route). ``buildings``:
     (low, high) [K, d] boxes (:func:`~safe_torchrl.envs.buildings.building_bounds`), and for the route
@@ -110,8 +111,9 @@ def encode_observation(
     _check_layout(layout, route_radius)
     if geo is None:
         geo = geometry(position, target, obstacle_position)
-    building = None if buildings is None or not buildings[0].numel() else \
-        box_offset(position, *(x.to(position) for x in buildings))  # q_k − p_i [..., N, K, d]
+    building = geo.get("building_offset")  # q_k − p_i [..., N, K, d], where the caller has it (the simulator)
+    if building is None and buildings is not None and buildings[0].numel():
+        building = box_offset(position, *(x.to(position) for x in buildings))
     if layout == "route":
         frame = heading_frame(position, target)  # [..., N, d, d]
         obs = _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance, building)

@@ -238,11 +238,10 @@ def sample_scene(
         return obstacles, stage(n, *drone_rules, fixed=obstacles, r_building=clear, ord=math.inf), \
             stage(n, *target_rules, fixed=obstacles, r_building=clear, ord=math.inf)
 
-    total = n_envs
-    obstacles, position, target = draw(total)
+    obstacles, position, target = draw(n_envs)
     if low is not None:  # redraw the scenes where the buildings cut some drone off its target
         graph = sc.building_graph()
-        todo = torch.arange(total, device=device)
+        todo = torch.arange(n_envs, device=device)
         for _ in range(sc.max_sampling_rounds):
             ok = torch.isfinite(graph.waypoint(position[todo], target[todo])[1]).all(-1)
             todo = todo[~ok]
@@ -253,7 +252,7 @@ def sample_scene(
                 out[todo] = new
         else:
             raise SceneSamplingError(
-                f"could not draw, for {todo.numel()} of {total} environments in {sc.max_sampling_rounds} rounds, a scene "
+                f"could not draw, for {todo.numel()} of {n_envs} environments in {sc.max_sampling_rounds} rounds, a scene "
                 f"where every drone can reach its target: the buildings cut the world apart (buildings={sc.buildings}); "
                 "widen the streets between them or lower the radii")
     return {

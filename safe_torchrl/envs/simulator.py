@@ -14,7 +14,7 @@ from typing import Dict, Optional
 import torch
 
 from safe_torchrl.envs import dynamics
-from safe_torchrl.envs.buildings import box_distance
+from safe_torchrl.envs.buildings import box_offset
 from safe_torchrl.envs.observation import encode_observation
 from safe_torchrl.envs.route import ROUTE_DISCS
 from safe_torchrl.envs.sampling import sample_scene, sampling_bytes
@@ -196,8 +196,9 @@ class DroneSimulator:
         sc = self.scenario
         geo = dynamics.geometry(self.position, self.target, self.obstacle_position)
         team, obstacle = dynamics.contacts(geo, self.obstacle_radius, sc.drone_radius)
-        if self.buildings is not None:  # touching a building is an obstacle contact
-            obstacle = obstacle | (box_distance(self.position, *self.buildings) < sc.drone_radius).any(-1)
+        if self.buildings is not None:  # touching a building is an obstacle contact; the observation reads the same offsets
+            geo["building_offset"] = box_offset(self.position, *self.buildings)
+            obstacle = obstacle | (geo["building_offset"].norm(dim=-1) < sc.drone_radius).any(-1)
         reward, at_target = dynamics.reward(sc, geo["target_distance"][..., 0], team, obstacle)
         observation = encode_observation(
             self.position, self.velocity, self.target, self.obstacle_position,
