@@ -28,6 +28,7 @@ __all__ = [
     "ConvexBarrier",
     "HalfSpaces",
     "Boxes",
+    "Discs",
     "Polygons",
     "Segments",
     "Movers",

@@ -215,7 +215,7 @@ class Discs(ConvexBarrier):
 
     def _check_fixed(self, fixed):
         if "radius" in fixed and not bool((fixed["radius"] >= 0).all()):
-            raise ValueError("Discs: every radius must be >= 0")
+            raise ValueError(f"{type(self).__name__}: every radius must be >= 0")
 
     def centre(self, geometry):
         return geometry["centre"]
@@ -508,10 +508,11 @@ class Segments(ConvexBarrier):
         return (q - _point_segment(a, geometry["end"] - a, q)).norm(dim=-1) - geometry["radius"]
 
 
-class Movers(Barrier):
+class Movers(Discs):
     """Discs that move by themselves (a scripted agent, a target, a vehicle), under declared bounds.
 
-    Mover k is a disc of radius R_k at o_k with velocity w_k that nothing shields: within one control period
+    A :class:`Discs` body (the same closest points, support and distance) that moves: mover k is a disc of
+    radius R_k at o_k with velocity w_k that nothing shields: within one control period
     dt it may move anywhere within ρ_k = min(‖w_k‖·dt + ½·a_max·dt², w_max·dt) of o_k (``max_speed`` w_max,
     ``max_acceleration`` a_max: bounds the user declares). With h = m − nᵀo_k − δ the drone's separation
     along n (n along the closest points of its stopping segment and o_k), the next sample has
@@ -529,8 +530,8 @@ class Movers(Barrier):
         max_acceleration: a_max ≥ 0 or None (only w_max then bounds the step).
 
     Raises:
-        ValueError: no ``max_speed`` (a mover without a bound cannot be kept clear of), or a bound that is not
-            finite and positive.
+        ValueError: no ``max_speed`` (a mover without a bound cannot be kept clear of), a bound that is not
+            finite and positive, or a negative fixed radius.
 
     Examples:
         >>> import torch
@@ -556,7 +557,7 @@ class Movers(Barrier):
         _check_positive("Movers", "max_acceleration", max_acceleration, optional=True, strict=False)
         self.max_speed, self.dt = float(max_speed), float(dt)
         self.max_acceleration = None if max_acceleration is None else float(max_acceleration)
-        super().__init__(centre=centre, radius=radius, velocity=velocity)
+        Barrier.__init__(self, centre=centre, radius=radius, velocity=velocity)
 
     def reach(self, geometry) -> torch.Tensor:
         """ρ [..., K]: how far each mover can get in one step."""
@@ -566,12 +567,3 @@ class Movers(Barrier):
         speed = geometry["velocity"].norm(dim=-1)
         return (speed * self.dt + 0.5 * self.max_acceleration * self.dt ** 2).clamp(max=bound).expand_as(
             geometry["centre"][..., 0])
-
-    def separation(self, start, reach, geometry):
-        c = geometry["centre"]
-        q = _point_segment(start, reach, c)
-        n = _unit(q - c, start - c)
-        return n, _lowest(n, start, reach), _dot(n, c)
-
-    def distance(self, point, geometry):
-        return (point.unsqueeze(-2) - geometry["centre"]).norm(dim=-1) - geometry["radius"]
