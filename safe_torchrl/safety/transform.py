@@ -54,41 +54,7 @@ def quiet_diagnostics(keys, shape, dtype, device) -> dict:
     return quiet
 
 
-class ShieldOutputs:
-    """What every shield transform writes around the projection (a mixin for :class:`HOCBFSafetyTransform` and
-    :class:`~safe_torchrl.integrations.vmas.VmasShield`): on the inverse path the executed action under
-    ``action_key`` and ``safe_action_key`` with the diagnostics under ``_diag_keys``; after the env's step the
-    same carried into ``"next"``; at reset a zero action and a quiet shield; and their specs. The host class has
-    ``action_key``, ``safe_action_key`` and ``_diag_keys``."""
-
-    def _write_outputs(self, tensordict: TensorDictBase, out: dict) -> TensorDictBase:
-        safe = out.pop("action")
-        tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps its own action
-        tensordict.set(self.safe_action_key, safe)
-        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
-            tensordict.set(key, out[name])
-        return tensordict
-
-    def _carry_outputs(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for key in (self.safe_action_key, *self._diag_keys):
-            next_tensordict.set(key, tensordict.get(key))
-        return next_tensordict
-
-    def _quiet_outputs(self, tensordict_reset: TensorDictBase, action_shape, dtype, device) -> TensorDictBase:
-        # Nothing was executed yet: report a zero action and a quiet shield.
-        tensordict_reset.set(self.safe_action_key, torch.zeros(action_shape, dtype=dtype, device=device))
-        for key, value in quiet_diagnostics(self._diag_keys, (*action_shape[:-1], 1), dtype, device).items():
-            tensordict_reset.set(key, value)
-        return tensordict_reset
-
-    def _output_specs(self, observation_spec: Composite, action_shape, dtype, device) -> Composite:
-        observation_spec[self.safe_action_key] = Unbounded(action_shape, device=device, dtype=dtype)
-        for key, spec in diagnostics_specs(self._diag_keys, (*action_shape[:-1], 1), dtype, device).items():
-            observation_spec[key] = spec
-        return observation_spec
-
-
-class HOCBFSafetyTransform(ShieldOutputs, Transform):
+class HOCBFSafetyTransform(Transform):
     """Replaces the policy's action by its HOCBF-safe projection before the env steps.
 
     The policy's own action stays under ``action_key`` in the collected data (so on-policy
@@ -281,6 +247,35 @@ class HOCBFSafetyTransform(ShieldOutputs, Transform):
     diagnostics_key = key_view("diagnostics", as_tuple=True)
 
     # ------------------------------------------------------------------ data path
+    # What the transform writes around the projection (a subclass that reads its scene elsewhere, such as
+    # VmasShield, reuses them): the executed action and the diagnostics on the inverse path, the same carried
+    # into "next", a zero action and a quiet shield at reset, and their specs.
+    def _write_outputs(self, tensordict: TensorDictBase, out: dict) -> TensorDictBase:
+        safe = out.pop("action")
+        tensordict.set(self.action_key, safe)  # a shallow copy: the caller keeps its own action
+        tensordict.set(self.safe_action_key, safe)
+        for key, name in zip(self._diag_keys, _DIAGNOSTICS):
+            tensordict.set(key, out[name])
+        return tensordict
+
+    def _carry_outputs(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for key in (self.safe_action_key, *self._diag_keys):
+            next_tensordict.set(key, tensordict.get(key))
+        return next_tensordict
+
+    def _quiet_outputs(self, tensordict_reset: TensorDictBase, action_shape, dtype, device) -> TensorDictBase:
+        # Nothing was executed yet: report a zero action and a quiet shield.
+        tensordict_reset.set(self.safe_action_key, torch.zeros(action_shape, dtype=dtype, device=device))
+        for key, value in quiet_diagnostics(self._diag_keys, (*action_shape[:-1], 1), dtype, device).items():
+            tensordict_reset.set(key, value)
+        return tensordict_reset
+
+    def _output_specs(self, observation_spec: Composite, action_shape, dtype, device) -> Composite:
+        observation_spec[self.safe_action_key] = Unbounded(action_shape, device=device, dtype=dtype)
+        for key, spec in diagnostics_specs(self._diag_keys, (*action_shape[:-1], 1), dtype, device).items():
+            observation_spec[key] = spec
+        return observation_spec
+
     def _shield(self, tensordict: TensorDictBase) -> dict:
         missing = [k for k in [self.action_key, *self._keys.state] if tensordict.get(k, None) is None]
         if missing:
