@@ -282,6 +282,7 @@ def bodies(configs: int, envs: int, steps: int, seed: int, out: str) -> None:
                       qp_not_ok=0)
         slacked = torch.zeros(envs, n, dtype=torch.bool)  # a drone whose shield has needed slack at some step
         smallest = float("inf")
+        fixed = [b.geometry() for b in kinds]  # the static bodies' geometry; the movers' changes every step
         with torch.no_grad():
             for _ in range(steps):
                 if nominal == "random":
@@ -293,8 +294,8 @@ def bodies(configs: int, envs: int, steps: int, seed: int, out: str) -> None:
                 empty = position.new_zeros(envs, 0, d), position.new_zeros(envs, 0)
                 geometry = None
                 if movers:
-                    geometry = [b.geometry() for b in kinds] + [{"centre": movers["centre"], "radius": movers["radius"],
-                                                     "velocity": movers["velocity"]}]
+                    geometry = fixed + [{"centre": movers["centre"], "radius": movers["radius"],
+                                         "velocity": movers["velocity"]}]
                 shielded = layer.project(u, position, velocity, *empty, barrier_geometry=geometry)
                 if movers:  # the movers move within the same step, after the drones chose
                     movers["centre"], movers["velocity"] = _move(movers["centre"], movers["velocity"],

@@ -118,56 +118,6 @@ def exact_torch_solve(Q, p, G, h):
 
 
 SOLVERS = {"exact": exact_solve, "exact_torch": exact_torch_solve, "qpth": qpth_solve}
-
-
-def make_kernel_case(B, mode):
-    """The C kernel alone on the headline problems (float64): ``sqp_forward`` and, for fwd+bwd, ``sqp_backward``
-    with the upstream gradient, on buffers allocated once; what ``solve_qp`` adds is measured against this."""
-    import ctypes
-
-    lib = native._load()
-    Q, p, G, h = (t.contiguous() for t in hocbf_problems(B, 3, 5, F64, seed=B))
-    n, m = p.shape[1], h.shape[1]
-    w = torch.randn(B, 3, dtype=F64, generator=torch.Generator().manual_seed(1))
-    z, lam, rows = torch.empty(B, n, dtype=F64), torch.empty(B, n, dtype=F64), torch.empty(B, n, dtype=torch.int64)
-    found, bad = torch.empty(B, dtype=torch.bool), torch.zeros(1, dtype=torch.int64)
-    gQ, gp, gG, gh = (torch.empty(B, n, n, dtype=F64), torch.empty(B, n, dtype=F64), torch.empty(B, m, n, dtype=F64),
-                      torch.empty(B, m, dtype=F64))
-    ptr = lambda t: None if t is None else ctypes.c_void_p(t.data_ptr())  # noqa: E731
-    threads = torch.get_num_threads()
-    shared = Q.dim() == 2
-    stride = 0 if shared else n * n
-
-    def fn():
-        rc = lib.sqp_forward(B, n, m, ptr(Q), stride, ptr(p), ptr(G), ptr(h), 64, ptr(z), ptr(rows), ptr(lam),
-                             ptr(found), ptr(bad), threads)
-        assert rc == 0, rc
-        if mode != "fwd":
-            rc = lib.sqp_backward(B, n, m, ptr(Q), stride, ptr(G), ptr(rows), ptr(z), ptr(lam), ptr(w), None,
-                                  ptr(gQ), ptr(gp), ptr(gG), ptr(gh), threads)
-            assert rc == 0, rc
-    fn.answer, fn.problem = z, (Q, p, G, h)  # for the check that the floor solves the same problems
-    return fn
-
-
-def floor_section(args):
-    """solve_qp against the C kernel alone and qpth, float64, forward + backward (module docstring)."""
-    rows = []
-    for B in (96, 768, 3072, 12288):
-        fns = {"exact": make_case("exact", B, F64, "fwd+bwd"), "kernel": make_kernel_case(B, "fwd+bwd")}
-        fns["kernel"]()
-        with torch.no_grad():  # the bare kernel answers the problems solve_qp certifies
-            torch.testing.assert_close(fns["kernel"].answer, solve_qp(*fns["kernel"].problem), atol=1e-9, rtol=0)
-        if B <= args.max_qpth_batch:
-            fns["qpth"] = make_case("qpth", B, F64, "fwd+bwd")
-        res = time_side_by_side(fns, args.quick)
-        e, k = res["exact"][0] * 1e3, res["kernel"][0] * 1e3
-        q = res["qpth"][0] * 1e3 if "qpth" in res else None
-        rows.append({"B": B, "exact_ms": e, "kernel_ms": k, "qpth_ms": q, "exact_over_kernel": e / k,
-                     "qpth_over_kernel": q / k if q else None, "qpth_over_exact": q / e if q else None})
-        print(f"  B={B:6d} solve_qp {e:8.3f} ms   C kernel alone {k:8.3f} ms (solve_qp / kernel ×{e / k:5.2f})   qpth "
-              + (f"{q:9.2f} ms (×{q / k:6.1f} the kernel)" if q else "(skipped)"), flush=True)
-    return rows
 EXACT = ("exact", "exact_torch")
 
 
@@ -355,6 +305,54 @@ def distribution_section(args):
 # --------------------------------------------------------------------------
 
 
+def make_kernel_case(B, mode):
+    """The C kernel alone on the headline problems (float64): ``sqp_forward`` and, for fwd+bwd, ``sqp_backward``
+    with the upstream gradient, on buffers allocated once; what ``solve_qp`` adds is measured against this."""
+    lib = native._load()
+    Q, p, G, h = (t.contiguous() for t in hocbf_problems(B, 3, 5, F64, seed=B))
+    n, m = p.shape[1], h.shape[1]
+    w = torch.randn(B, 3, dtype=F64, generator=torch.Generator().manual_seed(1))
+    z, lam, rows = torch.empty(B, n, dtype=F64), torch.empty(B, n, dtype=F64), torch.empty(B, n, dtype=torch.int64)
+    found, bad = torch.empty(B, dtype=torch.bool), torch.zeros(1, dtype=torch.int64)
+    gQ, gp, gG, gh = (torch.empty(B, n, n, dtype=F64), torch.empty(B, n, dtype=F64), torch.empty(B, m, n, dtype=F64),
+                      torch.empty(B, m, dtype=F64))
+    ptr = native._ptr
+    threads = torch.get_num_threads()
+    shared = Q.dim() == 2
+    stride = 0 if shared else n * n
+
+    def fn():
+        rc = lib.sqp_forward(B, n, m, ptr(Q), stride, ptr(p), ptr(G), ptr(h), 64, ptr(z), ptr(rows), ptr(lam),
+                             ptr(found), ptr(bad), threads)
+        assert rc == 0, rc
+        if mode != "fwd":
+            rc = lib.sqp_backward(B, n, m, ptr(Q), stride, ptr(G), ptr(rows), ptr(z), ptr(lam), ptr(w), None,
+                                  ptr(gQ), ptr(gp), ptr(gG), ptr(gh), threads)
+            assert rc == 0, rc
+    fn.answer, fn.problem = z, (Q, p, G, h)  # for the check that the floor solves the same problems
+    return fn
+
+
+def floor_section(args):
+    """solve_qp against the C kernel alone and qpth, float64, forward + backward (module docstring)."""
+    rows = []
+    for B in (96, 768, 3072, 12288):
+        fns = {"exact": make_case("exact", B, F64, "fwd+bwd"), "kernel": make_kernel_case(B, "fwd+bwd")}
+        fns["kernel"]()
+        with torch.no_grad():  # the bare kernel answers the problems solve_qp certifies
+            torch.testing.assert_close(fns["kernel"].answer, solve_qp(*fns["kernel"].problem), atol=1e-9, rtol=0)
+        if B <= args.max_qpth_batch:
+            fns["qpth"] = make_case("qpth", B, F64, "fwd+bwd")
+        res = time_side_by_side(fns, args.quick)
+        e, k = res["exact"][0] * 1e3, res["kernel"][0] * 1e3
+        q = res["qpth"][0] * 1e3 if "qpth" in res else None
+        rows.append({"B": B, "exact_ms": e, "kernel_ms": k, "qpth_ms": q, "exact_over_kernel": e / k,
+                     "qpth_over_kernel": q / k if q else None, "qpth_over_exact": q / e if q else None})
+        print(f"  B={B:6d} solve_qp {e:8.3f} ms   C kernel alone {k:8.3f} ms (solve_qp / kernel ×{e / k:5.2f})   qpth "
+              + (f"{q:9.2f} ms (×{q / k:6.1f} the kernel)" if q else "(skipped)"), flush=True)
+    return rows
+
+
 def swarm_section(args):
     """The hard stage of the default layer at swarm sizes: µs per problem, forward and forward+backward."""
     from bench_swarm_shield import swarm_scene  # the swarm benchmarks' one density rule
@@ -447,6 +445,13 @@ def markdown(report):
     return "\n".join(lines)
 
 
+def write_report(report, path):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(report, f, indent=2)
+    print(f"\nwrote {path}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="short run (fewer repeats, batches and problems)")
@@ -485,19 +490,11 @@ def main():
             raise SystemExit(f"the floor needs the compiled kernel: {native.status()}")
         print("the floor: solve_qp against the C kernel alone (float64, fwd+bwd):", flush=True)
         report["floor"] = floor_section(args)
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(report, f, indent=2)
-        print(f"\nwrote {args.out}")
-        return
+        return write_report(report, args.out)
     if args.swarm_only:
         print("the shield's QPs at swarm sizes:", flush=True)
         report["swarm"] = swarm_section(args)
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(report, f, indent=2)
-        print(f"\nwrote {args.out}")
-        return
+        return write_report(report, args.out)
     print("timing (median):", flush=True)
     report["timing"] = timing_section(args)
     print("cost vs rows:", flush=True)
@@ -522,10 +519,7 @@ def main():
     md = markdown(report)
     report["markdown"] = md
     print("\n" + md)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(report, f, indent=2)
-    print(f"\nwrote {args.out}")
+    write_report(report, args.out)
 
 
 if __name__ == "__main__":

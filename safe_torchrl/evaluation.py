@@ -40,11 +40,11 @@ from statistics import NormalDist
 from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
-from tqdm import tqdm
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
 
 from safe_torchrl.envs import dynamics
 from safe_torchrl.envs.buildings import box_distance
