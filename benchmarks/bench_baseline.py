@@ -18,7 +18,8 @@ Policies, each followed by the HOCBF layer of the run's own shield (100 determin
 episodes, the recipe's evaluation seed 1000): GoToTargetController (every drone flies straight at
 its own target, blind to obstacles and teammates), the same with the shield's deadlock escape,
 the same controller along the route round the blocking obstacles (``route_radius``, the route
-observation's direction; with and without the escape),
+observation's direction, with the scene's planner; with and without the escape; where that planner is
+the graph, also along the local rule's route, without the escape),
 and the trained MADDPG-CBF policy (by default the shipped one, results/default/policy.pt) as
 trained and with the escape added at test time; a policy trained with the route assist also runs
 with the assist removed (the learned actor alone), one trained without it with the assist added.
@@ -54,6 +55,7 @@ from safe_torchrl.safety import HOCBFSafetyLayer
 
 
 ROUTE = "route-following + shield"  # the reference of the completion-time ratios
+LOCAL_ROUTE = "route-following, local rule + shield"  # beside it where the scene's route is the graph's
 LEARNED = "MADDPG-CBF (shipped)"
 
 
@@ -169,6 +171,9 @@ def main() -> None:
         "route-following + shield": shielded(route, None),
         "route-following + shield + escape": shielded(route, args.escape),
     }
+    if route.route_planner == "graph":  # the local rule beside the graph it replaced
+        policies[LOCAL_ROUTE] = shielded(route_follower(scenario.replace(route_planner="local")), None)
+    controllers = len(policies)
     learned_name = f"{cfg.algorithm.upper()} behind the shield (shipped)" if ppo else LEARNED
     policies[learned_name] = actor
     if not ppo:
@@ -180,7 +185,7 @@ def main() -> None:
         policies[f"{LEARNED} + route assist at test"] = TensorDictSequential(
             *learned[:-1], RouteAssist.from_scenario(scenario, blend=tuple(args.assist)), learned[-1])
     # a PPO policy's shield is the env's, as trained (safety=filter): the same layer's rows, in a transform
-    envs = {name: make_env(cfg, scenario, args.episodes, args.seed) for name in list(policies)[4:]} if ppo else {}
+    envs = {name: make_env(cfg, scenario, args.episodes, args.seed) for name in list(policies)[controllers:]} if ppo else {}
     rows = compare(policies, scenario, args.episodes, args.seed, envs=envs)
     learned = {"policy": learned_name, "reference": ROUTE, "ratio": rows[learned_name]["completion_ratio_to_route"],
                "episodes": rows[learned_name]["completion_ratio_episodes"]}

@@ -93,6 +93,9 @@ def main() -> None:
                     help="list only each drone's k nearest obstacles and teammates in the observation (DroneScenario."
                          "observed_neighbours): a swarm policy reads only the route from it, so it flies the same, "
                          "and the observation of a large swarm costs O(N·k) instead of O(N²)")
+    ap.add_argument("--route-planner", choices=["local", "graph"], default=None,
+                    help="the scenes' DroneScenario.route_planner (default: the trained run's): 'graph' routes every "
+                         "policy, the follower's included, along a shortest way round the discs")
     ap.add_argument("--policies", nargs="+", choices=sorted(SHORT), default=sorted(SHORT),
                     help="which to evaluate (default all): at 1,024 drones one episode of one policy takes minutes")
     args = ap.parse_args()
@@ -112,6 +115,8 @@ def main() -> None:
         env = scaled_scene(trained, n)
         if args.observed_neighbours is not None:
             env["observed_neighbours"] = args.observed_neighbours
+        if args.route_planner is not None:
+            env["route_planner"] = args.route_planner
         scenario, policies = policies_at(args.checkpoint, env)
         for name, policy in policies.items():
             if SHORT_OF[name] not in args.policies:

@@ -44,6 +44,8 @@ class GoToTargetController(TensorDictModuleBase):
             radius too (:attr:`DroneScenario.route_team_radius`).
         route_graph: with ``route_radius``, the :class:`~safe_torchrl.envs.buildings.BuildingGraph` of a scene's
             buildings (:meth:`DroneScenario.building_graph`, which ``from_scenario`` passes): the route goes round them.
+        route_planner: with ``route_radius``, "local" or "graph" (the route's ``planner``;
+            ``from_scenario`` passes :attr:`DroneScenario.route_planner`).
         in_keys: position, velocity, target keys (and the obstacle positions', read with
             ``route_radius``). out_key: where the action goes.
 
@@ -70,6 +72,7 @@ class GoToTargetController(TensorDictModuleBase):
         route_radius: Optional[float] = None,
         route_team_radius: Optional[float] = None,
         route_graph=None,
+        route_planner: str = "local",
         in_keys: Sequence[NestedKey] = (("agents", "position"), ("agents", "velocity"), ("agents", "target"),
                                         ("obstacles", "position")),
         out_key: NestedKey = ("agents", "nominal_action"),
@@ -91,6 +94,9 @@ class GoToTargetController(TensorDictModuleBase):
         if route_graph is not None and self.route_radius is None:
             raise ValueError("route_graph needs route_radius")
         self.route_graph = route_graph
+        if route_planner not in ("local", "graph"):
+            raise ValueError(f"route_planner must be 'local' or 'graph', got {route_planner!r}")
+        self.route_planner = route_planner
         self.in_keys = list(in_keys) if self.route_radius is not None else list(in_keys)[:3]
         if len(self.in_keys) != (3 if self.route_radius is None else 4):
             raise ValueError(f"in_keys must be position, velocity, target (and obstacle position with route_radius), got {in_keys}")
@@ -98,9 +104,12 @@ class GoToTargetController(TensorDictModuleBase):
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs) -> "GoToTargetController":
-        """The controller at the scene's bounds; a routed one (``route_radius`` given) goes round its buildings."""
+        """The controller at the scene's bounds; a routed one (``route_radius`` given) goes round its buildings,
+        with the scene's route planner."""
         if kwargs.get("route_radius") is not None and getattr(scenario, "buildings", ()):
             kwargs.setdefault("route_graph", scenario.building_graph())
+        if kwargs.get("route_radius") is not None:
+            kwargs.setdefault("route_planner", getattr(scenario, "planner", "local"))
         return cls(scenario.u_max, scenario.v_max, **kwargs)
 
     def speed(self, distance: torch.Tensor) -> torch.Tensor:
@@ -118,7 +127,8 @@ class GoToTargetController(TensorDictModuleBase):
             way = offset / distance.clamp_min(1e-12)
         elif way is None:
             way = route_direction(position, target, obstacle_position, self.route_radius,
-                                  team_radius=self.route_team_radius, graph=self.route_graph)
+                                  team_radius=self.route_team_radius, graph=self.route_graph,
+                                  planner=self.route_planner)
         desired = way * speed
         return ((desired - velocity) / self.tau).clamp(-self.u_max, self.u_max)
 

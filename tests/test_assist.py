@@ -27,7 +27,8 @@ def _batch(sc, batch=256, seed=0):
     v = sc.v_max * (2 * torch.rand(batch, sc.n_drones, sc.dim, generator=g) - 1) / math.sqrt(sc.dim)
     u = sc.u_max * (2 * torch.rand(batch, sc.n_drones, sc.dim, generator=g) - 1)
     obs = encode_observation(p, v, t, o, sc.world_size, sc.v_max, "route", target_tolerance=sc.target_tolerance,
-                             route_radius=sc.route_radius, route_team_radius=sc.route_team_radius)
+                             route_radius=sc.route_radius, route_team_radius=sc.route_team_radius,
+                             route_planner=sc.planner)
     td = TensorDict({("agents", "nominal_action"): u, ("agents", "position"): p, ("agents", "velocity"): v,
                      ("agents", "target"): t, ("agents", "observation"): obs}, [batch])
     return td, (p, v, t, o, u)
@@ -39,7 +40,7 @@ def test_the_blend_follows_the_turn_of_the_route(dim):
     td, (p, v, t, o, u) = _batch(sc, batch=1024)
     out = RouteAssist.from_scenario(sc, blend=BLEND)(td.clone())["agents", "nominal_action"]
     # independently: the route from the state (not the observation), its turn, the follower along it
-    way = route_direction(p, t, o, sc.route_radius, team_radius=sc.route_team_radius)
+    way = route_direction(p, t, o, sc.route_radius, team_radius=sc.route_team_radius, planner=sc.planner)
     to_target = (t - p) / (t - p).norm(dim=-1, keepdim=True)
     theta = torch.rad2deg(torch.acos((way * to_target).sum(-1, keepdim=True).clamp(-1, 1)))
     follow = GoToTargetController.from_scenario(sc, route_radius=sc.route_radius,

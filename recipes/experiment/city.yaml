@@ -14,6 +14,7 @@ env:
   n_obstacles: 0
   world_size: 4.0
   max_steps: 180
+  route_planner: local    # as results/city was trained (the default became the graph route after it)
   buildings:              # (x_low, y_low, x_high, y_high), km: a 3 × 3 grid of blocks
     - [0.40, 0.40, 0.90, 0.90]
     - [1.80, 0.40, 2.30, 0.90]

@@ -16,6 +16,8 @@ defaults:
 
 resume: auto
 threads: 1                       # one core per run, two runs side by side
+env:
+  route_planner: local           # the route the sweep was measured with (the default became the graph route after it)
 model:
   action: acceleration           # the network outputs the acceleration, as the sweep was measured (the default
                                  # became velocity setpoints after it: docs/paper_reproduction.md, "How it ran")

@@ -13,6 +13,7 @@ env:
   n_obstacles: 4
   world_size: 3.0
   max_steps: 150
+  route_planner: local           # as results/scene_large was trained (the default became the graph route after it)
 model:
   encoder: swarm
   action: velocity               # the network outputs a velocity setpoint (stopping is an output of 0)

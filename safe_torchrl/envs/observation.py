@@ -116,6 +116,7 @@ def encode_observation(
     buildings: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
     route_graph=None,
     observed_neighbours: Optional[int] = None,
+    route_planner: str = "local",
 ) -> torch.Tensor:
     """Observation of every drone: [..., N, observation_size].
 
@@ -128,7 +129,8 @@ def encode_observation(
     (low, high) [K, d] boxes (:func:`~safe_torchrl.envs.buildings.building_bounds`), and for the route
     layout ``route_graph``, their :class:`~safe_torchrl.envs.buildings.BuildingGraph`.
     ``observed_neighbours``: None (every obstacle and teammate), or k: the route layout's obstacle and
-    team parts list each drone's k nearest of each by centre distance, nearest first.
+    team parts list each drone's k nearest of each by centre distance, nearest first. ``route_planner``:
+    the route's ``planner`` (:func:`~safe_torchrl.envs.route.route_direction`).
     """
     _check_layout(layout, route_radius)
     _check_observed(layout, observed_neighbours)
@@ -142,7 +144,7 @@ def encode_observation(
         obs = _heading_observation(position, velocity, frame, geo, world_size, v_max, target_tolerance, building,
                                    observed_neighbours)
         route = route_direction(position, target, obstacle_position, route_radius, frame=frame,
-                                team_radius=route_team_radius, graph=route_graph)
+                                team_radius=route_team_radius, graph=route_graph, planner=route_planner)
         return torch.cat([obs, to_frame(frame, route)], dim=-1)
     n, d = position.shape[-2], position.shape[-1]
     batch = position.shape[:-2]
@@ -224,6 +226,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
             ``from_scenario`` takes the scenario's).
         observed_neighbours: None, or the route layout lists each drone's k nearest obstacles and teammates
             (see :func:`encode_observation`).
+        route_planner: "local" or "graph", how the route layout's direction is found (see :func:`encode_observation`).
         in_keys: position, velocity, target, obstacle position keys.
         out_key: where the observation goes.
 
@@ -252,6 +255,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         buildings: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
         route_graph=None,
         observed_neighbours: Optional[int] = None,
+        route_planner: str = "local",
         in_keys: Sequence[NestedKey] = (
             ("agents", "position"),
             ("agents", "velocity"),
@@ -269,6 +273,9 @@ class DroneObservationEncoder(TensorDictModuleBase):
         self.buildings, self.route_graph = buildings, route_graph
         _check_observed(layout, observed_neighbours)
         self.observed_neighbours = observed_neighbours
+        if route_planner not in ("local", "graph"):
+            raise ValueError(f"route_planner must be 'local' or 'graph', got {route_planner!r}")
+        self.route_planner = route_planner
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 
@@ -277,6 +284,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         kwargs.setdefault("buildings", scenario.building_bounds() if scenario.buildings else None)
         kwargs.setdefault("route_graph", scenario.route_graph)
         kwargs.setdefault("observed_neighbours", scenario.observed_neighbours)
+        kwargs.setdefault("route_planner", scenario.planner)
         return cls(scenario.world_size, scenario.v_max, scenario.observation, scenario.target_tolerance,
                    scenario.route_radius, scenario.route_team_radius, **kwargs)
 
@@ -285,6 +293,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         obs = encode_observation(p, v, t, o, self.world_size, self.v_max, self.layout,
                                  target_tolerance=self.target_tolerance, route_radius=self.route_radius,
                                  route_team_radius=self.route_team_radius, buildings=self.buildings,
-                                 route_graph=self.route_graph, observed_neighbours=self.observed_neighbours)
+                                 route_graph=self.route_graph, observed_neighbours=self.observed_neighbours,
+                                 route_planner=self.route_planner)
         tensordict.set(self.out_keys[0], obs)
         return tensordict

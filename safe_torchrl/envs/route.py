@@ -25,7 +25,9 @@ For drone i at p with target t, and discs (centre c_k, radius r_k: the obstacles
 The turn is continuous where the segment stops being blocked (the edge is then at angle 0), and
 the side chosen is self-reinforcing: moving towards the nearer edge makes it nearer. It is a
 local rule (like the tangent-bug planner), not a shortest path, and teammates are taken where
-they are now. With teammates the route also goes round a teammate parked at its target beside an
+they are now. ``planner="graph"`` (2-D, the default of small planar scenes: ``DroneScenario.route_planner``)
+flies the first leg of a shortest way round the same discs instead (:mod:`safe_torchrl.envs.disc_graph`),
+and keeps this rule only where the graph finds no way. With teammates the route also goes round a teammate parked at its target beside an
 obstacle — the other vertex a greedy drone is held at. ``benchmarks/bench_baseline.py`` measures a
 hand-written controller that follows it under the shield against one that flies straight at the
 target (docs/benchmarks.md).
@@ -37,6 +39,7 @@ import math
 
 import torch
 
+from safe_torchrl.envs.disc_graph import shortest_way
 from safe_torchrl.envs.dynamics import rolled
 from safe_torchrl.envs.frames import heading_frame
 
@@ -48,11 +51,15 @@ __all__ = ["route_direction"]
 #: (39 discs), and in larger swarms a cost of O(N·k²) per step where all the discs would cost O(N³).
 ROUTE_DISCS = 64
 
+#: ``planner="graph"`` plans round each drone's this many nearest discs (a graph of GRAPH_DISCS · 8 + 2 nodes
+#: per drone): every disc of the default scene (2 obstacles and 2 teammates) and of the 6-drone scene.
+GRAPH_DISCS = 12
+
 
 def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_position: torch.Tensor,
                     radius: float, frame: "torch.Tensor | None" = None,
                     team_radius: "float | None" = None, max_discs: "int | None" = None,
-                    graph=None) -> torch.Tensor:
+                    graph=None, planner: str = "local") -> torch.Tensor:
     """Unit route direction [..., N, d] in world coordinates (module docstring).
 
     Args:
@@ -66,6 +73,9 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         graph: None, or a :class:`~safe_torchrl.envs.buildings.BuildingGraph` of the buildings: the route then
             heads for the next corner of the shortest way round them instead of the target, and goes
             round the discs on the way there.
+        planner: "local" (the rule of the module docstring) or "graph" (2-D: the first leg of a shortest way
+            round the discs, :func:`~safe_torchrl.envs.disc_graph.shortest_way`, which reads each drone's
+            :data:`GRAPH_DISCS` nearest discs; where it finds no way, the local rule's direction).
 
     Examples:
         >>> import torch
@@ -80,6 +90,10 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         raise ValueError(f"radius must be > 0, got {radius!r}")
     if team_radius is not None and not team_radius > 0:
         raise ValueError(f"team_radius must be None or > 0, got {team_radius!r}")
+    if planner not in ("local", "graph"):
+        raise ValueError(f"planner must be 'local' or 'graph', got {planner!r}")
+    if planner == "graph" and position.shape[-1] != 2:
+        raise ValueError("planner='graph' is 2-D only; a 3-D route uses planner='local'")
     if frame is None:
         frame = heading_frame(position, target)  # rows e1 = f̂, e2 (e3)
     n = position.shape[-2]
@@ -100,7 +114,16 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
     if graph is not None:  # round the buildings: the next corner of the way stands in for the target
         target = graph.waypoint(position, target)[0]
         frame = heading_frame(position, target)
-    return _route(position, target, centre, size, frame)
+    local = _route(position, target, centre, size, frame)
+    if planner == "local":
+        return local
+    if centre.shape[-2] > GRAPH_DISCS:
+        surface = (centre - position.unsqueeze(-2)).norm(dim=-1) - size
+        keep = surface.topk(GRAPH_DISCS, dim=-1, largest=False).indices
+        centre = centre.gather(-2, keep.unsqueeze(-1).expand(*keep.shape, centre.shape[-1]))
+        size = size.gather(-1, keep)
+    way, found = shortest_way(position, target, centre, size)
+    return torch.where(found.unsqueeze(-1), way, local)
 
 
 def _route(position, target, centre, size, frame):

@@ -19,6 +19,7 @@ import torch
 __all__ = ["DroneScenario"]
 
 _INITS = ("safe", "unsafe")
+_PLANNERS = ("auto", "graph", "local")
 from safe_torchrl.envs.observation import LAYOUTS as _OBSERVATIONS, observation_size
 
 # The simulator, the reward and the shield compute in float32: every number they derive from the
@@ -75,6 +76,13 @@ class DroneScenario:
             teammate), or k ≥ 0: it lists each drone's k nearest obstacles and k nearest teammates, nearest
             first (fewer where the scene has fewer), so that its length and its cost per drone do not
             grow with the swarm (O(N·k) features per scene instead of O(N²)). Route layout only.
+        route_planner: how the route's direction is found (the route observation's and the route
+            follower's): "graph" (2-D: the first leg of a shortest way round the discs,
+            :mod:`safe_torchrl.envs.disc_graph`), "local" (the turn at the nearer edge of the blocking
+            cluster, :mod:`safe_torchrl.envs.route`), or "auto" (default: "graph" in 2-D where a drone has
+            at most :data:`~safe_torchrl.envs.route.GRAPH_DISCS` obstacles and teammates to go round, "local"
+            in 3-D and in larger swarms, whose routes the graph's cost per drone does not suit;
+            :attr:`planner` says which).
 
     Raises:
         ValueError: a field out of its range, naming it, its rule and its value: the counts
@@ -123,6 +131,7 @@ class DroneScenario:
     max_sampling_rounds: int = 200
     buildings: Tuple[Tuple[float, ...], ...] = ()
     observed_neighbours: Optional[int] = None
+    route_planner: str = "auto"
 
     def __post_init__(self) -> None:
         # Frozen dataclasses still accept lists from hydra/omegaconf: normalise to a tuple (anything
@@ -172,6 +181,10 @@ class DroneScenario:
              "observed_neighbours", f"None or an int in [0, {_MAX_COUNT}]")
         need(k is None or self.observation == "route", "observed_neighbours",
              "None unless observation='route' (the paper's layout lists every body)")
+        need(isinstance(self.route_planner, str) and self.route_planner in _PLANNERS, "route_planner",
+             f"one of {_PLANNERS}")
+        need(self.route_planner != "graph" or self.dim == 2, "route_planner",
+             "'local' or 'auto' in 3-D (the graph plans round discs in the plane)")
         weights = self.reward_weights
         need(isinstance(weights, tuple) and len(weights) == 5 and all(_is_finite(w) and w >= 0 for w in weights),
              "reward_weights", "five finite weights >= 0 (β1..β5)")
@@ -294,6 +307,17 @@ class DroneScenario:
         from safe_torchrl.envs.buildings import building_graph
 
         return building_graph(self.buildings, self.dim, self.building_safety_distance)
+
+    @property
+    def planner(self) -> str:
+        """The route's planner: :attr:`route_planner`, with "auto" resolved ("graph" in 2-D with at most
+        :data:`~safe_torchrl.envs.route.GRAPH_DISCS` discs per drone, else "local")."""
+        if self.route_planner == "auto":
+            from safe_torchrl.envs.route import GRAPH_DISCS
+
+            small = self.n_drones - 1 + self.n_obstacles <= GRAPH_DISCS
+            return "graph" if self.dim == 2 and small else "local"
+        return self.route_planner
 
     @property
     def route_graph(self):

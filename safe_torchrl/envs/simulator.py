@@ -16,7 +16,8 @@ import torch
 from safe_torchrl.envs import dynamics
 from safe_torchrl.envs.buildings import box_offset
 from safe_torchrl.envs.observation import encode_observation
-from safe_torchrl.envs.route import ROUTE_DISCS
+from safe_torchrl.envs.disc_graph import GRAPH_SIDES
+from safe_torchrl.envs.route import GRAPH_DISCS, ROUTE_DISCS
 from safe_torchrl.envs.sampling import sample_scene, sampling_bytes
 from safe_torchrl.envs.scenario import DroneScenario
 
@@ -54,6 +55,9 @@ def estimate_reset_bytes(scenario: DroneScenario, num_envs: int) -> int:
         k = n - 1 + m
         near = min(k, ROUTE_DISCS)  # the route's overlap and arc matrices are over each drone's nearest discs
         evaluate += 48 * b * n * near * near + 64 * d * b * n * k  # those matrices; per-disc offsets and distances
+        if sc.planner == "graph":  # the graph's leg matrices [B·N, M, M] over M = 2 + 8·K nodes (disc_graph)
+            nodes = 2 + GRAPH_SIDES * min(k, GRAPH_DISCS)
+            evaluate += 64 * b * n * nodes * nodes
     # the observation spec's bounds are two observations, four while they are built, and the heap
     # they leave behind is not all reused by the reset that follows
     return 16 * 2**20 + 4 * observation + max(sampling_bytes(sc, b), evaluate)
@@ -205,6 +209,7 @@ class DroneSimulator:
             sc.world_size, sc.v_max, sc.observation, geo=geo, target_tolerance=sc.target_tolerance,
             route_radius=sc.route_radius, route_team_radius=sc.route_team_radius,
             buildings=self.buildings, route_graph=sc.route_graph, observed_neighbours=sc.observed_neighbours,
+            route_planner=sc.planner,
         )
         return {
             "reward": reward,

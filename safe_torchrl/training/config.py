@@ -168,6 +168,8 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         cfg.model.setdefault("encoder", None)  # runs from before the swarm encoder
         cfg.model.setdefault("action", "acceleration")  # and before velocity setpoints
         cfg.model.setdefault("target_hold", None)  # and before the target hold
+    if "env" in cfg:  # runs from before the graph planner routed by the local rule
+        cfg.env.setdefault("route_planner", "local")
     if "shield" in cfg and "rows" not in cfg.shield:  # runs from before the discrete-time rows used the paper's
         cfg.shield.rows = "continuous"
     return cfg

@@ -246,11 +246,13 @@ def test_saved_configs_are_upgraded_or_refused_by_name():
 
     from safe_torchrl.training import upgrade_config
 
-    today = OmegaConf.create({"env": {"observation": "route"}, "shield": {"poles": [0.4, 0.4], "rows": "discrete"},
+    today = OmegaConf.create({"env": {"observation": "route", "route_planner": "auto"}, "shield": {"poles": [0.4, 0.4], "rows": "discrete"},
                               "model": {"hidden": [256, 128], "route_assist": [15, 60], "encoder": None,
                                         "action": "acceleration", "target_hold": None},
                               "optim": {"gamma": 0.95}})
     assert upgrade_config(today) == today  # a run of today's recipe is read as it is
+    # runs from before the graph planner routed by the local rule, whatever today's default
+    assert upgrade_config(OmegaConf.create({**today, "env": {"observation": "route"}})).env.route_planner == "local"
     # runs from before the discrete-time rows were shielded by the paper's continuous-time rows
     assert upgrade_config(OmegaConf.create({**today, "shield": {"poles": [0.4, 0.4]}})).shield.rows == "continuous"
     before = OmegaConf.merge(today, {"model": {"action_frame": "route"}, "shield": {"escape_mode": "add",
