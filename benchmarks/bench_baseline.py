@@ -8,7 +8,8 @@ Refreshing the committed references (benchmarks/results/):
     python benchmarks/bench_baseline.py --seed 2000 --episodes 200 --out benchmarks/results/bench_baseline_seed2000.json
     python benchmarks/bench_baseline.py --seed 3000 --episodes 200 --out benchmarks/results/bench_baseline_seed3000.json
     python benchmarks/bench_baseline.py --seed 2718 --episodes 200 --out benchmarks/results/bench_baseline_seed2718.json
-    (likewise --seed 3141 and --seed 4999: scenes used for the first time on 25 Dec)
+    (likewise --seed 3141, 4999, 6174, 8128, 9901, and 7213, 8461, 9337: scenes first used for the
+    policies of 25 Dec)
     python benchmarks/bench_baseline.py --checkpoint results/scene_3d/policy.pt \
         --out benchmarks/results/bench_baseline_scene_3d.json
     python benchmarks/bench_baseline.py --checkpoint results/scene_large/policy.pt \

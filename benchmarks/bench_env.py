@@ -4,8 +4,9 @@
     python benchmarks/bench_env.py --quick    # a few seconds (same file)
     python benchmarks/bench_env.py --out benchmarks/results/bench_env.json   # refreshes the committed reference
 
-Scene: 3 drones, 2 obstacles, 2-D (``DroneScenario()``), with its default route observation and with
-the paper's (``--observations``), each beside the PettingZoo twin of the same scene.
+Scene: 3 drones, 2 obstacles, 2-D (``DroneScenario()``), with its default route observation (on the
+graph route), the same on the local rule, and the paper's (``--observations``), each beside the
+PettingZoo twin of the same scene.
 Then ``MultiDroneEnv`` alone at swarm sizes N = 3 … 256 (``--sizes``; 8 scenes each, the density
 of the 64-drone / 40-obstacle / 10 km scene: M = round(0.625 N), side 10·√(N/64) km), with the
 paper's and the default route observation (the route only up to ``--route-max`` drones), in
@@ -37,6 +38,11 @@ from safe_torchrl.envs import route
 OUT = Path(__file__).resolve().parent / "out"  # git-ignored; the committed reference is in benchmarks/results/
 
 
+#: The first table's scenes: the default one (its route observation on the graph route), the same on the local
+#: rule, and with the paper's observation.
+FIRST_TABLE = {"route": {}, "route-local": {"route_planner": "local"}, "paper": {"observation": "paper"}}
+
+
 def steps_per_second(env, steps: int, repeats: int) -> float:
     td = env.reset()
     action = env.full_action_spec.rand()
@@ -63,8 +69,9 @@ def main() -> None:
     parser.add_argument("--route-max", type=int, default=64, help="largest N measured with the route observation")
     parser.add_argument("--no-squaring", action="store_true", help="skip the squaring-closure comparison")
     parser.add_argument("--no-pettingzoo", action="store_true", help="skip the first table (3 drones, PettingZoo twin)")
-    parser.add_argument("--observations", nargs="+", choices=["route", "paper"], default=["route", "paper"],
-                        help="the first table's observations (route: the default scene's)")
+    parser.add_argument("--observations", nargs="+", choices=list(FIRST_TABLE), default=list(FIRST_TABLE),
+                        help="the first table's observations (route: the default scene's, on its graph route; "
+                             "route-local: the same on the local rule)")
     parser.add_argument("--out", default=str(OUT / "bench_env.json"),
                         help="default benchmarks/out/bench_env.json; the reference: benchmarks/results/bench_env.json")
     args = parser.parse_args()
@@ -73,12 +80,12 @@ def main() -> None:
     repeats = 3 if args.quick else 5
     rows = []
     for observation in ([] if args.no_pettingzoo else args.observations):
-        sc = DroneScenario(observation=observation)  # 3 drones, 2 obstacles, 2-D
+        sc = DroneScenario(**FIRST_TABLE[observation])  # 3 drones, 2 obstacles, 2-D
         for b in batches:
             steps = max(20, min(2000, 200_000 // b)) // (4 if args.quick else 1)
             rate = steps_per_second(MultiDroneEnv(sc, num_envs=b, seed=0), steps, repeats)
             rows.append({"path": "MultiDroneEnv", "observation": observation, "batch": b, "env_steps_per_s": rate})
-            print(f"MultiDroneEnv {observation:<5s} B={b:<5d} {rate:>12,.0f} env-steps/s", flush=True)
+            print(f"MultiDroneEnv {observation:<11s} B={b:<5d} {rate:>12,.0f} env-steps/s", flush=True)
 
         from torchrl.envs import PettingZooWrapper
 
@@ -88,7 +95,7 @@ def main() -> None:
             pz_rate = steps_per_second(pz, 100 if args.quick else 400, repeats)
         rows.append({"path": "PettingZooWrapper(MultiDroneParallelEnv)", "observation": observation, "batch": 1,
                      "env_steps_per_s": pz_rate})
-        print(f"PettingZoo twin {observation:<5s} B=1 {pz_rate:>12,.0f} env-steps/s", flush=True)
+        print(f"PettingZoo twin {observation:<11s} B=1 {pz_rate:>12,.0f} env-steps/s", flush=True)
     if rows:
         print("\n| observation | path | batch | env-steps/s | × PettingZoo path |\n|---|---|---:|---:|---:|")
         for r in rows:
