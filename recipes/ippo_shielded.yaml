@@ -18,6 +18,7 @@ threads: 2
 
 env:                     # any DroneScenario field (safe_torchrl/envs/scenario.py)
   num_envs: 64           # parallel scenes in the batched env
+  route_planner: local   # the route results/shielded_ppo was trained on (the library's default became the graph route after it)
 # shield.*: any HOCBFSafetyLayer keyword (safe_torchrl/safety/layer.py), e.g. shield.poles=[0.2,0.2]
 
 model:                   # the network samples its action in the route frame; then, as in the DDPG recipe's actor:
