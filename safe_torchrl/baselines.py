@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from safe_torchrl.envs.route import route_direction
+from safe_torchrl.envs.route import check_planner, route_direction
 
 __all__ = ["GoToTargetController"]
 
@@ -45,7 +45,7 @@ class GoToTargetController(TensorDictModuleBase):
         route_graph: with ``route_radius``, the :class:`~safe_torchrl.envs.buildings.BuildingGraph` of a scene's
             buildings (:meth:`DroneScenario.building_graph`, which ``from_scenario`` passes): the route goes round them.
         route_planner: with ``route_radius``, "local" or "graph" (the route's ``planner``;
-            ``from_scenario`` passes :attr:`DroneScenario.route_planner`).
+            ``from_scenario`` passes the scene's, :attr:`DroneScenario.planner`).
         in_keys: position, velocity, target keys (and the obstacle positions', read with
             ``route_radius``). out_key: where the action goes.
 
@@ -94,9 +94,7 @@ class GoToTargetController(TensorDictModuleBase):
         if route_graph is not None and self.route_radius is None:
             raise ValueError("route_graph needs route_radius")
         self.route_graph = route_graph
-        if route_planner not in ("local", "graph"):
-            raise ValueError(f"route_planner must be 'local' or 'graph', got {route_planner!r}")
-        self.route_planner = route_planner
+        self.route_planner = check_planner(route_planner, "route_planner")
         self.in_keys = list(in_keys) if self.route_radius is not None else list(in_keys)[:3]
         if len(self.in_keys) != (3 if self.route_radius is None else 4):
             raise ValueError(f"in_keys must be position, velocity, target (and obstacle position with route_radius), got {in_keys}")

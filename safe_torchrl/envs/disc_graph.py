@@ -88,14 +88,15 @@ def shortest_way(position: torch.Tensor, target: torch.Tensor, centre: torch.Ten
     to_p, to_t = (c - p).norm(dim=-1), (c - t).norm(dim=-1)  # [B, K]
     r = torch.minimum(r, torch.minimum(to_p, to_t))
     cos = math.cos(math.pi / sides)
-    loose = (to_p < r / cos) | (to_t < r / cos)  # [B, K]: a disc whose polygon holds p or t
+    near_p, near_t = to_p < r / cos, to_t < r / cos  # [B, K]: the discs whose polygon holds p, t
     # only the drones whose straight way is blocked need the graph (the route is f̂ for the others)
-    radius = torch.where(loose, r * cos, r) * (1 - 1e-6)
+    radius = torch.where(near_p | near_t, r * cos, r) * (1 - 1e-6)
     blocked = (_segment_gap(p.squeeze(1), (t - p).squeeze(1), c) < radius).any(-1)
     rows = blocked.nonzero().squeeze(-1)
     if rows.numel():
-        way, ok = _plan(p[rows], t[rows], c[rows], r[rows], to_p[rows], to_t[rows], sides)
-        direction[rows], found[rows] = way, ok
+        way, ok = _plan(p[rows], t[rows], c[rows], r[rows], near_p[rows], near_t[rows], sides)
+        direction[rows] = torch.where(ok.unsqueeze(-1), way, direction[rows])
+        found[rows] = ok
     return direction.reshape(*batch, 2), found.reshape(batch)
 
 
@@ -113,8 +114,9 @@ def _corners(sides: int, dtype: torch.dtype, device: torch.device) -> torch.Tens
     return torch.stack([angle.cos(), angle.sin()], -1).to(dtype=dtype, device=device)
 
 
-def _plan(p, t, c, r, to_p, to_t, sides):
-    """The graph's first leg for drones whose straight way is blocked: (direction [B, 2], found [B])."""
+def _plan(p, t, c, r, near_p, near_t, sides):
+    """The graph's first leg for drones whose straight way is blocked: (direction [B, 2], meaningful where
+    found [B]); ``near_p``, ``near_t`` [B, K]: the discs whose polygon holds p, t."""
     bsz, k = c.shape[:2]
     cos, sin = math.cos(math.pi / sides), math.sin(math.pi / sides)
     corner = _corners(sides, p.dtype, p.device)  # [s, 2]
@@ -142,7 +144,7 @@ def _plan(p, t, c, r, to_p, to_t, sides):
     # disc k's test radius for a leg: r_k, or its inscribed radius for the legs at p (or t) where p (or t) is
     # inside its polygon
     radius = r[row]
-    for at, near in ((0, to_p < r / cos), (1, to_t < r / cos)):
+    for at, near in ((0, near_p), (1, near_t)):
         radius = torch.where(((i == at) | (j == at)).unsqueeze(-1) & near[row], radius.minimum(radius * cos), radius)
     seen = (_segment_gap(nodes[row, i], leg[row, i, j], c[row]) >= radius * (1 - 1e-6)).all(-1)
     weight = torch.full((bsz, m, m), math.inf, dtype=p.dtype, device=p.device)
@@ -162,7 +164,4 @@ def _plan(p, t, c, r, to_p, to_t, sides):
     best = via.argmin(-1)
     found = torch.isfinite(via.gather(-1, best.unsqueeze(-1)).squeeze(-1))
     heading = nodes.gather(1, best.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1) - p.squeeze(1)
-    heading = heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    straight = t.squeeze(1) - p.squeeze(1)
-    straight = straight / straight.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return torch.where(found.unsqueeze(-1), heading, straight), found
+    return heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-12), found

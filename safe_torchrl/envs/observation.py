@@ -61,7 +61,7 @@ from tensordict.utils import NestedKey
 from safe_torchrl.envs.buildings import box_offset
 from safe_torchrl.envs.dynamics import geometry, rolled
 from safe_torchrl.envs.frames import heading_frame, to_frame
-from safe_torchrl.envs.route import route_direction
+from safe_torchrl.envs.route import check_planner, route_direction
 
 __all__ = ["LAYOUTS", "observation_size", "encode_observation", "DroneObservationEncoder"]
 
@@ -273,9 +273,7 @@ class DroneObservationEncoder(TensorDictModuleBase):
         self.buildings, self.route_graph = buildings, route_graph
         _check_observed(layout, observed_neighbours)
         self.observed_neighbours = observed_neighbours
-        if route_planner not in ("local", "graph"):
-            raise ValueError(f"route_planner must be 'local' or 'graph', got {route_planner!r}")
-        self.route_planner = route_planner
+        self.route_planner = check_planner(route_planner, "route_planner")
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 

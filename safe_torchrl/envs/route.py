@@ -43,7 +43,7 @@ from safe_torchrl.envs.disc_graph import shortest_way
 from safe_torchrl.envs.dynamics import rolled
 from safe_torchrl.envs.frames import heading_frame
 
-__all__ = ["route_direction"]
+__all__ = ["route_direction", "PLANNERS", "check_planner"]
 
 
 #: The route looks at each drone's this many nearest discs (obstacles and teammates, by the distance to
@@ -54,6 +54,25 @@ ROUTE_DISCS = 64
 #: ``planner="graph"`` plans round each drone's this many nearest discs (a graph of GRAPH_DISCS · 8 + 2 nodes
 #: per drone): every disc of the default scene (2 obstacles and 2 teammates) and of the 6-drone scene.
 GRAPH_DISCS = 12
+
+#: The ways the route is found: ``planner`` of :func:`route_direction`.
+PLANNERS = ("local", "graph")
+
+
+def check_planner(planner, name: str = "planner") -> str:
+    """``planner`` if it is one of :data:`PLANNERS`, else a ValueError naming ``name``."""
+    if planner not in PLANNERS:
+        raise ValueError(f"{name} must be 'local' or 'graph', got {planner!r}")
+    return planner
+
+
+def _nearest(position, centre, size, k):
+    """Each drone's k nearest discs by the distance to their surface (all of them where there are no more)."""
+    if centre.shape[-2] <= k:
+        return centre, size
+    surface = (centre - position.unsqueeze(-2)).norm(dim=-1) - size
+    keep = surface.topk(k, dim=-1, largest=False).indices
+    return centre.gather(-2, keep.unsqueeze(-1).expand(*keep.shape, centre.shape[-1])), size.gather(-1, keep)
 
 
 def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_position: torch.Tensor,
@@ -90,8 +109,7 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
         raise ValueError(f"radius must be > 0, got {radius!r}")
     if team_radius is not None and not team_radius > 0:
         raise ValueError(f"team_radius must be None or > 0, got {team_radius!r}")
-    if planner not in ("local", "graph"):
-        raise ValueError(f"planner must be 'local' or 'graph', got {planner!r}")
+    check_planner(planner)
     if planner == "graph" and position.shape[-1] != 2:
         raise ValueError("planner='graph' is 2-D only; a 3-D route uses planner='local'")
     if frame is None:
@@ -106,24 +124,16 @@ def route_direction(position: torch.Tensor, target: torch.Tensor, obstacle_posit
     k = ROUTE_DISCS if max_discs is None else int(max_discs)
     if k < 1:
         raise ValueError(f"max_discs must be >= 1, got {max_discs!r}")
-    if centre.shape[-2] > k:  # the k nearest surfaces: a top-k over [..., N, K] instead of a K × K link per drone
-        surface = (centre - position.unsqueeze(-2)).norm(dim=-1) - size
-        keep = surface.topk(k, dim=-1, largest=False).indices
-        centre = centre.gather(-2, keep.unsqueeze(-1).expand(*keep.shape, centre.shape[-1]))
-        size = size.gather(-1, keep)
+    centre, size = _nearest(position, centre, size, k)  # a top-k over [..., N, K] instead of a K × K link per drone
     if graph is not None:  # round the buildings: the next corner of the way stands in for the target
         target = graph.waypoint(position, target)[0]
         frame = heading_frame(position, target)
-    local = _route(position, target, centre, size, frame)
     if planner == "local":
-        return local
-    if centre.shape[-2] > GRAPH_DISCS:
-        surface = (centre - position.unsqueeze(-2)).norm(dim=-1) - size
-        keep = surface.topk(GRAPH_DISCS, dim=-1, largest=False).indices
-        centre = centre.gather(-2, keep.unsqueeze(-1).expand(*keep.shape, centre.shape[-1]))
-        size = size.gather(-1, keep)
-    way, found = shortest_way(position, target, centre, size)
-    return torch.where(found.unsqueeze(-1), way, local)
+        return _route(position, target, centre, size, frame)
+    way, found = shortest_way(position, target, *_nearest(position, centre, size, GRAPH_DISCS))
+    if found.all():  # the local rule only where the graph finds no way
+        return way
+    return torch.where(found.unsqueeze(-1), way, _route(position, target, centre, size, frame))
 
 
 def _route(position, target, centre, size, frame):
