@@ -38,6 +38,13 @@ Only the drones whose straight way is blocked build a graph. Each graph has M = 
 it costs O(M²) for the candidates, O(K) per candidate leg, and O(M²) per Bellman–Ford round. That
 suits the few nearest discs of a small scene, and ``DroneScenario(route_planner="auto")`` uses it only
 there. A swarm's hundreds of bodies keep the local rule.
+
+On CPU, float32 inputs without a gradient go to a compiled twin (``disc_graph.c``, built with the
+QP kernel by :mod:`safe_torchrl.safety.native`): each drone's graph on its own, searched by Dijkstra
+from t, every value computed with torch's operations in torch's order, so that it returns the torch
+path's bits (the tests compare them on scenes built for ties and edges). Other dtypes and devices,
+inputs that are not finite, and calls that ask for a gradient take the torch path below;
+``SAFE_TORCHRL_NATIVE=0`` or ``native.disabled()`` send every call there.
 """
 
 from __future__ import annotations
@@ -78,6 +85,14 @@ def shortest_way(position: torch.Tensor, target: torch.Tensor, centre: torch.Ten
     if not (isinstance(sides, int) and sides >= 3):
         raise ValueError(f"sides must be an int >= 3, got {sides!r}")
     batch, k = position.shape[:-1], centre.shape[-2]
+    if k and _native_ok(position, target, centre, size):
+        from safe_torchrl.safety import native
+
+        cos, sin = math.cos(math.pi / sides), math.sin(math.pi / sides)
+        direction, found = native.shortest_way(
+            position.reshape(-1, 2), target.reshape(-1, 2), centre.reshape(-1, k, 2), size.reshape(-1, k),
+            _corners(sides, torch.float32, position.device), (cos, sin + 1e-6, 1 - 1e-6, 1e-12, 1e-18, 1e-6, 1e-9))
+        return direction.reshape(*batch, 2), found.reshape(batch)
     offset = target - position
     straight = (offset / offset.norm(dim=-1, keepdim=True).clamp_min(1e-12)).reshape(-1, 2)
     direction, found = straight.clone(), torch.ones(straight.shape[0], dtype=torch.bool, device=position.device)
@@ -98,6 +113,18 @@ def shortest_way(position: torch.Tensor, target: torch.Tensor, centre: torch.Ten
         direction[rows] = torch.where(ok.unsqueeze(-1), way, direction[rows])
         found[rows] = ok
     return direction.reshape(*batch, 2), found.reshape(batch)
+
+
+def _native_ok(*tensors) -> bool:
+    """Whether the compiled twin (``disc_graph.c``) takes this call: float32 CPU tensors, finite, no gradient
+    asked for (it returns the torch path's bits, but no graph), and the kernel built."""
+    if any(x.dtype != torch.float32 or x.device.type != "cpu" for x in tensors):
+        return False
+    if torch.is_grad_enabled() and any(x.requires_grad for x in tensors):
+        return False
+    from safe_torchrl.safety import native
+
+    return native.route_available() and all(bool(torch.isfinite(x).all()) for x in tensors)
 
 
 def _segment_gap(a: torch.Tensor, step: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:

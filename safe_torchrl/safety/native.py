@@ -1,7 +1,10 @@
-"""The exact QP backend's native CPU kernel (``qp_native.c``): build, verify, load, call.
+"""The package's native CPU kernels: build, verify, load, call.
 
-The kernel is plain C99 with no dependency beyond libm and POSIX threads (a large batch is split
-over ``torch.get_num_threads()`` threads). On first use it is compiled with the system C
+One library holds the exact QP backend's kernel (``qp_native.c``) and its certifier
+(``qp_certify.c``), and the route's shortest way round discs (``safe_torchrl/envs/disc_graph.c``,
+:func:`shortest_way`, which gives the torch path's bits; the tests compare the two). The kernels are
+plain C99 with no dependency beyond libm and POSIX threads (a large batch is split
+over ``torch.get_num_threads()`` threads). On first use they are compiled with the system C
 compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``) and loaded with :mod:`ctypes`. Where no
 compiler is found, or the cache cannot be used safely, the exact backend uses its torch
 implementation (same method, same certificate, slower on CPU): :func:`status` says which one is
@@ -83,7 +86,8 @@ try:
 except ImportError:  # not POSIX: builds are not serialised between processes (still atomic)
     fcntl = None
 
-__all__ = ["available", "status", "disabled", "forward", "backward", "certify", "MAX_ROWS"]
+__all__ = ["available", "route_available", "status", "disabled", "forward", "backward", "certify", "shortest_way",
+           "MAX_ROWS"]
 
 #: QPs with more rows than this go to the torch implementation. The kernel keeps the m-row
 #: scratch of an element (up to 49 bytes a row) in a heap workspace, so the limit only keeps its
@@ -102,7 +106,10 @@ _SOURCE = Path(__file__).with_name("qp_native.c")
 #: The certifier (``qp_certify.c``): the KKT check of an answer, sharing no code with the solver. It is built
 #: into the same library, and checked against its torch twin on a block of every call (``_qp/_native.py``).
 _CERTIFIER = Path(__file__).with_name("qp_certify.c")
-_SOURCES = (_SOURCE, _CERTIFIER)
+#: The route's shortest way round discs (``safe_torchrl/envs/disc_graph.c``), in the same library: one build, one
+#: cache entry and one set of file checks for every kernel of the package.
+_ROUTE = Path(__file__).resolve().parents[1] / "envs" / "disc_graph.c"
+_SOURCES = (_SOURCE, _CERTIFIER, _ROUTE)
 _MAX_LIB_BYTES = 64 << 20  # a file larger than this is not our library
 _lock = threading.Lock()
 _lib: Optional[ctypes.CDLL] = None
@@ -358,13 +365,17 @@ def _compile_verified(cc: str, so: Path):
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
-    """Declare the kernel's three entry points (a library without them raises AttributeError)."""
+    """Declare the library's entry points: the QP's three (a library without them raises AttributeError) and
+    the route's, where it has it (:func:`route_available`)."""
     lib.sqp_forward.restype = _int
     lib.sqp_forward.argtypes = [_i64, _int, _int, _p, _i64, _p, _p, _p, _int, _p, _p, _p, _p, _p, _int]
     lib.sqp_backward.restype = _int
     lib.sqp_backward.argtypes = [_i64, _int, _int, _p, _i64, _p, _p, _p, _p, _p, _p, _p, _p, _p, _p, _int]
     lib.sqp_certify.restype = _int
     lib.sqp_certify.argtypes = [_i64, _int, _int, _p, _i64, _p, _p, _p, _p, _p, _p, _int, _p, _p, _p, _p, _int]
+    if hasattr(lib, "dg_shortest_way"):  # the route's kernel; a library without it serves the QP alone
+        lib.dg_shortest_way.restype = _int
+        lib.dg_shortest_way.argtypes = [_i64, _int, _int, _p, _p, _p, _p, _p, *[ctypes.c_float] * 7, _p, _p, _int]
     return lib
 
 
@@ -395,6 +406,12 @@ def _load() -> Optional[ctypes.CDLL]:
 def available() -> bool:
     """True when the exact backend's CPU solves go through the compiled kernel."""
     return _load() is not None
+
+
+def route_available() -> bool:
+    """True when :func:`safe_torchrl.envs.disc_graph.shortest_way` can use the compiled kernel (float32 on CPU)."""
+    lib = _load()
+    return lib is not None and hasattr(lib, "dg_shortest_way")
 
 
 def status() -> str:
@@ -496,3 +513,25 @@ def certify(Q: torch.Tensor, shared: bool, p: torch.Tensor, G: torch.Tensor, h: 
     if rc != 0:
         raise RuntimeError(f"qp_certify.sqp_certify returned {rc}")
     return res, lam, active, rows_out
+
+
+def shortest_way(p: torch.Tensor, t: torch.Tensor, c: torch.Tensor, r: torch.Tensor, corner: torch.Tensor,
+                 scalars) -> "tuple[torch.Tensor, torch.Tensor]":
+    """:func:`safe_torchrl.envs.disc_graph.shortest_way` for E drones in ``disc_graph.c``, bit for bit.
+
+    p, t [E, 2]; c [E, K, 2]; r [E, K]; corner [s, 2] (the polygon's unit corners); float32, finite.
+    ``scalars``: (cos π/s, sin π/s + 1e-6, 1 − 1e-6, 1e-12, 1e-18, 1e-6, 1e-9), which the kernel takes
+    as float32, as torch takes a Python scalar beside a float32 tensor. Returns (direction [E, 2],
+    found [E] bool). Raises MemoryError if a thread's workspace cannot be allocated.
+    """
+    lib = _load()
+    e, k = c.shape[:2]
+    p, t, c, r, corner = (x.contiguous() for x in (p, t, c, r, corner))
+    direction, found = torch.empty(e, 2, dtype=torch.float32), torch.empty(e, dtype=torch.bool)
+    rc = lib.dg_shortest_way(e, k, corner.shape[0], _ptr(p), _ptr(t), _ptr(c), _ptr(r), _ptr(corner), *scalars,
+                             _ptr(direction), _ptr(found), torch.get_num_threads())
+    if rc == 4:
+        raise MemoryError(f"disc_graph.dg_shortest_way: no memory for a graph of {2 + k * corner.shape[0]} nodes")
+    if rc != 0:
+        raise RuntimeError(f"disc_graph.dg_shortest_way returned {rc}")
+    return direction, found

@@ -9,6 +9,7 @@ from safe_torchrl.envs import DroneScenario, MultiDroneEnv
 from safe_torchrl.envs.disc_graph import GRAPH_SIDES, shortest_way
 from safe_torchrl.envs.frames import heading_frame, to_frame
 from safe_torchrl.envs.route import route_direction
+from safe_torchrl.safety import native
 
 COS = math.cos(math.pi / GRAPH_SIDES)
 
@@ -74,19 +75,20 @@ def test_the_way_round_one_disc_is_within_the_polygons_bound_of_the_shortest():
     assert float(closest.min()) >= r * COS - 0.005  # a step aims no deeper than the inscribed radius
 
 
-def test_following_the_way_arrives_and_keeps_out_of_the_discs():
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])  # float32: the compiled twin, where it is built
+def test_following_the_way_arrives_and_keeps_out_of_the_discs(dtype):
     """Random scenes of four discs: wherever the graph finds a way at the start, a point flown along the route
     (and kept out of the discs) arrives, and no step aims deeper into a disc than its inscribed radius (the
     legs at the ends of a way may cut a disc that far, no other leg cuts one)."""
     radius, h = 0.3, 0.02
-    p, t, c = _scenes(48, 4, radius, seed=0)
+    p, t, c = (x.to(dtype) for x in _scenes(48, 4, radius, seed=0))
     found = shortest_way(p, t, c, torch.full(c.shape[:-1], radius, dtype=c.dtype))[1]
     assert found.float().mean() > 0.8  # most scenes have a way; the test is over them
     p, t, c = p[found], t[found], c[found]
     arrived, length, closest = _trace(p, t, c, radius, h=h)
     assert arrived.all(), f"{int((~arrived).sum())} of {len(arrived)} did not arrive"
     shrunk = torch.minimum(torch.full_like(closest, radius), (c - t.unsqueeze(-2)).norm(dim=-1))
-    assert (closest >= shrunk * COS - h - 1e-9).all()
+    assert (closest >= shrunk * COS - h - (1e-9 if dtype == torch.float64 else 1e-5)).all()
     blocked = length > (t - p).norm(dim=-1) + 1e-3
     assert blocked.sum() > 10  # many of the scenes made the way turn
 
@@ -205,3 +207,51 @@ def test_the_route_follower_and_the_encoder_take_the_scenes_planner():
         GoToTargetController(0.02, 0.1, route_radius=0.35, route_planner="astar")
     with pytest.raises(ValueError, match="route_planner"):
         DroneObservationEncoder(2.0, 0.1, "route", route_radius=0.35, route_planner="astar")
+
+
+def _awkward_scenes(seed):
+    """Float32 scenes that stress ties and edges: overlapping discs, ends inside discs and on their centres,
+    a target on the start, discs of radius 0, clustered and spread worlds, every few sides."""
+    g = torch.Generator().manual_seed(seed)
+    for trial in range(21):
+        e, k, sides, side = 96, [1, 2, 4, 7, 12, 20, 3][trial % 7], [3, 4, 5, 6, 8, 12, 16][trial % 7], [0.5, 2.0, 40.0][trial % 3]
+        p, t = side * torch.rand(e, 2, generator=g), side * torch.rand(e, 2, generator=g)
+        c = side * torch.rand(e, k, 2, generator=g)
+        r = 0.3 * side * torch.rand(e, k, generator=g)
+        c[: e // 8, 0] = p[: e // 8]  # the start on a disc's centre
+        t[e // 8 : e // 4] = p[e // 8 : e // 4]  # the target on the start
+        r[e // 4 : e // 3, 0] = 0.0
+        p[e // 3 : e // 2] = c[e // 3 : e // 2, 0] + r[e // 3 : e // 2, :1] / COS * torch.tensor([1.0, 0.0])  # on a corner
+        yield p, t, c, r, sides
+
+
+@pytest.mark.skipif(not native.route_available(), reason="no C compiler: the torch path only")
+def test_the_compiled_twin_gives_the_torch_paths_bits():
+    """disc_graph.c computes every value as the torch path does (its header): the same direction and the same
+    found, bit for bit, on scenes built to put ways on ties and ends on edges."""
+    rows = 0
+    for p, t, c, r, sides in _awkward_scenes(0):
+        way, found = shortest_way(p, t, c, r, sides=sides)
+        with native.disabled():
+            ref_way, ref_found = shortest_way(p, t, c, r, sides=sides)
+        assert torch.equal(found, ref_found)
+        assert torch.equal(way, ref_way), (way - ref_way).abs().max()
+        rows += len(p)
+    assert rows == 21 * 96
+
+
+@pytest.mark.skipif(not native.route_available(), reason="no C compiler: the torch path only")
+def test_the_compiled_twin_takes_float32_without_gradients_only():
+    from safe_torchrl.envs.disc_graph import _native_ok
+
+    p, t, c, r = next(_awkward_scenes(1))[:4]
+    assert _native_ok(p, t, c, r)
+    assert not _native_ok(p.double(), t.double(), c.double(), r.double())
+    assert not _native_ok(p.requires_grad_(), t, c, r)
+    with torch.no_grad():
+        assert _native_ok(p, t, c, r)
+    bad = c.clone()
+    bad[0, 0, 0] = float("nan")
+    assert not _native_ok(p.detach(), t, bad, r)  # a NaN goes to the torch path, which carries it
+    way, found = shortest_way(p, t, c, r)  # with the gradient asked for: the torch path, differentiable
+    assert way.requires_grad and torch.isfinite(way).all()
