@@ -24,7 +24,7 @@ threads: 2               # torch intra-op threads
 
 collector:
   frames_per_batch: 3200 # one episode per env per batch: num_envs * max_steps
-  total_frames: 480000   # 150 batches, ~12 min alone on 2 threads; 960k gains ~2 points (docs/defaults.md)
+  total_frames: 480000   # 150 batches, 11–23 min alone on 2 threads by the day (docs/defaults.md)
   num_workers: 1         # >1: TorchRL's MultiSyncCollector, env.num_envs split over worker processes
   sync: true             # false (local, num_workers > 1): MultiAsyncCollector, workers keep collecting while the learner updates
   backend: local         # local | ray (TorchRL's RayCollector over num_workers remote collectors)
