@@ -3,7 +3,7 @@
  *
  * The torch implementation in disc_graph.py builds every blocked drone's graph as [B, M, M]
  * tensors (M = 2 + K·s nodes) and relaxes it by Bellman–Ford over the whole batch; here each
- * drone's graph is built and searched on its own, in a few hundred kilobytes of arithmetic. It is
+ * drone's graph is built and searched on its own, in a workspace of M² floats. It is
  * the same method, written to give the same bits: every value is computed with the operations
  * torch applies to it, in float32 and in the same order, so that the route, an observation a
  * policy was trained on, does not depend on which implementation computed it:
@@ -11,7 +11,7 @@
  *   - a 2-vector's norm is sqrtf(fmaf(y, y, x·x)), as torch's CPU norm reduction computes it;
  *   - a sum of two products is (a·b) + (c·d), rounded after each operation (no contraction:
  *     ISO C mode, no -ffast-math);
- *   - the Python scalars of disc_graph.py (cos π/s, 1 − 1e-6, …) arrive rounded to float32, as
+ *   - the Python scalars of disc_graph.py (cos π/s, KEEP, …) arrive rounded to float32, as
  *     torch rounds a scalar operand of a float32 tensor;
  *   - Bellman–Ford's fixed point is found by Dijkstra from t instead. Both compute, for every
  *     node, the least over paths to t of the path's cost fl(w₁ + fl(w₂ + …)): with w ≥ 0,
@@ -29,7 +29,7 @@
 #include <stdlib.h>
 
 #define DG_MAX_THREADS 64
-#define DG_MIN_PER_THREAD 64 /* blocked drones are a few hundred flops² each: a thread pays early */
+#define DG_MIN_PER_THREAD 64 /* a blocked drone takes ~10 µs: 64 of them outweigh a thread's start */
 
 typedef struct {
     int64_t e;          /* drones */
@@ -134,17 +134,14 @@ static void dg_one(const dg_args *A, int64_t e, float *ws)
             } else {
                 len = dg_norm(lx, ly);
             }
+            const int at_p = a == 0 || b == 0, at_t = a == 1 || b == 1;
             int seen = 1;
             for (int j = 0; j < k && seen; ++j) {
-                float rad = r[j];
-                if ((a == 0 || b == 0) && near_p[j]) {
-                    float in = rad * cs;
-                    rad = in < rad ? in : rad;
-                }
-                if ((a == 1 || b == 1) && near_t[j]) {
-                    float in = rad * cs;
-                    rad = in < rad ? in : rad;
-                }
+                float rad = r[j]; /* the inscribed radius for the legs at an end its polygon holds */
+                if (at_p && near_p[j])
+                    rad = fminf(rad, rad * cs);
+                if (at_t && near_t[j])
+                    rad = fminf(rad, rad * cs);
                 if (!(dg_gap(nx[a], ny[a], lx, ly, c[2 * j], c[2 * j + 1], A->tiny_sq) >= rad * A->keep))
                     seen = 0;
             }
@@ -220,8 +217,8 @@ static void *dg_run(void *arg)
 /*
  * shortest_way for E drones, float32, row-major contiguous inputs (disc_graph.py's module
  * docstring has the method; its Python caller checks shapes and finiteness). Writes dir [E, 2]
- * and found [E] (0/1 bytes). Scalars: cos π/s, sin π/s + 1e-6, 1 − 1e-6, 1e-12, 1e-18, 1e-6, 1e-9,
- * each rounded to float32 by the caller. Returns 0, or 4 when a workspace cannot be allocated.
+ * and found [E] (0/1 bytes). Scalars: cos π/s, sin π/s + SUPPORT_EPS, KEEP, TINY, TINY_SQ, ON_NODE,
+ * LEG_EPS (disc_graph.py's tolerances), each rounded to float32 by the caller. Returns 0, or 4 when a workspace cannot be allocated.
  */
 int dg_shortest_way(int64_t e, int k, int sides, const float *p, const float *t, const float *c, const float *r,
                     const float *corner, float cos_s, float slack_s, float keep, float tiny, float tiny_sq,

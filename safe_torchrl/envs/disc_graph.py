@@ -61,6 +61,12 @@ __all__ = ["shortest_way", "GRAPH_SIDES"]
 #: its radius, and a path is at most 8.2 % longer than the way round the discs themselves.
 GRAPH_SIDES = 8
 
+# The method's tolerances, in one place for the torch path below and its compiled twin (which must use the same
+# values to give the same bits): a distance within KEEP of a radius counts as clear of it; a leg supports a
+# corner within SUPPORT_EPS of sin(π/s) plus LEG_EPS km; a node within ON_NODE km of p is where p stands;
+# TINY and TINY_SQ keep norms and squared lengths off zero.
+KEEP, SUPPORT_EPS, LEG_EPS, ON_NODE, TINY, TINY_SQ = 1 - 1e-6, 1e-6, 1e-9, 1e-6, 1e-12, 1e-18
+
 
 def shortest_way(position: torch.Tensor, target: torch.Tensor, centre: torch.Tensor, size: torch.Tensor,
                  sides: int = GRAPH_SIDES) -> "tuple[torch.Tensor, torch.Tensor]":
@@ -91,10 +97,10 @@ def shortest_way(position: torch.Tensor, target: torch.Tensor, centre: torch.Ten
         cos, sin = math.cos(math.pi / sides), math.sin(math.pi / sides)
         direction, found = native.shortest_way(
             position.reshape(-1, 2), target.reshape(-1, 2), centre.reshape(-1, k, 2), size.reshape(-1, k),
-            _corners(sides, torch.float32, position.device), (cos, sin + 1e-6, 1 - 1e-6, 1e-12, 1e-18, 1e-6, 1e-9))
+            _corners(sides, torch.float32, position.device), (cos, sin + SUPPORT_EPS, KEEP, TINY, TINY_SQ, ON_NODE, LEG_EPS))
         return direction.reshape(*batch, 2), found.reshape(batch)
     offset = target - position
-    straight = (offset / offset.norm(dim=-1, keepdim=True).clamp_min(1e-12)).reshape(-1, 2)
+    straight = (offset / offset.norm(dim=-1, keepdim=True).clamp_min(TINY)).reshape(-1, 2)
     direction, found = straight.clone(), torch.ones(straight.shape[0], dtype=torch.bool, device=position.device)
     if k == 0:
         return direction.reshape(*batch, 2), found.reshape(batch)
@@ -105,7 +111,7 @@ def shortest_way(position: torch.Tensor, target: torch.Tensor, centre: torch.Ten
     cos = math.cos(math.pi / sides)
     near_p, near_t = to_p < r / cos, to_t < r / cos  # [B, K]: the discs whose polygon holds p, t
     # only the drones whose straight way is blocked need the graph (the route is f̂ for the others)
-    radius = torch.where(near_p | near_t, r * cos, r) * (1 - 1e-6)
+    radius = torch.where(near_p | near_t, r * cos, r) * KEEP
     blocked = (_segment_gap(p.squeeze(1), (t - p).squeeze(1), c) < radius).any(-1)
     rows = blocked.nonzero().squeeze(-1)
     if rows.numel():
@@ -130,7 +136,7 @@ def _native_ok(*tensors) -> bool:
 def _segment_gap(a: torch.Tensor, step: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     """Distance [E, K] from each disc centre [E, K, 2] to the segment a + σ·step, σ ∈ [0, 1] (a, step [E, 2])."""
     a, step = a.unsqueeze(-2), step.unsqueeze(-2)
-    sigma = (((centre - a) * step).sum(-1) / step.square().sum(-1).clamp_min(1e-18)).clamp(0, 1)
+    sigma = (((centre - a) * step).sum(-1) / step.square().sum(-1).clamp_min(TINY_SQ)).clamp(0, 1)
     return (a + sigma.unsqueeze(-1) * step - centre).norm(dim=-1)
 
 
@@ -151,7 +157,7 @@ def _plan(p, t, c, r, near_p, near_t, sides):
     nodes = torch.cat([p, t, vertex.reshape(bsz, k * sides, 2)], 1)  # [B, M, 2]: p, t, then disc k's at 2 + k·s + j
     m = nodes.shape[1]
     # a vertex inside another disc is dropped (its own disc is at R_k > r_k from it)
-    kept = ((nodes.unsqueeze(-2) - c.unsqueeze(-3)).norm(dim=-1) >= r.unsqueeze(-2) * (1 - 1e-6)).all(-1)
+    kept = ((nodes.unsqueeze(-2) - c.unsqueeze(-3)).norm(dim=-1) >= r.unsqueeze(-2) * KEEP).all(-1)
 
     # A shortest way round convex bodies leaves each corner it bends at along a line that supports the body
     # there. At a corner of a regular s-gon the supporting lines are those within π/s of the tangent, so
@@ -160,7 +166,7 @@ def _plan(p, t, c, r, near_p, near_t, sides):
     leg = nodes.unsqueeze(-3) - nodes.unsqueeze(-2)  # [B, M, M, 2]: from node i to node j
     length = leg.norm(dim=-1)
     radial = torch.cat([corner.new_zeros(2, 2), corner.repeat(k, 1)], 0)  # [M, 2]
-    slack = length * (sin + 1e-6) + 1e-9
+    slack = length * (sin + SUPPORT_EPS) + LEG_EPS
     support = ((leg * radial.unsqueeze(-2)).sum(-1).abs() <= slack) & ((leg * radial).sum(-1).abs() <= slack)
     end = torch.zeros(m, dtype=torch.bool, device=p.device)
     end[:2] = True
@@ -173,7 +179,7 @@ def _plan(p, t, c, r, near_p, near_t, sides):
     radius = r[row]
     for at, near in ((0, near_p), (1, near_t)):
         radius = torch.where(((i == at) | (j == at)).unsqueeze(-1) & near[row], radius.minimum(radius * cos), radius)
-    seen = (_segment_gap(nodes[row, i], leg[row, i, j], c[row]) >= radius * (1 - 1e-6)).all(-1)
+    seen = (_segment_gap(nodes[row, i], leg[row, i, j], c[row]) >= radius * KEEP).all(-1)
     weight = torch.full((bsz, m, m), math.inf, dtype=p.dtype, device=p.device)
     weight[row[seen], i[seen], j[seen]] = length[row[seen], i[seen], j[seen]]
 
@@ -187,8 +193,8 @@ def _plan(p, t, c, r, near_p, near_t, sides):
         if torch.equal(last, to_go):
             break
     # the first node of the way from p: not p itself, nor a node p already stands on
-    via = (weight[:, 0] + to_go).masked_fill(length[:, 0] < 1e-6, math.inf)
+    via = (weight[:, 0] + to_go).masked_fill(length[:, 0] < ON_NODE, math.inf)
     best = via.argmin(-1)
     found = torch.isfinite(via.gather(-1, best.unsqueeze(-1)).squeeze(-1))
     heading = nodes.gather(1, best.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1) - p.squeeze(1)
-    return heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-12), found
+    return heading / heading.norm(dim=-1, keepdim=True).clamp_min(TINY), found

@@ -520,8 +520,8 @@ def shortest_way(p: torch.Tensor, t: torch.Tensor, c: torch.Tensor, r: torch.Ten
     """:func:`safe_torchrl.envs.disc_graph.shortest_way` for E drones in ``disc_graph.c``, bit for bit.
 
     p, t [E, 2]; c [E, K, 2]; r [E, K]; corner [s, 2] (the polygon's unit corners); float32, finite.
-    ``scalars``: (cos π/s, sin π/s + 1e-6, 1 − 1e-6, 1e-12, 1e-18, 1e-6, 1e-9), which the kernel takes
-    as float32, as torch takes a Python scalar beside a float32 tensor. Returns (direction [E, 2],
+    ``scalars``: (cos π/s, sin π/s + SUPPORT_EPS, KEEP, TINY, TINY_SQ, ON_NODE, LEG_EPS), disc_graph's
+    tolerances, which the kernel takes as float32, as torch takes a Python scalar beside a float32 tensor. Returns (direction [E, 2],
     found [E] bool). Raises MemoryError if a thread's workspace cannot be allocated.
     """
     lib = _load()
